@@ -1,0 +1,277 @@
+"""Driving scenarios on highway-env, with routes that test perception.
+
+On plain ``merge-v0`` / ``highway-fast-v0`` a blind driver keeping its lane scores as well as
+the scripted IDM/MOBIL driver, so a broken perception would cost nothing. Here every route puts
+a slower leader in the ego's lane, surrounds it with flowing traffic in the other lanes (and
+cars merging from the ramp), and gives it a time limit: a fixed-speed lane keeper either rear
+-ends the leader or runs out of time, while a driver that sees the traffic overtakes.
+
+Routes are seeds. ``eval`` routes are a fixed list disjoint from every training seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env import utils
+from highway_env.envs.common.action import action_factory
+from highway_env.envs.common.observation import ObservationType
+from highway_env.envs.highway_env import HighwayEnvFast
+from highway_env.envs.merge_env import MergeGenericEnv
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+
+from .domains import World
+
+EVAL_ROUTES: tuple[int, ...] = tuple(range(1_000_000, 1_000_025))
+"""The fixed evaluation routes (25 seeds); training routes are drawn below ``TRAIN_ROUTE_LIMIT``."""
+TRAIN_ROUTE_LIMIT = 1_000_000
+ROUTES = ("train", "eval")
+PRUNE_BEHIND_M = 60.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A road, its traffic, and the route the ego must drive."""
+
+    name: str
+    lanes_count: int
+    """Lanes of the main road (a domain may add some)."""
+    route_length_m: float
+    """Route completion is the distance driven along the road over this length."""
+    time_limit_s: float
+    """A route not completed by then ends as a timeout."""
+    ego_start_m: float
+    ego_speeds: tuple[float, ...]
+    """Initial ego speed, drawn per route (m/s)."""
+    traffic_gap_m: tuple[float, float]
+    """Bumper-to-bumper gap between consecutive cars of a lane, drawn uniformly (at density 1)."""
+    traffic_speed: tuple[float, float]
+    """Desired speed of the flowing traffic (m/s)."""
+    leader_ahead_m: tuple[float, float]
+    """Where the slower leader in the ego's lane starts, ahead of the ego."""
+    leader_speed: tuple[float, float]
+    merging_vehicles: int
+    """Cars entering from the ramp (merge only)."""
+    simulation_frequency: int
+
+
+SCENARIOS: dict[str, Scenario] = {
+    "merge": Scenario(
+        name="merge",
+        lanes_count=2,
+        route_length_m=300.0,
+        time_limit_s=18.0,
+        ego_start_m=40.0,
+        ego_speeds=(20.0, 25.0),
+        traffic_gap_m=(35.0, 70.0),
+        traffic_speed=(22.0, 27.0),
+        leader_ahead_m=(45.0, 110.0),
+        leader_speed=(10.0, 14.0),
+        merging_vehicles=2,
+        simulation_frequency=10,
+    ),
+    "highway": Scenario(
+        name="highway",
+        lanes_count=3,
+        route_length_m=400.0,
+        time_limit_s=21.0,
+        ego_start_m=100.0,
+        ego_speeds=(20.0, 25.0),
+        traffic_gap_m=(20.0, 50.0),
+        traffic_speed=(22.0, 28.0),
+        leader_ahead_m=(45.0, 120.0),
+        leader_speed=(10.0, 15.0),
+        merging_vehicles=0,
+        simulation_frequency=5,
+    ),
+}
+"""The scenarios, by name: ``merge`` is the headline (a ~300 m route with a merge into dense
+traffic, as the paper's EnterActorFlow route), ``highway`` a multi-lane straight road."""
+
+
+def get_scenario(name: str | Scenario) -> Scenario:
+    if isinstance(name, Scenario):
+        return name
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; valid scenarios: {sorted(SCENARIOS)}")
+    return SCENARIOS[name]
+
+
+class _NoObservation(ObservationType):
+    """highway-env computes an observation every step; ours are rendered elsewhere."""
+
+    def space(self):
+        from gymnasium import spaces
+
+        return spaces.Discrete(1)
+
+    def observe(self):
+        return 0
+
+
+class _RouteTraffic:
+    """Mixin: our own spawning, no highway-env reward, observation or termination (the
+    :class:`~torchrl_stitch.envs.DrivingEnv` defines those). It also sidesteps highway-env's
+    ``action in [0, 2]`` reward term that crashes ``merge`` on continuous actions. As in
+    ``highway-fast-v0``, only the ego checks collisions."""
+
+    config: dict
+    road: Road
+
+    def define_spaces(self) -> None:
+        self.observation_type = _NoObservation(self)
+        self.action_type = action_factory(self, self.config["action"])
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    def _reward(self, action) -> float:
+        return 0.0
+
+    def _rewards(self, action) -> dict:
+        return {}
+
+    def _info(self, obs, action=None) -> dict:
+        return {}
+
+    def _is_terminated(self) -> bool:
+        return False
+
+    def _is_truncated(self) -> bool:
+        return False
+
+    def prune_behind(self, distance_m: float = PRUNE_BEHIND_M) -> None:
+        """Drop cars so far behind the ego that they can no longer reach it: the simulation
+        cost grows with the square of the number of cars."""
+        x = self.vehicle.position[0] - distance_m
+        self.road.vehicles = [v for v in self.road.vehicles if v.position[0] >= x]
+
+    def _new_car(self, lane, x: float, speed: float) -> IDMVehicle:
+        cfg = self.config
+        car = IDMVehicle(self.road, lane.position(x, 0.0), lane.heading_at(x), speed=speed,
+                         target_speed=speed)
+        car.randomize_behavior()
+        car.TIME_WANTED = cfg["time_wanted_s"]
+        car.POLITENESS = cfg["politeness"]
+        car.LENGTH, car.WIDTH = cfg["vehicle_size"]
+        car.DISTANCE_WANTED = 5.0 + car.LENGTH
+        car.diagonal = float(np.hypot(car.LENGTH, car.WIDTH))
+        car.check_collisions = cfg["others_collide"]
+        self.road.vehicles.append(car)
+        return car
+
+    def _spawn_route_traffic(self, lanes: list) -> None:
+        """Ego, flowing traffic in every lane, and a slower leader ahead in the ego's lane."""
+        cfg, rng = self.config, self.np_random
+        density = cfg["density"]
+        ego_lane_id = int(rng.integers(len(lanes)))
+        ego_x = cfg["ego_start_m"]
+        ego_lane = lanes[ego_lane_id]
+        ego = self.action_type.vehicle_class(
+            self.road, ego_lane.position(ego_x, 0.0), ego_lane.heading_at(ego_x),
+            speed=float(rng.choice(cfg["ego_speeds"])),
+        )
+        self.road.vehicles.append(ego)
+        self.vehicle = ego
+        speed_lo, speed_hi = np.add(cfg["traffic_speed"], cfg["speed_offset"])
+        gap_lo, gap_hi = np.divide(cfg["traffic_gap_m"], density)
+        x_end = ego_x + cfg["route_length_m"] + 40.0
+        leader_x = ego_x + rng.uniform(*cfg["leader_ahead_m"])
+        for lane_id, lane in enumerate(lanes):
+            x = ego_x - 40.0 + rng.uniform(0, gap_hi)
+            while x < x_end:
+                clear_of_ego = lane_id != ego_lane_id or abs(x - ego_x) > 20.0
+                clear_of_leader = lane_id != ego_lane_id or abs(x - leader_x) > 15.0
+                if clear_of_ego and clear_of_leader:
+                    self._new_car(lane, x, rng.uniform(speed_lo, speed_hi))
+                x += cfg["vehicle_size"][0] + rng.uniform(gap_lo, gap_hi)
+        self._new_car(ego_lane, leader_x, rng.uniform(*cfg["leader_speed"]))
+
+
+def _route_config(scenario: Scenario, world: World, action: str) -> dict:
+    if action == "discrete":
+        action_cfg = {"type": "DiscreteMetaAction", "target_speeds": list(range(0, 31, 5))}
+        policy_frequency = 1
+    else:
+        action_cfg = {
+            "type": "ContinuousAction",
+            "acceleration_range": [-5.0, 3.0],
+            "steering_range": [-np.deg2rad(8.0), np.deg2rad(8.0)],
+            "speed_range": [0.0, 32.0],
+        }
+        policy_frequency = 5
+    return {
+        "action": action_cfg,
+        "simulation_frequency": scenario.simulation_frequency,
+        "policy_frequency": policy_frequency,
+        "lanes_count": scenario.lanes_count + world.extra_lanes,
+        "ego_start_m": scenario.ego_start_m,
+        "ego_speeds": scenario.ego_speeds,
+        "route_length_m": scenario.route_length_m,
+        "traffic_gap_m": scenario.traffic_gap_m,
+        "traffic_speed": scenario.traffic_speed,
+        "leader_ahead_m": scenario.leader_ahead_m,
+        "leader_speed": scenario.leader_speed,
+        "merging_vehicles": scenario.merging_vehicles,
+        "density": world.density,
+        "speed_offset": world.speed_offset,
+        "time_wanted_s": world.time_wanted_s,
+        "politeness": world.politeness,
+        "vehicle_size": (world.vehicle_length_m, world.vehicle_width_m),
+        "others_collide": False,
+    }
+
+
+class RouteMergeEnv(_RouteTraffic, MergeGenericEnv):
+    """``merge-v0`` geometry (via highway-env's generic merge) with a route and dense traffic."""
+
+    def _make_vehicles(self) -> None:
+        lanes = [self.road.network.get_lane(("a", "b", i)) for i in range(self.config["lanes_count"])]
+        self._spawn_route_traffic(lanes)
+        rng, cfg = self.np_random, self.config
+        ramp = self.road.network.get_lane(("j", "k", 0))
+        x = rng.uniform(40.0, 70.0)
+        for _ in range(cfg["merging_vehicles"]):
+            car = self._new_car(ramp, x, rng.uniform(18.0, 24.0))
+            car.target_speed = 26.0 + cfg["speed_offset"]
+            x += cfg["vehicle_size"][0] + rng.uniform(12.0, 30.0)
+
+
+class RouteHighwayEnv(_RouteTraffic, HighwayEnvFast):
+    """``highway-fast-v0`` (5 Hz simulation) with a route and a slower leader."""
+
+    def _create_road(self) -> None:
+        cfg = self.config
+        length = cfg["ego_start_m"] + cfg["route_length_m"] + 400.0
+        self.road = Road(
+            network=RoadNetwork.straight_road_network(
+                cfg["lanes_count"], length=length, speed_limit=30
+            ),
+            np_random=self.np_random,
+            record_history=False,
+        )
+
+    def _create_vehicles(self) -> None:
+        self._spawn_route_traffic(
+            [self.road.network.get_lane(("0", "1", i)) for i in range(self.config["lanes_count"])]
+        )
+        self.controlled_vehicles = [self.vehicle]
+
+
+def make_simulator(scenario: Scenario, world: World, action: str):
+    """The highway-env simulator of ``scenario`` in ``world`` for ``action`` control."""
+    config = _route_config(scenario, world, action)
+    if scenario.name == "merge":
+        before, converge, parallel, after = world.merge_lengths
+        config.update(
+            before_merge_length=before,
+            converge_merge_length=converge,
+            parallel_merge_length=parallel,
+            after_merge_length=after,
+        )
+        sim = RouteMergeEnv(config=config)
+    else:
+        sim = RouteHighwayEnv(config=config)
+    utils.update_config(sim.config, config)
+    return sim

@@ -1,0 +1,174 @@
+"""Paired datasets: one simulator state seen by two suites and/or domains, on disk.
+
+A dataset folder holds ``data/`` (a TensorDict memory-mapped with ``tensordict``, one row per
+step, shape ``(steps,)``) and ``manifest.json`` (what was collected, how, and how far).
+Collection goes route by route; the manifest is rewritten atomically after each route, so an
+interrupted run resumes at the first unfinished route and rewrites exactly the rows it had not
+committed: no step is lost or duplicated, and the result equals an uninterrupted run.
+
+Rows hold the observation of step ``t`` (``("pair", side, "sensors"|"labels", ...)``,
+``("info", ...)``), the ``"action"`` taken, and ``("next", "reward"|"done"|"terminated"|
+"truncated")``. The last route is cut to fit ``steps``; its last row is then marked truncated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import tensordict
+import torch
+import torchrl
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from torchrl_stitch.envs import TRAIN_ROUTE_LIMIT
+
+MANIFEST = "manifest.json"
+DATA = "data"
+FORMAT_VERSION = 1
+NEXT_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+def is_test_route(route_seed: int, test_fraction: float) -> bool:
+    """Whether a route belongs to the test split (a fixed hash of its seed)."""
+    digest = hashlib.blake2b(str(int(route_seed)).encode(), digest_size=4).digest()
+    return int.from_bytes(digest, "little") / 2**32 < test_fraction
+
+
+def route_sequence(seed: int, count: int) -> list[int]:
+    """The training routes a collection with ``seed`` drives, in order."""
+    return np.random.default_rng(seed).integers(TRAIN_ROUTE_LIMIT, size=count).tolist()
+
+
+def _write_json_atomic(path: Path, payload: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _versions() -> dict:
+    import highway_env
+
+    return {
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "highway_env": getattr(highway_env, "__version__", "unknown"),
+        "numpy": np.__version__,
+    }
+
+
+def load_manifest(path: str | Path) -> dict:
+    path = Path(path)
+    if not (path / MANIFEST).exists():
+        raise FileNotFoundError(f"no dataset at {path}: {MANIFEST} is missing")
+    return json.loads((path / MANIFEST).read_text())
+
+
+def load_dataset(path: str | Path, split: str | None = None) -> TensorDict:
+    """The memory-mapped rows of a complete dataset, optionally one split (``train``/``test``)."""
+    path = Path(path)
+    manifest = load_manifest(path)
+    if not manifest["complete"]:
+        raise RuntimeError(
+            f"dataset {path} is incomplete ({manifest['written']}/{manifest['steps']} steps): "
+            "rerun the collection to resume it"
+        )
+    data = TensorDict.load_memmap(path / DATA)
+    if split is None:
+        return data
+    if split not in ("train", "test"):
+        raise ValueError(f"unknown split {split!r}; valid splits: ['train', 'test']")
+    mask = torch.zeros(data.shape[0], dtype=torch.bool)
+    for ep in manifest["episodes"]:
+        mask[ep["start"] : ep["start"] + ep["length"]] = ep["split"] == split
+    return data[mask]
+
+
+def collect(
+    path: str | Path,
+    make_env: Callable[[], torchrl.envs.EnvBase],
+    policy: Callable | None,
+    steps: int,
+    seed: int,
+    description: dict,
+    test_fraction: float = 0.2,
+    overwrite: bool = False,
+) -> dict:
+    """Drive training routes with ``policy`` in ``make_env()`` until ``steps`` rows are written.
+
+    ``description`` (suites, domains, scenario, behaviour, ...) goes into the manifest and
+    identifies the dataset: resuming with a different one is refused unless ``overwrite``.
+    Returns the manifest.
+    """
+    if int(steps) <= 0:
+        raise ValueError(f"steps must be a positive number of rows, got {steps}")
+    if not 0.0 <= test_fraction < 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
+    path = Path(path)
+    identity = {**description, "steps": int(steps), "seed": int(seed),
+                "test_fraction": float(test_fraction), "format": FORMAT_VERSION}
+    manifest = None
+    if (path / MANIFEST).exists() and not overwrite:
+        manifest = load_manifest(path)
+        if manifest["identity"] != identity:
+            changed = sorted(k for k in identity.keys() | manifest["identity"].keys()
+                             if identity.get(k) != manifest["identity"].get(k))
+            raise ValueError(
+                f"{path} holds another dataset (differs in {changed}); pass overwrite=True "
+                "or choose another folder"
+            )
+        if manifest["complete"]:
+            return manifest
+    env = make_env()
+    if manifest is None:
+        if (path / DATA).exists():
+            shutil.rmtree(path / DATA)
+        path.mkdir(parents=True, exist_ok=True)
+        manifest = {"identity": identity, "steps": int(steps), "written": 0, "episodes": [],
+                    "complete": False, "versions": _versions()}
+        data = None
+    else:
+        data = TensorDict.load_memmap(path / DATA)
+    routes = route_sequence(seed, count=int(steps))  # never more routes than rows
+    torch.manual_seed(seed)
+    bar = tqdm(total=int(steps), initial=manifest["written"], desc="collect", unit="step")
+    while manifest["written"] < steps:
+        episode = len(manifest["episodes"])
+        route_seed = routes[episode]
+        torch.manual_seed(seed * 1_000_003 + episode)
+        start = env.reset(TensorDict({"route_seed": torch.tensor(route_seed)}))
+        start = start.exclude("route_seed")
+        rollout = env.rollout(
+            10_000, policy, tensordict=start, auto_reset=False, break_when_any_done=True
+        )
+        rows = rollout.exclude("next", *NEXT_KEYS[1:])
+        rows.set("next", rollout["next"].select(*NEXT_KEYS))
+        rows = rows[: steps - manifest["written"]]
+        if rows.shape[0] < rollout.shape[0]:
+            rows["next", "truncated"][-1] = True
+            rows["next", "done"][-1] = True
+        if data is None:
+            data = rows[0].expand(int(steps)).memmap_like(prefix=path / DATA)
+        begin = manifest["written"]
+        data[begin : begin + rows.shape[0]] = rows
+        manifest["episodes"].append({
+            "route_seed": int(route_seed), "start": begin, "length": int(rows.shape[0]),
+            "split": "test" if is_test_route(route_seed, test_fraction) else "train",
+        })
+        manifest["written"] = begin + int(rows.shape[0])
+        manifest["complete"] = manifest["written"] >= steps
+        _write_json_atomic(path / MANIFEST, manifest)
+        bar.update(rows.shape[0])
+    bar.close()
+    env.close()
+    return manifest

@@ -1,0 +1,75 @@
+"""Closed-loop evaluation: drive routes with a policy and score them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
+
+from torchrl_stitch.envs import EVAL_ROUTES, make_env
+from torchrl_stitch.envs.drivers import driver_policy, get_driver
+from torchrl_stitch.metrics import RouteResult, driving_score
+
+
+def drive_route(env: EnvBase, policy: Callable | None, route_seed: int) -> RouteResult:
+    """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``)."""
+    scenario = env.scenario
+    max_steps = int(round(scenario.time_limit_s * env._sim.config["policy_frequency"])) + 1
+    start = env.reset(TensorDict({"route_seed": torch.tensor(route_seed)})).exclude("route_seed")
+    with torch.no_grad():
+        rollout = env.rollout(
+            max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=True
+        )
+    info = rollout["next", "info"]
+    progress = torch.cat([start["info", "progress_m"].reshape(1), info["progress_m"]])
+    advance = progress.diff()
+    return RouteResult(
+        route_seed=route_seed,
+        route_length_m=scenario.route_length_m,
+        completed_m=float(progress[-1]),
+        collisions=int(info["collision"].any()),
+        timed_out=bool(rollout["next", "truncated"][-1]),
+        outside_lane_m=float(advance[info["offroad"]].sum()),
+        ego_speed=float(info["ego_speed"].mean()),
+        traffic_speed=float(info["traffic_speed"].mean()),
+    )
+
+
+def evaluate_routes(
+    env: EnvBase,
+    policy: Callable | None,
+    route_seeds: Sequence[int] = EVAL_ROUTES,
+    desc: str = "routes",
+) -> list[RouteResult]:
+    """Drive every route of ``route_seeds`` in order."""
+    return [drive_route(env, policy, s) for s in tqdm(route_seeds, desc=desc, leave=False)]
+
+
+def evaluate_drivers(
+    names: Sequence[str],
+    route_seeds: Sequence[int] = EVAL_ROUTES,
+    seed: int = 0,
+    **env_kwargs,
+) -> dict[str, dict]:
+    """Driving score of each reference driver on ``route_seeds``.
+
+    ``env_kwargs`` go to :func:`make_env` (scenario, action, ...); sensors are switched off
+    because no reference driver reads them.
+    """
+    drivers = [get_driver(n) for n in names]
+    scores = {}
+    for driver in drivers:
+        torch.manual_seed(seed)
+        env = make_env(
+            **env_kwargs, labels=False, modality="lidar", ego=driver.ego,
+            cruise_speed=driver.cruise_speed,
+        )
+        env.set_seed(seed)
+        results = evaluate_routes(env, driver_policy(driver, env.action_spec), route_seeds,
+                                  desc=driver.name)
+        scores[driver.name] = driving_score(results)
+        env.close()
+    return scores

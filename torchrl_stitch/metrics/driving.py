@@ -1,0 +1,115 @@
+"""Route Completion (RC) and Driving Score (DS), as in the CARLA Leaderboard 2.0.
+
+Per route: ``RC`` is the percentage of the route driven before the route ended (a collision,
+leaving the road, or the time limit), and ``DS = RC * penalty`` with the infraction penalty the
+product of
+
+- a collision with a vehicle or an obstacle: x0.60 each,
+- a scenario timeout: x0.70,
+- driving outside the lanes for p % of the route: x(1 - p/100),
+- failing to keep the minimum speed, with p the ego's mean speed as % of the surrounding
+  traffic's: x(1 - 0.3 * (1 - p/100)) when p < 100.
+
+Across routes: mean, std and 95 % confidence interval of RC and DS, and infractions per km.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from statistics import NormalDist
+
+COLLISION_PENALTY = 0.60
+TIMEOUT_PENALTY = 0.70
+MIN_SPEED_WEIGHT = 0.3
+
+
+@dataclass(frozen=True)
+class RouteResult:
+    """What happened on one route."""
+
+    route_seed: int
+    route_length_m: float
+    completed_m: float
+    """Distance driven along the route before it ended."""
+    collisions: int
+    timed_out: bool
+    outside_lane_m: float
+    """Distance along the route driven outside the lanes."""
+    ego_speed: float
+    """Mean speed of the ego over the route, m/s."""
+    traffic_speed: float
+    """Mean speed of the surrounding traffic over the route, m/s."""
+
+
+def route_score(result: RouteResult) -> dict:
+    """RC, penalty and DS of one route (RC and DS in percent)."""
+    if result.route_length_m <= 0:
+        raise ValueError(f"route_length_m must be positive, got {result.route_length_m}")
+    if result.collisions < 0 or result.completed_m < 0 or result.outside_lane_m < 0:
+        raise ValueError(f"negative count or distance in {result}")
+    rc = 100.0 * min(result.completed_m / result.route_length_m, 1.0)
+    outside_pct = 100.0 * min(result.outside_lane_m / result.route_length_m, 1.0)
+    speed_pct = (
+        100.0 * result.ego_speed / result.traffic_speed if result.traffic_speed > 0 else 100.0
+    )
+    factors = {
+        "collision": COLLISION_PENALTY**result.collisions,
+        "timeout": TIMEOUT_PENALTY if result.timed_out else 1.0,
+        "outside_lanes": 1.0 - outside_pct / 100.0,
+        "min_speed": 1.0 - MIN_SPEED_WEIGHT * (1.0 - speed_pct / 100.0) if speed_pct < 100 else 1.0,
+    }
+    penalty = math.prod(factors.values())
+    return {"rc": rc, "penalty": penalty, "ds": rc * penalty, "factors": factors}
+
+
+_T975_SMALL_DF = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764}
+
+
+def t_quantile_975(df: int) -> float:
+    """Student-t 0.975 quantile: tabulated below 5 degrees of freedom, else a Cornish-Fisher
+    expansion (within 3e-3 at df = 5, 1e-4 at df = 24)."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if df in _T975_SMALL_DF:
+        return _T975_SMALL_DF[df]
+    z = NormalDist().inv_cdf(0.975)
+    return (
+        z
+        + (z**3 + z) / (4 * df)
+        + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+        + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3)
+    )
+
+
+def summarize(values: Sequence[float]) -> dict:
+    """Mean, sample std and 95 % CI half-width (``None`` below two values)."""
+    n = len(values)
+    if n == 0:
+        raise ValueError("no values to summarize")
+    mean = sum(values) / n
+    if n < 2:
+        return {"mean": mean, "std": None, "ci95": None, "n": n}
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return {"mean": mean, "std": std, "ci95": t_quantile_975(n - 1) * std / math.sqrt(n), "n": n}
+
+
+def driving_score(results: Sequence[RouteResult]) -> dict:
+    """Per-route scores and their summary across routes."""
+    if not results:
+        raise ValueError("driving_score needs at least one route result")
+    routes = [{**asdict(r), **route_score(r)} for r in results]
+    km = sum(r.completed_m for r in results) / 1000.0
+    n_collisions = sum(r.collisions for r in results)
+    n_timeouts = sum(r.timed_out for r in results)
+    return {
+        "rc": summarize([r["rc"] for r in routes]),
+        "ds": summarize([r["ds"] for r in routes]),
+        "infractions_per_km": {
+            "collision": n_collisions / km if km > 0 else None,
+            "timeout": n_timeouts / km if km > 0 else None,
+        },
+        "km_driven": km,
+        "routes": routes,
+    }
