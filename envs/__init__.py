@@ -6,7 +6,15 @@ Installed as ``torchrl_stitch.envs``. Nothing here knows about perception models
 from .domains import DOMAINS, Domain, Palette, Rendering, World, get_domain
 from .driving_env import ACTIONS, EGO_DRIVERS, INFO_DTYPES, DrivingEnv, make_env
 from .raster import BEV_CLASSES
-from .scenarios import EVAL_ROUTES, ROUTES, SCENARIOS, TRAIN_ROUTE_LIMIT, Scenario, get_scenario
+from .scenarios import (
+    EVAL_ROUTES,
+    ROUTES,
+    SCENARIOS,
+    TRAIN_ROUTE_LIMIT,
+    Scenario,
+    get_scenario,
+    train_routes,
+)
 from .sensors import BOX_FIELDS, LabelConfig
 from .suites import MODALITIES, SUITES, Camera, Lidar, Suite, get_suite
 
@@ -37,4 +45,5 @@ __all__ = [
     "get_scenario",
     "get_suite",
     "make_env",
+    "train_routes",
 ]

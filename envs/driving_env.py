@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
@@ -95,6 +95,8 @@ class DrivingEnv(EnvBase):
         pair_suite / pair_domain / pair_modality: render a second side ``b`` of every state.
         labels: a :class:`LabelConfig`, ``True`` for the default one, ``False`` for none.
         ego: who drives (see :data:`EGO_DRIVERS`); ``cruise_speed`` for ``ego="cruise"``.
+        expert_noise: in [0, 1], for ``ego="idm"``: each route draws a less ideal expert (lower
+            desired speed, other time gap, some politeness), a behaviour policy for datasets.
         device: where the output tensors live.
     """
 
@@ -115,6 +117,7 @@ class DrivingEnv(EnvBase):
         labels: LabelConfig | bool = True,
         ego: str = "agent",
         cruise_speed: float = 20.0,
+        expert_noise: float = 0.0,
         device: str | torch.device = "cpu",
     ):
         self.scenario = get_scenario(scenario)
@@ -124,11 +127,13 @@ class DrivingEnv(EnvBase):
         _check("ego driver", ego, EGO_DRIVERS)
         if cruise_speed <= 0:
             raise ValueError(f"cruise_speed must be positive, got {cruise_speed}")
+        if not 0.0 <= expert_noise <= 1.0:
+            raise ValueError(f"expert_noise must be in [0, 1], got {expert_noise}")
         check_modality(modality)
         label_cfg = LabelConfig() if labels is True else (labels or None)
         super().__init__(device=device, batch_size=())
         self.action_kind, self.routes, self.ego_driver = action, routes, ego
-        self.cruise_speed = float(cruise_speed)
+        self.cruise_speed, self.expert_noise = float(cruise_speed), float(expert_noise)
         self._sim = make_simulator(self.scenario, self.domain.world, action)
         self._road_raster: RoadRaster | None = None
         self._view_rng = np.random.default_rng(0)
@@ -241,6 +246,11 @@ class DrivingEnv(EnvBase):
             new = IDMVehicle.create_from(old)
             for name, value in EXPERT_IDM.items():
                 setattr(new, name, value)
+            if self.expert_noise > 0:
+                rng, noise = np.random.default_rng([self._route_seed, 1]), self.expert_noise
+                new.target_speed -= rng.uniform(0.0, 10.0 * noise)
+                new.TIME_WANTED *= rng.uniform(1.0 - 0.4 * noise, 1.0 + noise)
+                new.POLITENESS = rng.uniform(0.0, noise)
         else:
             new = CruiseVehicle(old.road, old.position, old.heading, old.speed,
                                 target_speed=self.cruise_speed)

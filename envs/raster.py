@@ -98,23 +98,44 @@ def rotation(heading: float) -> np.ndarray:
     return np.array([[c, s], [-s, c]], dtype=np.float64)
 
 
-def boxes_mask(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Which box covers each point.
-
-    ``points`` (N, 2), ``boxes`` (M, 5) as ``x, y, heading, length, width``. Returns the index of
-    the last covering box for each point, or -1.
-    """
-    out = np.full(points.shape[0], -1, dtype=np.int64)
-    if not len(boxes):
-        return out
-    delta = points[None, :, :] - boxes[:, None, :2]
-    c, s = np.cos(boxes[:, 2])[:, None], np.sin(boxes[:, 2])[:, None]
-    lon = delta[..., 0] * c + delta[..., 1] * s
-    lat = -delta[..., 0] * s + delta[..., 1] * c
-    inside = (np.abs(lon) <= boxes[:, 3:4] / 2) & (np.abs(lat) <= boxes[:, 4:5] / 2)
-    hit = inside.any(0)
-    out[hit] = boxes.shape[0] - 1 - np.argmax(inside[::-1, hit], axis=0)
+def to_ego_frame(boxes: np.ndarray, ego: np.ndarray) -> np.ndarray:
+    """World-frame boxes (M, 5) expressed in the frame of the ``ego`` box."""
+    out = boxes.copy()
+    out[:, :2] = (boxes[:, :2] - ego[:2]) @ rotation(ego[2]).T
+    out[:, 2] = boxes[:, 2] - ego[2]
     return out
+
+
+class StaticPoints:
+    """Points fixed in the ego frame (camera pixels, label cells), sorted along ``x`` so that a
+    box only tests the points of its own ``x`` band."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+        self._order = np.argsort(points[:, 0], kind="stable")
+        self._sorted = points[self._order]
+        self._xs = self._sorted[:, 0]
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def covering_box(self, boxes: np.ndarray) -> np.ndarray:
+        """Index of the last ego-frame box (M, 5: ``x, y, heading, length, width``) covering
+        each point, or -1."""
+        hit = np.full(len(self.points), -1, dtype=np.int64)
+        radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+        lows = np.searchsorted(self._xs, boxes[:, 0] - radius)
+        highs = np.searchsorted(self._xs, boxes[:, 0] + radius)
+        for i in np.nonzero(highs > lows)[0]:
+            x, y, heading, length, width = boxes[i]
+            lo, hi = lows[i], highs[i]
+            d = self._sorted[lo:hi] - (x, y)
+            c, s = np.cos(heading), np.sin(heading)
+            inside = (np.abs(d[:, 0] * c + d[:, 1] * s) <= length / 2) & (
+                np.abs(d[:, 1] * c - d[:, 0] * s) <= width / 2
+            )
+            hit[self._order[lo:hi][inside]] = i
+        return hit
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:

@@ -76,10 +76,10 @@ SCENARIOS: dict[str, Scenario] = {
         name="highway",
         lanes_count=3,
         route_length_m=400.0,
-        time_limit_s=21.0,
+        time_limit_s=20.0,
         ego_start_m=100.0,
         ego_speeds=(20.0, 25.0),
-        traffic_gap_m=(20.0, 50.0),
+        traffic_gap_m=(40.0, 80.0),
         traffic_speed=(22.0, 28.0),
         leader_ahead_m=(45.0, 120.0),
         leader_speed=(10.0, 15.0),
@@ -89,6 +89,11 @@ SCENARIOS: dict[str, Scenario] = {
 }
 """The scenarios, by name: ``merge`` is the headline (a ~300 m route with a merge into dense
 traffic, as the paper's EnterActorFlow route), ``highway`` a multi-lane straight road."""
+
+
+def train_routes(seed: int, count: int) -> list[int]:
+    """The first ``count`` training routes of the sequence seeded by ``seed``."""
+    return np.random.default_rng(seed).integers(TRAIN_ROUTE_LIMIT, size=count).tolist()
 
 
 def get_scenario(name: str | Scenario) -> Scenario:
@@ -227,8 +232,10 @@ class RouteMergeEnv(_RouteTraffic, MergeGenericEnv):
     """``merge-v0`` geometry (via highway-env's generic merge) with a route and dense traffic."""
 
     def _make_vehicles(self) -> None:
-        lanes = [self.road.network.get_lane(("a", "b", i)) for i in range(self.config["lanes_count"])]
-        self._spawn_route_traffic(lanes)
+        network = self.road.network
+        self._spawn_route_traffic(
+            [network.get_lane(("a", "b", i)) for i in range(self.config["lanes_count"])]
+        )
         rng, cfg = self.np_random, self.config
         ramp = self.road.network.get_lane(("j", "k", 0))
         x = rng.uniform(40.0, 70.0)

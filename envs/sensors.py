@@ -15,7 +15,16 @@ from tensordict import TensorDict
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 
 from .domains import Rendering
-from .raster import DRIVABLE, EGO, VEHICLE, RoadRaster, boxes_mask, cast_rays, rotation
+from .raster import (
+    DRIVABLE,
+    EGO,
+    VEHICLE,
+    RoadRaster,
+    StaticPoints,
+    cast_rays,
+    rotation,
+    to_ego_frame,
+)
 from .suites import Suite
 
 BOX_FIELDS = ("x", "y", "length", "width", "heading", "vx", "vy")
@@ -81,10 +90,11 @@ class View:
         self.rng = rng
         keys = suite.sensor_keys(modality)
         self.has_cameras, self.has_lidar = "cameras" in keys, "lidar" in keys
-        self._camera_points, self._camera_visible = self._camera_rig()
+        points, self._camera_visible = self._camera_rig()
+        self._camera_points = StaticPoints(points[self._camera_visible])
         self._reach = max(c.range_m for c in suite.cameras) * rendering.camera_range_scale + 10
         if labels is not None:
-            self._label_points = bev_grid(labels.bev_size, labels.bev_extent_m)
+            self._label_points = StaticPoints(bev_grid(labels.bev_size, labels.bev_extent_m))
         self._frames = None
         palette = rendering.palette
         self._lut = np.array(
@@ -155,18 +165,16 @@ class View:
         return scene.vehicles[dist <= reach]
 
     def _render_cameras(self, scene: Scene, road: RoadRaster) -> np.ndarray:
-        points = scene.ego[:2] + self._camera_points @ rotation(scene.ego[2])
-        classes = road.sample(points)
-        visible = self._camera_visible
-        cars = boxes_mask(points[visible], self._nearby(scene, self._reach))
-        seen = classes[visible]
-        seen[cars >= 0] = VEHICLE
-        classes[visible] = seen
-        image = self._lut[classes]
+        cams = self._camera_points
+        classes = road.sample(scene.ego[:2] + cams.points @ rotation(scene.ego[2]))
+        cars = to_ego_frame(self._nearby(scene, self._reach), scene.ego)
+        classes[cams.covering_box(cars) >= 0] = VEHICLE
+        seen = self._lut[classes]
         if self.rendering.pixel_noise_std > 0:
-            noise = self.rng.normal(0.0, self.rendering.pixel_noise_std, image.shape)
-            image = np.clip(image + noise, 0, 255).astype(np.uint8)
-        image[~visible] = 0
+            noise = self.rng.standard_normal(seen.shape, dtype=np.float32)
+            seen = np.clip(seen + self.rendering.pixel_noise_std * noise, 0, 255).astype(np.uint8)
+        image = np.zeros(self._camera_visible.shape, dtype=np.uint8)
+        image[self._camera_visible] = seen
         s = self.suite
         return image.reshape(len(s.cameras), s.camera_height, s.camera_width)
 
@@ -203,11 +211,11 @@ class View:
     def _render_labels(self, scene: Scene, road: RoadRaster):
         cfg = self.labels
         rot = rotation(scene.ego[2])
-        points = scene.ego[:2] + self._label_points @ rot
-        bev = road.sample(points)
+        cells = self._label_points
+        bev = road.sample(scene.ego[:2] + cells.points @ rot)
         reach = cfg.bev_extent_m * np.sqrt(2) + 5
-        bev[boxes_mask(points, self._nearby(scene, reach)) >= 0] = VEHICLE
-        bev[boxes_mask(points, scene.ego[None]) >= 0] = EGO
+        bev[cells.covering_box(to_ego_frame(self._nearby(scene, reach), scene.ego)) >= 0] = VEHICLE
+        bev[cells.covering_box(to_ego_frame(scene.ego[None], scene.ego)) >= 0] = EGO
         bev = bev.reshape(cfg.bev_size, cfg.bev_size)
 
         k = cfg.max_boxes

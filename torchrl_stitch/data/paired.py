@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -27,7 +26,8 @@ import torchrl
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_stitch.envs import TRAIN_ROUTE_LIMIT
+from torchrl_stitch.envs import train_routes
+from torchrl_stitch.reporting import write_json
 
 MANIFEST = "manifest.json"
 DATA = "data"
@@ -39,20 +39,6 @@ def is_test_route(route_seed: int, test_fraction: float) -> bool:
     """Whether a route belongs to the test split (a fixed hash of its seed)."""
     digest = hashlib.blake2b(str(int(route_seed)).encode(), digest_size=4).digest()
     return int.from_bytes(digest, "little") / 2**32 < test_fraction
-
-
-def route_sequence(seed: int, count: int) -> list[int]:
-    """The training routes a collection with ``seed`` drives, in order."""
-    return np.random.default_rng(seed).integers(TRAIN_ROUTE_LIMIT, size=count).tolist()
-
-
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _versions() -> dict:
@@ -139,7 +125,7 @@ def collect(
         data = None
     else:
         data = TensorDict.load_memmap(path / DATA)
-    routes = route_sequence(seed, count=int(steps))  # never more routes than rows
+    routes = train_routes(seed, count=int(steps))  # never more routes than rows
     torch.manual_seed(seed)
     bar = tqdm(total=int(steps), initial=manifest["written"], desc="collect", unit="step")
     while manifest["written"] < steps:
@@ -167,7 +153,7 @@ def collect(
         })
         manifest["written"] = begin + int(rows.shape[0])
         manifest["complete"] = manifest["written"] >= steps
-        _write_json_atomic(path / MANIFEST, manifest)
+        write_json(path / MANIFEST, manifest)
         bar.update(rows.shape[0])
     bar.close()
     env.close()

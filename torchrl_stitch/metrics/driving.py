@@ -64,12 +64,13 @@ def route_score(result: RouteResult) -> dict:
     return {"rc": rc, "penalty": penalty, "ds": rc * penalty, "factors": factors}
 
 
-_T975_SMALL_DF = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764}
+_T975_SMALL_DF = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469,
+                  7: 2.3646, 8: 2.3060, 9: 2.2622}
 
 
 def t_quantile_975(df: int) -> float:
-    """Student-t 0.975 quantile: tabulated below 5 degrees of freedom, else a Cornish-Fisher
-    expansion (within 3e-3 at df = 5, 1e-4 at df = 24)."""
+    """Student-t 0.975 quantile: tabulated below 10 degrees of freedom, else a Cornish-Fisher
+    expansion (within 2e-4 from df = 10)."""
     if df < 1:
         raise ValueError(f"degrees of freedom must be >= 1, got {df}")
     if df in _T975_SMALL_DF:

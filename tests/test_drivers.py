@@ -1,0 +1,30 @@
+"""Reference drivers on fixed evaluation routes: the expert drives, blind drivers do not."""
+
+import pytest
+
+from torchrl_stitch.envs import EVAL_ROUTES, make_env
+from torchrl_stitch.envs.drivers import DRIVERS, driver_policy, get_driver
+from torchrl_stitch.evaluation import drive_route, evaluate_drivers
+
+
+def test_expert_completes_a_route_a_fast_blind_driver_crashes():
+    scores = evaluate_drivers(["expert", "cruise25"], EVAL_ROUTES[:1], scenario="merge")
+    expert, blind = scores["expert"]["routes"][0], scores["cruise25"]["routes"][0]
+    assert expert["rc"] == 100.0 and expert["collisions"] == 0
+    assert blind["collisions"] == 1 and blind["ds"] < 60.0
+
+
+def test_route_result_matches_the_rollout():
+    driver = get_driver("cruise20")
+    env = make_env(ego=driver.ego, cruise_speed=driver.cruise_speed, labels=False,
+                   modality="lidar")
+    r = drive_route(env, driver_policy(driver, env.action_spec), EVAL_ROUTES[1])
+    assert r.route_seed == EVAL_ROUTES[1]
+    assert 0.0 < r.completed_m <= r.route_length_m == 300.0
+    assert r.ego_speed == pytest.approx(20.0, abs=2.0)
+
+
+def test_unknown_driver():
+    with pytest.raises(ValueError, match="valid drivers"):
+        get_driver("ghost")
+    assert set(DRIVERS) >= {"expert", "idle", "random"}

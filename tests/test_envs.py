@@ -1,0 +1,133 @@
+"""DrivingEnv: specs, determinism, pairing, routes, batched envs, bad input."""
+
+from functools import partial
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_stitch.envs import (
+    EVAL_ROUTES,
+    MODALITIES,
+    SUITES,
+    TRAIN_ROUTE_LIMIT,
+    make_env,
+    train_routes,
+)
+from torchrl_stitch.envs.driving_env import PROGRESS_REWARD
+
+
+def route(seed):
+    return TensorDict({"route_seed": torch.tensor(seed)})
+
+
+@pytest.mark.parametrize("scenario", ["merge", "highway"])
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+def test_specs(scenario, action):
+    check_env_specs(make_env(scenario=scenario, action=action, seed=0))
+
+
+@pytest.mark.parametrize("modality", MODALITIES)
+def test_modality_selects_sensor_keys(modality):
+    env = make_env(suite="suite2", modality=modality, labels=False)
+    td = env.reset()
+    assert set(td["sensors"].keys()) == set(SUITES["suite2"].sensor_keys(modality))
+    assert "labels" not in td.keys()
+    if "cameras" in td["sensors"].keys():
+        assert td["sensors", "cameras"].shape == SUITES["suite2"].camera_shape
+        assert td["sensors", "cameras"].dtype == torch.uint8
+
+
+def test_paired_specs():
+    check_env_specs(make_env(pair_suite="suite2", pair_domain="real", seed=1))
+
+
+def test_same_seed_same_observations():
+    runs = []
+    for _ in range(2):
+        env = make_env(domain="real", seed=3)  # real: sensor noise must be seeded too
+        torch.manual_seed(0)
+        runs.append(env.rollout(4, break_when_any_done=False))
+    assert (runs[0] == runs[1]).all()
+    other = make_env(domain="real", seed=4).rollout(1)
+    assert not torch.equal(other["info", "route_seed"], runs[0]["info", "route_seed"][:1])
+
+
+def test_pair_sides_share_the_state():
+    env = make_env(suite="suite1", pair_suite="suite2", pair_domain="real", seed=0)
+    td = env.rollout(3, break_when_any_done=False)
+    a, b = td["pair", "a"], td["pair", "b"]
+    assert torch.equal(a["labels", "bev"], b["labels", "bev"])
+    assert torch.equal(a["labels", "boxes"], b["labels", "boxes"])
+    assert a["sensors", "cameras"].shape[1:] == SUITES["suite1"].camera_shape
+    assert b["sensors", "cameras"].shape[1:] == SUITES["suite2"].camera_shape
+    assert not torch.equal(a["sensors", "lidar"], b["sensors", "lidar"])
+
+
+def test_frame_stack_shifts_frames():
+    env = make_env(suite="suite2", modality="camera", labels=False, seed=0)
+    td = env.rollout(3, break_when_any_done=False)
+    frames = td["next", "sensors", "cameras"]  # (T, cams, stack=2, H, W)
+    assert torch.equal(td["sensors", "cameras"][0, :, 0], td["sensors", "cameras"][0, :, 1])
+    assert torch.equal(frames[0, :, 1], frames[1, :, 0])
+
+
+def test_eval_routes_are_fixed_and_disjoint_from_training():
+    assert len(EVAL_ROUTES) >= 20 and min(EVAL_ROUTES) >= TRAIN_ROUTE_LIMIT
+    assert max(train_routes(0, 1000)) < TRAIN_ROUTE_LIMIT
+    env = make_env(routes="eval", labels=False, modality="lidar")
+    seeds = [int(env.reset()["info", "route_seed"]) for _ in range(3)]
+    assert seeds == list(EVAL_ROUTES[:3])
+    assert int(env.reset(route(42))["info", "route_seed"]) == 42
+
+
+def test_reward_is_route_progress():
+    env = make_env(ego="cruise", cruise_speed=10.0, labels=False, modality="lidar")
+    start = env.reset(route(7)).exclude("route_seed")
+    td = env.rollout(50, tensordict=start, auto_reset=False)
+    assert not td["next", "info", "collision"].any()
+    total = td["next", "reward"].sum()
+    progress = td["next", "info", "progress"][-1]
+    assert total == pytest.approx(PROGRESS_REWARD * float(progress), rel=1e-4)
+    assert bool(td["next", "truncated"][-1])  # 10 m/s cannot finish in time
+
+
+@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+def test_batched_rollout(batched):
+    kwargs = {"pair_suite": "suite2", "labels": True}
+    env = batched(2, partial(make_env, **kwargs))
+    try:
+        env.set_seed(0)
+        td = env.rollout(3, break_when_any_done=False)
+        assert td.shape == (2, 3)
+        assert td["pair", "b", "sensors", "cameras"].shape[2:] == SUITES["suite2"].camera_shape
+        seeds = td["info", "route_seed"][:, 0]
+        assert seeds[0] != seeds[1]
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"suite": "suite9"}, "suite"),
+        ({"scenario": "roundabout"}, "scenario"),
+        ({"domain": "mars"}, "domain"),
+        ({"modality": "radar"}, "modality"),
+        ({"action": "joystick"}, "action"),
+        ({"routes": "test"}, "routes"),
+        ({"ego": "human"}, "ego"),
+        ({"pair_suite": "suite3"}, "suite"),
+    ],
+)
+def test_unknown_names_list_the_valid_ones(kwargs, name):
+    with pytest.raises(ValueError, match=f"unknown {name}.*valid"):
+        make_env(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [{"cruise_speed": 0.0}, {"expert_noise": 2.0}])
+def test_bad_numbers_fail_cleanly(kwargs):
+    with pytest.raises(ValueError, match="must be"):
+        make_env(**kwargs)

@@ -1,0 +1,61 @@
+"""Driving score on hand-computed cases."""
+
+import pytest
+
+from torchrl_stitch.metrics import RouteResult, driving_score, route_score, t_quantile_975
+
+
+def result(**kw):
+    base = dict(route_seed=0, route_length_m=300.0, completed_m=300.0, collisions=0,
+                timed_out=False, outside_lane_m=0.0, ego_speed=20.0, traffic_speed=20.0)
+    return RouteResult(**{**base, **kw})
+
+
+@pytest.mark.parametrize(
+    "kw, rc, ds",
+    [
+        ({}, 100.0, 100.0),
+        ({"completed_m": 150.0, "collisions": 1}, 50.0, 30.0),
+        ({"completed_m": 300.0, "collisions": 2}, 100.0, 36.0),
+        # timeout at 80 % at 75 % of the traffic's speed: 80 * 0.7 * (1 - 0.3 * 0.25)
+        ({"completed_m": 240.0, "timed_out": True, "ego_speed": 15.0}, 80.0, 51.8),
+        ({"outside_lane_m": 30.0}, 100.0, 90.0),  # 10 % of the route outside the lanes
+        ({"ego_speed": 30.0}, 100.0, 100.0),  # faster than traffic is no infraction
+        ({"completed_m": 400.0}, 100.0, 100.0),  # RC saturates
+    ],
+)
+def test_route_score(kw, rc, ds):
+    score = route_score(result(**kw))
+    assert score["rc"] == pytest.approx(rc)
+    assert score["ds"] == pytest.approx(ds)
+
+
+def test_aggregate_over_routes():
+    out = driving_score([result(), result(completed_m=150.0, collisions=1)])
+    assert out["ds"]["mean"] == pytest.approx(65.0)
+    assert out["ds"]["std"] == pytest.approx(49.4975, rel=1e-4)
+    assert out["ds"]["ci95"] == pytest.approx(12.7062 * 49.4975 / 2**0.5, rel=1e-4)
+    assert out["rc"]["mean"] == pytest.approx(75.0)
+    assert out["km_driven"] == pytest.approx(0.45)
+    assert out["infractions_per_km"]["collision"] == pytest.approx(1 / 0.45)
+    assert len(out["routes"]) == 2
+
+
+def test_single_route_has_no_spread():
+    out = driving_score([result()])
+    assert out["ds"]["std"] is None and out["ds"]["ci95"] is None
+
+
+@pytest.mark.parametrize("df, t", [(1, 12.706), (4, 2.776), (5, 2.571), (10, 2.228),
+                                   (24, 2.064), (100, 1.984)])
+def test_t_quantile(df, t):
+    assert t_quantile_975(df) == pytest.approx(t, abs=1e-3)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="at least one"):
+        driving_score([])
+    with pytest.raises(ValueError, match="route_length_m"):
+        route_score(result(route_length_m=0.0))
+    with pytest.raises(ValueError, match="negative"):
+        route_score(result(collisions=-1))

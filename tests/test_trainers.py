@@ -1,0 +1,33 @@
+"""The Hydra entry points run end to end on tiny settings."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script, *overrides):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "trainers" / script), *overrides],
+        check=True, capture_output=True, text=True, cwd=ROOT,
+    )
+
+
+def test_collect_then_drive(tmp_path):
+    data = tmp_path / "data"
+    out = run("collect.py", "steps=12", f"out_dir={data}", "env.scenario=highway",
+              "pair.suite=suite2", "pair.domain=real", "logger.backend=none")
+    assert "12 steps" in out.stdout
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert manifest["identity"]["pair"] == {"suite": "suite2", "domain": "real",
+                                             "modality": "fused"}
+
+    drive = tmp_path / "drive"
+    out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}")
+    assert "| expert | no |" in out.stdout and "| idle | yes |" in out.stdout
+    metrics = json.loads((drive / "metrics.json").read_text())
+    assert len(metrics["drivers"]["expert"]["routes"]) == 2
+    assert (drive / "drivers.md").read_text().startswith("Reference drivers on 2 eval routes")
+    assert list((drive / "logs").rglob("*.csv"))

@@ -1,0 +1,60 @@
+"""Results as files: atomic JSON, Markdown tables, loggers."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+LOGGER_BACKENDS = ("csv", "wandb", "none")
+
+
+def write_json(path: str | Path, payload: dict) -> None:
+    """Write ``payload`` to ``path`` atomically (a reader sees the old or the new file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=2)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def mean_std(stat: dict, digits: int = 1) -> str:
+    """``mean ± std`` of a :func:`~torchrl_stitch.metrics.summarize` result."""
+    if stat["std"] is None:
+        return f"{stat['mean']:.{digits}f}"
+    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def make_logger(backend: str, run_dir: str | Path, name: str, project: str = "torchrl-stitch"):
+    """A ``torchrl.record.loggers`` logger writing under ``run_dir`` (``None`` for ``none``).
+
+    wandb runs offline unless the user has logged in (``WANDB_MODE`` is respected)."""
+    if backend not in LOGGER_BACKENDS:
+        raise ValueError(f"unknown logger backend {backend!r}; valid: {list(LOGGER_BACKENDS)}")
+    if backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if backend == "csv":
+        return get_logger("csv", logger_name=str(run_dir / "logs"), experiment_name=name)
+    os.environ.setdefault("WANDB_MODE", "online" if _wandb_logged_in() else "offline")
+    return get_logger("wandb", logger_name=str(run_dir), experiment_name=name,
+                      wandb_kwargs={"project": project, "dir": str(run_dir)})
+
+
+def _wandb_logged_in() -> bool:
+    return bool(os.environ.get("WANDB_API_KEY")) or Path("~/.netrc").expanduser().exists() and (
+        "api.wandb.ai" in Path("~/.netrc").expanduser().read_text()
+    )

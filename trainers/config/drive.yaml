@@ -1,0 +1,17 @@
+# python trainers/drive.py env.scenario=merge drivers=[expert,cruise20]
+defaults:
+  - env: default
+  - _self_
+
+drivers: [expert, cruise15, cruise20, cruise25, idle, random]  # reference drivers to score
+routes: eval         # eval (the fixed evaluation routes) | train
+n_routes: 25         # how many routes of that list (eval has 25)
+out_dir: runs/drive/${env.scenario}_${env.action}  # metrics.json and drivers.md go here
+logger:
+  backend: csv       # csv | wandb (offline unless you are logged in) | none
+  project: torchrl-stitch  # wandb project / csv experiment group
+
+hydra:
+  run:
+    dir: ${out_dir}/hydra
+  output_subdir: null
