@@ -16,7 +16,6 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 
 from .domains import Rendering
 from .raster import (
-    DRIVABLE,
     EGO,
     VEHICLE,
     RoadRaster,
@@ -74,6 +73,34 @@ def ego_to_grid(points: np.ndarray, size: int, extent_m: float) -> tuple[np.ndar
     return rows, cols
 
 
+def camera_rig(suite: Suite, range_scale: float = 1.0, stride: int = 1):
+    """Ego-frame position of every camera pixel, and whether it lies in the field of view.
+
+    Returns ``points`` of shape ``(n_cameras * H * W, 2)`` and ``visible`` ``(n_cameras * H * W,)``
+    in the cameras' row-major pixel order. ``stride`` > 1 gives the centres of ``stride x stride``
+    pixel blocks (the geometry a strided convolution sees); ``range_scale`` is a rendering's
+    focal-length change.
+    """
+    if suite.camera_height % stride or suite.camera_width % stride:
+        raise ValueError(f"stride {stride} does not divide {suite.name}'s camera resolution")
+    h, w = suite.camera_height // stride, suite.camera_width // stride
+    points, visible = [], []
+    for cam in suite.cameras:
+        reach = cam.range_m * range_scale
+        half_fov = np.deg2rad(cam.fov_deg) / 2
+        half_width = reach * np.sin(min(half_fov, np.pi / 2))
+        fwd = reach * (1 - (np.arange(h) + 0.5) / h)
+        lat = half_width * (2 * (np.arange(w) + 0.5) / w - 1)
+        gf, gl = np.meshgrid(fwd, lat, indexing="ij")
+        local = np.stack([gf.ravel(), gl.ravel()], -1)
+        visible.append(
+            (np.abs(np.arctan2(local[:, 1], local[:, 0])) <= half_fov)
+            & (np.hypot(local[:, 0], local[:, 1]) <= reach)
+        )
+        points.append(local @ rotation(np.deg2rad(cam.yaw_deg)) + [cam.x, cam.y])
+    return np.concatenate(points), np.concatenate(visible)
+
+
 class View:
     """The sensors of ``suite`` (restricted to ``modality``) and the labels, rendered with
     ``rendering``."""
@@ -90,7 +117,7 @@ class View:
         self.rng = rng
         keys = suite.sensor_keys(modality)
         self.has_cameras, self.has_lidar = "cameras" in keys, "lidar" in keys
-        points, self._camera_visible = self._camera_rig()
+        points, self._camera_visible = camera_rig(suite, rendering.camera_range_scale)
         self._camera_points = StaticPoints(points[self._camera_visible])
         self._reach = max(c.range_m for c in suite.cameras) * rendering.camera_range_scale + 10
         if labels is not None:
@@ -100,25 +127,6 @@ class View:
         self._lut = np.array(
             [palette.background, palette.road, palette.marking, palette.vehicle], dtype=np.uint8
         )
-
-    def _camera_rig(self) -> tuple[np.ndarray, np.ndarray]:
-        """Ego-frame position of every camera pixel and whether it lies in the field of view."""
-        h, w = self.suite.camera_height, self.suite.camera_width
-        points, visible = [], []
-        for cam in self.suite.cameras:
-            reach = cam.range_m * self.rendering.camera_range_scale
-            half_fov = np.deg2rad(cam.fov_deg) / 2
-            half_width = reach * np.sin(min(half_fov, np.pi / 2))
-            fwd = reach * (1 - (np.arange(h) + 0.5) / h)
-            lat = half_width * (2 * (np.arange(w) + 0.5) / w - 1)
-            gf, gl = np.meshgrid(fwd, lat, indexing="ij")
-            local = np.stack([gf.ravel(), gl.ravel()], -1)
-            visible.append(
-                (np.abs(np.arctan2(local[:, 1], local[:, 0])) <= half_fov)
-                & (np.hypot(local[:, 0], local[:, 1]) <= reach)
-            )
-            points.append(local @ rotation(np.deg2rad(cam.yaw_deg)) + [cam.x, cam.y])
-        return np.concatenate(points), np.concatenate(visible)
 
     # ------------------------------------------------------------------ specs
     def spec(self) -> Composite:
@@ -235,4 +243,12 @@ class View:
         return bev, boxes, mask
 
 
-__all__ = ["BOX_FIELDS", "DRIVABLE", "LabelConfig", "Scene", "View", "bev_grid", "ego_to_grid"]
+__all__ = [
+    "BOX_FIELDS",
+    "LabelConfig",
+    "Scene",
+    "View",
+    "bev_grid",
+    "camera_rig",
+    "ego_to_grid",
+]

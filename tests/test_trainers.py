@@ -21,8 +21,8 @@ def test_collect_then_drive(tmp_path):
               "pair.suite=suite2", "pair.domain=real", "logger.backend=none")
     assert "12 steps" in out.stdout
     manifest = json.loads((data / "manifest.json").read_text())
-    assert manifest["identity"]["pair"] == {"suite": "suite2", "domain": "real",
-                                             "modality": "fused"}
+    env = manifest["identity"]["env"]
+    assert (env["scenario"], env["pair_suite"], env["pair_domain"]) == ("highway", "suite2", "real")
 
     drive = tmp_path / "drive"
     out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}")

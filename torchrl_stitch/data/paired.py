@@ -17,6 +17,7 @@ import hashlib
 import json
 import shutil
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -158,3 +159,34 @@ def collect(
     bar.close()
     env.close()
     return manifest
+
+
+def collect_paired(
+    path: str | Path,
+    env_kwargs: dict,
+    steps: int,
+    seed: int = 0,
+    behaviour: str = "expert",
+    expert_noise: float = 0.5,
+    test_fraction: float = 0.2,
+    overwrite: bool = False,
+    device: str = "cpu",
+) -> dict:
+    """Collect (or resume, or reuse) a paired dataset driven by a reference driver.
+
+    ``env_kwargs`` are :func:`~torchrl_stitch.envs.make_env` arguments naming the world and
+    both sides (``scenario``, ``suite``, ``domain``, ``pair_suite``, ``pair_domain``, ...); with
+    ``behaviour`` and ``expert_noise`` they identify the dataset in its manifest.
+    """
+    from torchrl_stitch.envs import make_env
+    from torchrl_stitch.envs.drivers import driver_policy, get_driver
+
+    driver = get_driver(behaviour)
+    noise = float(expert_noise) if driver.ego == "idm" else 0.0
+    factory = partial(make_env, **env_kwargs, device=device, ego=driver.ego,
+                      cruise_speed=driver.cruise_speed, expert_noise=noise)
+    description = {"env": dict(sorted(env_kwargs.items())), "behaviour": behaviour,
+                   "expert_noise": noise}
+    policy = driver_policy(driver, factory().action_spec)
+    return collect(path, factory, policy, steps=steps, seed=seed, description=description,
+                   test_fraction=test_fraction, overwrite=overwrite)

@@ -1,5 +1,25 @@
 """Metrics of torchrl-stitch, one definition each."""
 
 from .driving import RouteResult, driving_score, route_score, summarize, t_quantile_975
+from .perception import (
+    average_precision,
+    box_iou_bev,
+    confusion_matrix,
+    mean_average_precision,
+    miou,
+    miou_from_confusion,
+)
 
-__all__ = ["RouteResult", "driving_score", "route_score", "summarize", "t_quantile_975"]
+__all__ = [
+    "RouteResult",
+    "average_precision",
+    "box_iou_bev",
+    "confusion_matrix",
+    "driving_score",
+    "mean_average_precision",
+    "miou",
+    "miou_from_confusion",
+    "route_score",
+    "summarize",
+    "t_quantile_975",
+]

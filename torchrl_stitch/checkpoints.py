@@ -1,0 +1,66 @@
+"""Checkpoints: safetensors weights beside a JSON description, written atomically, loaded safely.
+
+A checkpoint ``<dir>/<name>`` is ``<name>.safetensors`` (tensors only, no pickle) and
+``<name>.json`` (what the weights are: kind, architecture config, latent shape, provenance).
+Training state that is not weights (optimizer moments, counters) goes through
+:func:`save_state` / :func:`load_state`, read back with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from torchrl_stitch.reporting import write_json
+
+
+def save_checkpoint(path: str | Path, state_dict: dict, meta: dict) -> Path:
+    """Write ``path.safetensors`` and ``path.json`` atomically; return ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+    tmp = path.with_name(path.name + ".safetensors.tmp")
+    save_file(tensors, str(tmp))
+    os.replace(tmp, path.with_name(path.name + ".safetensors"))
+    write_json(path.with_name(path.name + ".json"), meta)
+    return path
+
+
+def checkpoint_exists(path: str | Path) -> bool:
+    path = Path(path)
+    return (path.with_name(path.name + ".safetensors").exists()
+            and path.with_name(path.name + ".json").exists())
+
+
+def load_checkpoint(path: str | Path, kind: str | None = None) -> tuple[dict, dict]:
+    """``(state_dict, meta)`` of the checkpoint at ``path`` (with or without extension).
+
+    ``kind`` checks ``meta["kind"]`` so that, say, a stitcher is never loaded as an encoder.
+    """
+    path = Path(path)
+    if path.suffix in (".safetensors", ".json"):
+        path = path.with_suffix("")
+    if not checkpoint_exists(path):
+        raise FileNotFoundError(
+            f"no checkpoint at {path}: expected {path.name}.safetensors and {path.name}.json"
+        )
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    if kind is not None and meta.get("kind") != kind:
+        raise ValueError(f"{path} holds a {meta.get('kind')!r} checkpoint, expected {kind!r}")
+    return load_file(str(path.with_name(path.name + ".safetensors"))), meta
+
+
+def save_state(path: str | Path, state: dict) -> None:
+    """Atomically save non-weight training state (optimizer, counters) for resuming."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_state(path: str | Path) -> dict:
+    return torch.load(path, weights_only=True)

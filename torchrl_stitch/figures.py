@@ -1,0 +1,95 @@
+"""PNG figures: BEV segmentation and detection samples side by side."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from torchrl_stitch.envs import BEV_CLASSES  # noqa: E402
+
+BEV_COLOURS = np.array(
+    [[30, 30, 30], [120, 120, 120], [250, 250, 250], [40, 120, 230], [230, 70, 50]],
+    dtype=np.uint8,
+)
+"""RGB of each BEV class, in ``BEV_CLASSES`` order."""
+
+
+def colourize(bev: np.ndarray) -> np.ndarray:
+    return BEV_COLOURS[np.asarray(bev, dtype=np.int64)]
+
+
+def bev_comparison(path: str | Path, panels: Mapping[str, np.ndarray], title: str = "") -> Path:
+    """One row per sample, one column per panel (e.g. ground truth, predictions): each panel
+    is a (N, H, W) array of BEV classes."""
+    names = list(panels)
+    n = len(next(iter(panels.values())))
+    fig, axes = plt.subplots(n, len(names), figsize=(2.2 * len(names), 2.2 * n), squeeze=False)
+    for j, name in enumerate(names):
+        for i in range(n):
+            ax = axes[i, j]
+            ax.imshow(colourize(panels[name][i]), interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(name, fontsize=9)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=BEV_COLOURS[k] / 255) for k in range(len(
+        BEV_CLASSES))]
+    fig.legend(handles, BEV_CLASSES, loc="lower center", ncol=len(BEV_CLASSES), fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _corners(box: np.ndarray) -> np.ndarray:
+    x, y, length, width, heading = box[:5]
+    c, s = np.cos(heading), np.sin(heading)
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * [length / 2, width / 2]
+    return np.stack([x + local[:, 0] * c - local[:, 1] * s, y + local[:, 0] * s + local[:, 1] * c],
+                    -1)
+
+
+def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.ndarray],
+                         panels: Mapping[str, Sequence[np.ndarray]], extent_m: float,
+                         title: str = "") -> Path:
+    """Boxes (rows ``x, y, length, width, heading``, ego frame) over the BEV label: ground truth
+    in green, each panel's predictions in red; one row per sample."""
+    names = list(panels)
+    n = len(bev)
+    fig, axes = plt.subplots(n, len(names), figsize=(2.4 * len(names), 2.4 * n), squeeze=False)
+    size = bev.shape[-1]
+    scale = size / (2 * extent_m)
+    for j, name in enumerate(names):
+        for i in range(n):
+            ax = axes[i, j]
+            ax.imshow(colourize(bev[i]), interpolation="nearest", alpha=0.6)
+            for boxes, colour in ((truth[i], "lime"), (panels[name][i], "red")):
+                for box in np.asarray(boxes).reshape(-1, 5):
+                    corners = _corners(box)
+                    # ego frame -> image: column along +y, row along -x
+                    xy = np.stack([(corners[:, 1] + extent_m) * scale - 0.5,
+                                   (extent_m - corners[:, 0]) * scale - 0.5], -1)
+                    ax.add_patch(Polygon(xy, fill=False, edgecolor=colour, linewidth=1.0))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(name, fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

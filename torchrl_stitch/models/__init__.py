@@ -1,0 +1,27 @@
+"""Perception models (encoders, decoders, heads)."""
+
+from .perception import (
+    REPRESENTATIONS,
+    SUPERVISIONS,
+    BEVDecoder,
+    BEVFusionEncoder,
+    DetectionHead,
+    PerceptionConfig,
+    PerceptionModel,
+    decode_detections,
+    detection_loss,
+    detection_targets,
+)
+
+__all__ = [
+    "REPRESENTATIONS",
+    "SUPERVISIONS",
+    "BEVDecoder",
+    "BEVFusionEncoder",
+    "DetectionHead",
+    "PerceptionConfig",
+    "PerceptionModel",
+    "decode_detections",
+    "detection_loss",
+    "detection_targets",
+]
