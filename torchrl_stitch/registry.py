@@ -13,7 +13,9 @@ always rendered in the world's own domain; side ``b`` may use another suite and 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
+from torchrl_stitch.data import collect_paired
 from torchrl_stitch.models import PerceptionConfig
 
 
@@ -42,6 +44,16 @@ class DatasetSpec:
         """:func:`~torchrl_stitch.envs.make_env` arguments of the collecting env."""
         return {"scenario": self.scenario, "suite": self.suite_a, "domain": self.world,
                 "pair_suite": self.suite_b, "pair_domain": self.rendering_b}
+
+    def path(self, root: str | Path, preset: str) -> Path:
+        return Path(root) / f"{self.name}_{preset}"
+
+    def ensure(self, root: str | Path, preset: str, steps: int, seed: int = 0) -> Path:
+        """The dataset's folder, collected first (or resumed) if it is not complete."""
+        path = self.path(root, preset)
+        collect_paired(path, {**self.env_kwargs(), "action": "discrete"}, steps=steps,
+                       seed=seed)
+        return path
 
 
 DATASETS: dict[str, DatasetSpec] = {

@@ -1,6 +1,5 @@
-"""TorchRL transforms of torchrl-stitch (installed as ``torchrl_stitch.transforms``).
+"""TorchRL transforms of torchrl-stitch (installed as ``torchrl_stitch.transforms``)."""
 
-The encoder and stitcher transforms arrive with the perception and stitching work.
-"""
+from .encoder import EncoderTransform
 
-__all__: list[str] = []
+__all__ = ["EncoderTransform"]

@@ -32,6 +32,8 @@ CAMERA_STRIDE = 2
 DETECTION_CHANNELS = 9
 """Per cell: centre logit, offset (2), log size (2), heading sin/cos (2), velocity (2)."""
 VELOCITY_SCALE = 10.0
+SENSOR_DIMS = {"cameras": 4, "lidar": 3}
+"""Dimensions of one reading: cameras (n, stack, H, W), LiDAR (1, G, G)."""
 
 
 @dataclass(frozen=True)
@@ -148,8 +150,10 @@ class BEVFusionEncoder(nn.Module):
         return self.fuse(torch.cat(maps, 1))
 
     def encode(self, *sensors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Latent and KL divergence to N(0, I) per sample (zeros but for a VAE)."""
-        batch = sensors[0].shape[:-4] if sensors[0].dim() > 4 else sensors[0].shape[:-3]
+        """Latent and KL divergence to N(0, I) per sample (zeros but for a VAE), for inputs
+        with any leading batch dimensions."""
+        first = self.config.sensor_keys[0]
+        batch = sensors[0].shape[: sensors[0].dim() - SENSOR_DIMS[first]]
         flat = tuple(s.reshape(-1, *s.shape[len(batch):]) for s in sensors)
         out = self.head(self._features(flat))
         if self.config.representation == "vae":

@@ -178,6 +178,7 @@ def train_perception(
         optimizer.load_state_dict(resume["optimizer"])
         schedule.load_state_dict(resume["schedule"])
         epoch, history, train_time = resume["epoch"], resume["history"], resume["train_time"]
+        torch.set_rng_state(resume["rng"])
     bar = tqdm(total=epochs * steps_per_epoch, initial=epoch * steps_per_epoch,
                desc=f"train {name}", unit="batch")
     while epoch < epochs:
@@ -202,13 +203,14 @@ def train_perception(
         epoch += 1
         train_time += time.perf_counter() - start
         history.append(float(np.mean(losses)))
-        if logger is not None:
-            logger.log_scalar("perception/train_loss", history[-1], step=epoch)
         save_checkpoint(last, model.state_dict(), meta)
         save_state(run_dir / "last_state.pt", {
             "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
             "epoch": epoch, "history": history, "train_time": train_time,
+            "rng": torch.get_rng_state(),
         })
+        if logger is not None:
+            logger.log_scalar("perception/train_loss", history[-1], step=epoch)
     bar.close()
 
     model.eval()

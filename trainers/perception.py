@@ -1,0 +1,42 @@
+"""Train one of the paper's perception models on its paired dataset side.
+
+    python trainers/perception.py model=m1 preset=full
+
+Collects the model's dataset first if it is missing, resumes an interrupted run, and writes
+``model.safetensors`` + ``model.json``, ``metrics.json`` and ``samples.png`` to ``run_dir``.
+"""
+
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+from torchrl_stitch.registry import get_model
+from torchrl_stitch.reporting import make_logger
+from torchrl_stitch.training.perception import train_perception
+
+
+@hydra.main(config_path="config", config_name="perception", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    if cfg.device != "cpu":
+        raise ValueError("perception training runs on the CPU here (device=cpu)")
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    spec = get_model(cfg.model)
+    dataset = spec.dataset.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
+    logger = make_logger(cfg.logger.backend, cfg.run_dir, f"perception_{spec.name}",
+                         cfg.logger.project)
+    metrics = train_perception(
+        spec.config, spec.name, spec.seed, dataset, spec.side, cfg.run_dir,
+        epochs=cfg.preset.perception.epochs, batch_size=cfg.preset.perception.batch_size,
+        lr=cfg.preset.perception.lr, logger=logger,
+    )
+    test = metrics["test"]
+    score = (f"mIoU {test['miou']:.3f}" if "miou" in test else f"mAP@50 {test['map50']:.3f}")
+    print(f"{spec.name}: test {score} after {metrics['epochs']} epochs "
+          f"({metrics['train_time_s']:.0f} s, {metrics['samples_per_s']:.0f} samples/s) "
+          f"-> {cfg.run_dir}")
+
+
+if __name__ == "__main__":
+    main()
