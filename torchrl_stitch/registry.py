@@ -119,3 +119,51 @@ def get_dataset(name: str) -> DatasetSpec:
     if name not in DATASETS:
         raise ValueError(f"unknown dataset {name!r}; valid datasets: {list(DATASETS)}")
     return DATASETS[name]
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """A perception update (the paper's Table 4): ``source`` is the updated encoder, ``target``
+    the model whose decoder and downstream stack stay frozen."""
+
+    name: str
+    factor: str
+    source: str
+    target: str
+
+    @property
+    def dataset(self) -> DatasetSpec:
+        """The paired data: the target's world, with each model's rendering on its side."""
+        real_source = MODELS[self.source].domain == "real"
+        return DATASETS["sim_real" if real_source else "sim"]
+
+    @property
+    def source_side(self) -> str:
+        src = MODELS[self.source]
+        return self.dataset.side(src.suite, src.domain)
+
+    @property
+    def target_side(self) -> str:
+        tgt = MODELS[self.target]
+        return self.dataset.side(tgt.suite, tgt.domain)
+
+
+CASES: dict[str, CaseSpec] = {
+    spec.name: spec
+    for spec in (
+        CaseSpec("case1", "initialization", "m2", "m1"),
+        CaseSpec("case2", "VAE vs AE", "m3", "m1"),
+        CaseSpec("case3", "modality: multi vs camera", "m4", "m1"),
+        CaseSpec("case4", "modality: multi vs LiDAR", "m5", "m1"),
+        CaseSpec("case5", "sensor setup", "m6", "m1"),
+        CaseSpec("case6", "domain real -> sim, BEV", "m8", "m6"),
+        CaseSpec("case7", "domain real -> sim, detection", "m9", "m7"),
+    )
+}
+"""The seven stitching cases, by id."""
+
+
+def get_case(name: str) -> CaseSpec:
+    if name not in CASES:
+        raise ValueError(f"unknown case {name!r}; valid cases: {list(CASES)}")
+    return CASES[name]

@@ -248,3 +248,14 @@ def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch
     predictions = [boxes for boxes, _ in decode_detections(out, extent)]
     return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
                                 {name: predictions}, extent, title=f"{name} (test)")
+
+
+def ensure_perception(spec, data_root: str | Path, run_root: str | Path, preset: str,
+                      steps: int, epochs: int, batch_size: int, lr: float, logger=None) -> Path:
+    """The checkpoint of registry model ``spec`` for ``preset``, trained first if missing."""
+    run_dir = Path(run_root) / f"{spec.name}_{preset}"
+    if not checkpoint_exists(run_dir / "model"):
+        dataset = spec.dataset.ensure(data_root, preset, steps)
+        train_perception(spec.config, spec.name, spec.seed, dataset, spec.side, run_dir,
+                         epochs=epochs, batch_size=batch_size, lr=lr, logger=logger)
+    return run_dir / "model"

@@ -1,0 +1,135 @@
+"""Stitchers: closed forms against numpy, learning through a frozen decoder, save/load, errors."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from torchrl_stitch.stitching import (
+    STITCHERS,
+    ConvStitcher,
+    LinearStitcher,
+    load_stitcher,
+    make_stitcher,
+    save_stitcher,
+)
+
+SHAPE = (8, 2, 2)  # 32 values
+
+
+def latents(m, shape=SHAPE, seed=0):
+    return torch.randn(m, *shape, generator=torch.Generator().manual_seed(seed))
+
+
+def test_linear_recovers_a_known_affine_map_exactly():
+    z = latents(200)
+    a = torch.randn(32, 32, generator=torch.Generator().manual_seed(1))
+    b = torch.randn(32, generator=torch.Generator().manual_seed(2))
+    target = (z.flatten(1) @ a.T + b).view(200, *SHAPE)
+    stitcher = LinearStitcher(SHAPE, SHAPE).fit(z, target)
+    torch.testing.assert_close(stitcher.weight, a, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(stitcher(z), target, rtol=1e-4, atol=1e-4)
+
+
+def test_linear_equals_numpy_lstsq_with_a_bias_column():
+    z_src, z_tgt = latents(300), latents(300, seed=5)
+    stitcher = LinearStitcher(SHAPE, SHAPE).fit(z_src, z_tgt)
+    x = np.c_[z_src.flatten(1).double().numpy(), np.ones(300)]
+    solution = np.linalg.lstsq(x, z_tgt.flatten(1).double().numpy(), rcond=None)[0]
+    np.testing.assert_allclose(stitcher.weight.numpy(), solution[:-1].T, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stitcher.bias.numpy(), solution[-1], rtol=1e-5, atol=1e-6)
+
+
+def test_underdetermined_linear_warns_and_needs_ridge():
+    z = latents(20)
+    with pytest.warns(UserWarning, match="underdetermined"), \
+            pytest.raises(ValueError, match="pass ridge > 0"):
+        LinearStitcher(SHAPE, SHAPE).fit(z, z)
+    with pytest.warns(UserWarning, match="underdetermined"):
+        stitcher = LinearStitcher(SHAPE, SHAPE, ridge=1e-3).fit(z, z)
+    assert torch.isfinite(stitcher(z)).all()
+
+
+def test_procrustes_recovers_a_rotation_and_scale():
+    z = latents(100)
+    q, _ = torch.linalg.qr(torch.randn(32, 32, generator=torch.Generator().manual_seed(3)))
+    target = (3.0 * z.flatten(1) @ q.T + 1.0).view(100, *SHAPE)
+    out = make_stitcher("procrustes", SHAPE, SHAPE).fit(z, target)(z)
+    torch.testing.assert_close(out, target, rtol=1e-4, atol=1e-4)
+
+
+def test_spatial_linear_recovers_a_1x1_convolution():
+    z = latents(50, shape=(8, 16, 16))
+    conv = nn.Conv2d(8, 4, 1)
+    with torch.no_grad():
+        target = conv(z)
+    stitcher = make_stitcher("spatial_linear", (8, 16, 16), (4, 16, 16)).fit(z, target)
+    torch.testing.assert_close(stitcher(z), target, rtol=1e-4, atol=1e-4)
+    assert stitcher.num_parameters() == 8 * 4 + 4
+
+
+@pytest.mark.parametrize("depth", [1, 2])
+def test_conv_stitching_reduces_the_task_loss_through_a_frozen_decoder(depth):
+    torch.manual_seed(0)
+    z_tgt = latents(512)
+    decoder = nn.Sequential(nn.Conv2d(8, 3, 1))  # a frozen "target decoder" -> 3 classes
+    with torch.no_grad():
+        labels = decoder(z_tgt).argmax(1)
+    mix = torch.randn(8, 8, generator=torch.Generator().manual_seed(4))
+    z_src = torch.einsum("oc,nchw->nohw", mix, z_tgt) + 0.5  # the updated encoder
+
+    def task_loss(dec, z, y):
+        return nn.functional.cross_entropy(dec(z), y)
+
+    stitcher = ConvStitcher(SHAPE, SHAPE, depth=depth, epochs=10, batch_size=32, lr=1e-2)
+    with torch.no_grad():
+        before = task_loss(decoder, z_src, labels).item()
+    stitcher.fit(z_src, z_tgt, decoder=decoder, labels=labels, task_loss=task_loss,
+                 progress=False)
+    with torch.no_grad():
+        after = task_loss(decoder, stitcher(z_src), labels).item()
+    assert after < 0.5 * before
+    assert not any(p.requires_grad for p in decoder.parameters())
+
+
+@pytest.mark.parametrize("kind", list(STITCHERS))
+def test_save_load_round_trip(kind, tmp_path):
+    z_src, z_tgt = latents(64), latents(64, seed=1)
+    options = {"epochs": 1} if kind == "conv" else {}
+    stitcher = make_stitcher(kind, SHAPE, SHAPE, **options).fit(z_src, z_tgt, progress=False)
+    save_stitcher(tmp_path / "s", stitcher, source="m2", target="m1")
+    loaded, meta = load_stitcher(tmp_path / "s")
+    assert meta["stitcher"] == kind and meta["source"] == "m2"
+    torch.testing.assert_close(loaded(z_src), stitcher.eval()(z_src))
+
+
+def test_batch_dimensions_are_kept():
+    stitcher = LinearStitcher(SHAPE, (4, 2, 2)).fit(latents(64), latents(64, (4, 2, 2)))
+    assert stitcher(latents(6).view(2, 3, *SHAPE)).shape == (2, 3, 4, 2, 2)
+    assert stitcher(latents(1)[0]).shape == (4, 2, 2)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="valid stitchers"):
+        make_stitcher("mlp", SHAPE, SHAPE)
+    with pytest.raises(ValueError, match="equal latent shapes"):
+        make_stitcher("direct", SHAPE, (4, 2, 2))
+    with pytest.raises(ValueError, match="do not end in"):
+        LinearStitcher(SHAPE, SHAPE).fit(latents(50, (4, 2, 2)), latents(50))
+    bad = latents(50)
+    bad[3, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        LinearStitcher(SHAPE, SHAPE).fit(bad, latents(50))
+    with pytest.raises(ValueError, match="too few pairs"):
+        make_stitcher("spatial_linear", SHAPE, SHAPE).fit(latents(1), latents(1))
+    with pytest.raises(ValueError, match="differ in count"):
+        LinearStitcher(SHAPE, SHAPE).fit(latents(50), latents(49))
+    with pytest.raises(RuntimeError, match="not fitted"):
+        LinearStitcher(SHAPE, SHAPE)(latents(2))
+    with pytest.raises(ValueError, match="depth must be 1 or 2"):
+        ConvStitcher(SHAPE, SHAPE, depth=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        LinearStitcher(SHAPE, SHAPE).fit(latents(64), latents(64))  # no warning when determined

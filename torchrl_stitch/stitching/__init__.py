@@ -1,0 +1,27 @@
+"""Stitchers ``T: z_src -> z_tgt``: a functional core under thin estimator modules."""
+
+from .stitchers import (
+    STITCHERS,
+    ConvStitcher,
+    DirectStitcher,
+    LinearStitcher,
+    ProcrustesStitcher,
+    SpatialLinearStitcher,
+    Stitcher,
+    load_stitcher,
+    make_stitcher,
+    save_stitcher,
+)
+
+__all__ = [
+    "STITCHERS",
+    "ConvStitcher",
+    "DirectStitcher",
+    "LinearStitcher",
+    "ProcrustesStitcher",
+    "SpatialLinearStitcher",
+    "Stitcher",
+    "load_stitcher",
+    "make_stitcher",
+    "save_stitcher",
+]

@@ -1,0 +1,329 @@
+"""Stitchers: scikit-learn-like estimators ``T: z_src -> z_tgt`` that are ``nn.Module`` s.
+
+``fit(z_src, z_tgt, ...)`` returns the stitcher; its fitted state is explicit (``fitted``
+and named buffers / parameters); ``forward`` maps latents with any leading batch dimensions.
+The closed forms live in :mod:`torchrl_stitch.stitching.functional`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
+
+from . import functional as F
+
+KIND = "stitcher"
+
+
+class Stitcher(nn.Module):
+    """Base class: a map from ``source_shape`` latents to ``target_shape`` latents."""
+
+    kind: str = ""
+
+    def __init__(self, source_shape, target_shape):
+        super().__init__()
+        self.source_shape = tuple(int(d) for d in source_shape)
+        self.target_shape = tuple(int(d) for d in target_shape)
+        self.fitted = False
+
+    @property
+    def options(self) -> dict:
+        """The constructor options besides the shapes (saved in the checkpoint)."""
+        return {}
+
+    def _check_latents(self, z: torch.Tensor, shape: tuple[int, ...], name: str) -> None:
+        if tuple(z.shape[z.dim() - len(shape):]) != shape:
+            raise ValueError(f"{type(self).__name__}: {name} latents of shape "
+                             f"{tuple(z.shape)} do not end in {shape}")
+
+    def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
+        self._check_latents(z_src, self.source_shape, "source")
+        self._check_latents(z_tgt, self.target_shape, "target")
+        F.check_pairs(z_src, z_tgt)
+
+    def fit(self, z_src: torch.Tensor, z_tgt: torch.Tensor, **kwargs) -> Stitcher:
+        raise NotImplementedError
+
+    def _map(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, *source_shape) -> (N, *target_shape)."""
+        raise NotImplementedError
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        if not self.fitted:
+            raise RuntimeError(f"{type(self).__name__} is not fitted: call fit(z_src, z_tgt)")
+        self._check_latents(z, self.source_shape, "input")
+        batch = z.shape[: z.dim() - len(self.source_shape)]
+        out = self._map(z.reshape(-1, *self.source_shape))
+        return out.reshape(*batch, *self.target_shape)
+
+    def num_parameters(self) -> int:
+        """Numbers a stitcher holds (trainable or fitted in closed form)."""
+        return sum(t.numel() for t in self.state_dict().values() if t.is_floating_point())
+
+    def extra_repr(self) -> str:
+        return f"{self.source_shape} -> {self.target_shape}, fitted={self.fitted}"
+
+
+class DirectStitcher(Stitcher):
+    """No action: the source latent goes to the target as it is (the paper's baseline)."""
+
+    kind = "direct"
+
+    def __init__(self, source_shape, target_shape):
+        super().__init__(source_shape, target_shape)
+        if self.source_shape != self.target_shape:
+            raise ValueError(f"direct connecting needs equal latent shapes, got "
+                             f"{self.source_shape} and {self.target_shape}")
+        self.fitted = True
+
+    def fit(self, z_src, z_tgt, **kwargs) -> DirectStitcher:
+        self._check_fit_inputs(z_src, z_tgt)
+        return self
+
+    def _map(self, z):
+        return z
+
+
+class LinearStitcher(Stitcher):
+    """Affine ``z A^T + b`` on flattened latents, by closed-form least squares (Eq. 9)."""
+
+    kind = "linear"
+
+    def __init__(self, source_shape, target_shape, ridge: float = 0.0):
+        super().__init__(source_shape, target_shape)
+        self.ridge = float(ridge)
+        n, k = _numel(self.source_shape), _numel(self.target_shape)
+        self.register_buffer("weight", torch.zeros(k, n))
+        self.register_buffer("bias", torch.zeros(k))
+
+    @property
+    def options(self) -> dict:
+        return {"ridge": self.ridge}
+
+    def fit(self, z_src, z_tgt, **kwargs) -> LinearStitcher:
+        self._check_fit_inputs(z_src, z_tgt)
+        a, b = F.fit_affine(z_src, z_tgt, self.ridge)
+        self.weight.copy_(a)
+        self.bias.copy_(b)
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        return F.apply_affine(z.flatten(1), self.weight, self.bias)
+
+
+class ProcrustesStitcher(Stitcher):
+    """Orthogonal map after centring and scaling (keeps the latent geometry rigid)."""
+
+    kind = "procrustes"
+
+    def __init__(self, source_shape, target_shape):
+        super().__init__(source_shape, target_shape)
+        n = _numel(self.source_shape)
+        if n != _numel(self.target_shape):
+            raise ValueError(f"procrustes needs latents of equal size, got {self.source_shape} "
+                             f"and {self.target_shape}")
+        self.register_buffer("mu_src", torch.zeros(n))
+        self.register_buffer("mu_tgt", torch.zeros(n))
+        self.register_buffer("rotation", torch.eye(n))
+        self.register_buffer("scale", torch.ones(()))
+
+    def fit(self, z_src, z_tgt, **kwargs) -> ProcrustesStitcher:
+        self._check_fit_inputs(z_src, z_tgt)
+        for name, value in F.fit_procrustes(z_src, z_tgt).items():
+            getattr(self, name).copy_(value)
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        return F.apply_procrustes(z.flatten(1), self.mu_src, self.mu_tgt, self.rotation,
+                                  self.scale)
+
+
+class SpatialLinearStitcher(Stitcher):
+    """A 1x1 convolution solved in closed form: one channel map shared by every position."""
+
+    kind = "spatial_linear"
+
+    def __init__(self, source_shape, target_shape, ridge: float = 0.0):
+        super().__init__(source_shape, target_shape)
+        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
+            raise ValueError(f"spatial_linear needs (C, H, W) latents of one spatial size, got "
+                             f"{self.source_shape} and {self.target_shape}")
+        self.ridge = float(ridge)
+        self.register_buffer("weight", torch.zeros(self.target_shape[0], self.source_shape[0]))
+        self.register_buffer("bias", torch.zeros(self.target_shape[0]))
+
+    @property
+    def options(self) -> dict:
+        return {"ridge": self.ridge}
+
+    def fit(self, z_src, z_tgt, **kwargs) -> SpatialLinearStitcher:
+        self._check_fit_inputs(z_src, z_tgt)
+        w, b = F.fit_spatial_affine(z_src, z_tgt, self.ridge)
+        self.weight.copy_(w)
+        self.bias.copy_(b)
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        return F.apply_spatial_affine(z, self.weight, self.bias)
+
+
+class ConvStitcher(Stitcher):
+    """``BN(conv1x1(z))`` (depth 1, the paper's Eq. 10) or ``BN(conv(ReLU(BN(conv(z)))))``
+    (depth 2), trained through the frozen target decoder.
+
+    Loss (Eq. 13): ``task_loss(decoder, T(z_src), labels) + align_weight * ||T(z_src) -
+    z_tgt||^2``. Without a decoder only the alignment term is trained. The source latents are
+    precomputed: the source encoder is frozen, so this equals training through it.
+
+    ``init="closed_form"`` (beyond the paper, depth 1 only) starts from the spatial-linear least
+    squares solution, with BatchNorm set to reproduce it, so training refines a good map instead
+    of learning one from scratch in a single epoch; ``init="identity"`` starts at the identity.
+    """
+
+    kind = "conv"
+
+    def __init__(self, source_shape, target_shape, depth: int = 1, epochs: int = 1,
+                 batch_size: int = 16, lr: float = 1e-3, align_weight: float = 1.0,
+                 init: str = "closed_form", seed: int = 0):
+        super().__init__(source_shape, target_shape)
+        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
+            raise ValueError(f"conv stitching needs (C, H, W) latents of one spatial size, got "
+                             f"{self.source_shape} and {self.target_shape}")
+        if depth not in (1, 2):
+            raise ValueError(f"depth must be 1 or 2, got {depth}")
+        for name, value in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr)):
+            if value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        if align_weight < 0:
+            raise ValueError(f"align_weight must be >= 0, got {align_weight}")
+        if init not in ("closed_form", "identity"):
+            raise ValueError(f"init must be 'closed_form' or 'identity', got {init!r}")
+        self.init = init if depth == 1 else "identity"
+        self.depth, self.epochs, self.batch_size = int(depth), int(epochs), int(batch_size)
+        self.lr, self.align_weight, self.seed = float(lr), float(align_weight), int(seed)
+        c_in, c_out = self.source_shape[0], self.target_shape[0]
+        layers = []
+        for i in range(depth):
+            conv = nn.Conv2d(c_in if i == 0 else c_out, c_out, 1)
+            if conv.in_channels == c_out:  # start at the identity map
+                nn.init.zeros_(conv.bias)
+                with torch.no_grad():
+                    conv.weight.copy_(torch.eye(c_out)[:, :, None, None])
+            layers += [conv, nn.BatchNorm2d(c_out)]
+            if i < depth - 1:
+                layers.append(nn.ReLU())
+        self.net = nn.Sequential(*layers)
+        self.loss_curve: list[float] = []
+
+    @property
+    def options(self) -> dict:
+        return {"depth": self.depth, "epochs": self.epochs, "batch_size": self.batch_size,
+                "lr": self.lr, "align_weight": self.align_weight, "init": self.init,
+                "seed": self.seed}
+
+    @torch.no_grad()
+    def _init_closed_form(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
+        conv, norm = self.net[0], self.net[1]
+        weight, bias = F.fit_spatial_affine(z_src, z_tgt, ridge=1e-6)
+        conv.weight.copy_(weight[:, :, None, None])
+        conv.bias.copy_(bias)
+        out = conv(z_src)
+        mean, var = out.mean((0, 2, 3)), out.var((0, 2, 3), unbiased=False)
+        norm.running_mean.copy_(mean)
+        norm.running_var.copy_(var)
+        norm.weight.copy_((var + norm.eps).sqrt())
+        norm.bias.copy_(mean)
+
+    def fit(self, z_src, z_tgt, decoder: nn.Module | None = None, labels=None,
+            task_loss: Callable | None = None, progress: bool = True, **kwargs) -> ConvStitcher:
+        """Train for ``epochs`` over the pairs. ``task_loss(decoder, z, labels_batch)`` is the
+        target decoder's supervision loss; ``labels`` is indexable like the latents."""
+        self._check_fit_inputs(z_src, z_tgt)
+        if (decoder is None) != (task_loss is None) or (decoder is None) != (labels is None):
+            raise ValueError("give decoder, labels and task_loss together, or none of them")
+        if decoder is not None:
+            decoder.eval().requires_grad_(False)
+        if self.init == "closed_form":
+            self._init_closed_form(z_src, z_tgt)
+        generator = torch.Generator().manual_seed(self.seed)
+        optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        self.train()
+        m = z_src.shape[0]
+        steps = self.epochs * ((m + self.batch_size - 1) // self.batch_size)
+        bar = tqdm(total=steps, desc="conv stitch", unit="batch", disable=not progress)
+        for _ in range(self.epochs):
+            order = torch.randperm(m, generator=generator)
+            for i in range(0, m, self.batch_size):
+                idx = order[i : i + self.batch_size]
+                if len(idx) < 2:  # BatchNorm needs two samples
+                    continue
+                out = self.net(z_src[idx])
+                loss = self.align_weight * (out - z_tgt[idx]).pow(2).mean()
+                if decoder is not None:
+                    loss = loss + task_loss(decoder, out, labels[idx])
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                self.loss_curve.append(loss.item())
+                bar.update(1)
+        bar.close()
+        self.eval()
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        return self.net(z)
+
+
+STITCHERS: dict[str, type[Stitcher]] = {
+    cls.kind: cls
+    for cls in (DirectStitcher, LinearStitcher, ProcrustesStitcher, SpatialLinearStitcher,
+                ConvStitcher)
+}
+"""Stitcher classes by kind."""
+
+
+def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
+    """A stitcher by name: ``direct``, ``linear``, ``procrustes``, ``spatial_linear``, ``conv``."""
+    if kind not in STITCHERS:
+        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
+    return STITCHERS[kind](source_shape, target_shape, **options)
+
+
+def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
+    """safetensors + JSON (kind, options, shapes, ``provenance`` such as the source and target
+    checkpoints)."""
+    if not stitcher.fitted:
+        raise RuntimeError("refusing to save an unfitted stitcher")
+    meta = {"kind": KIND, "stitcher": stitcher.kind, "options": stitcher.options,
+            "source_shape": list(stitcher.source_shape),
+            "target_shape": list(stitcher.target_shape), **provenance}
+    json.dumps(meta)  # fail before writing anything if provenance is not JSON
+    return save_checkpoint(path, stitcher.state_dict(), meta)
+
+
+def load_stitcher(path: str | Path) -> tuple[Stitcher, dict]:
+    """A fitted stitcher (eval mode) and its checkpoint description."""
+    state, meta = load_checkpoint(path, kind=KIND)
+    stitcher = make_stitcher(meta["stitcher"], meta["source_shape"], meta["target_shape"],
+                             **meta["options"])
+    stitcher.load_state_dict(state)
+    stitcher.fitted = True
+    return stitcher.eval(), meta
+
+
+def _numel(shape) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n

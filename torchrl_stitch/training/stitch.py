@@ -1,0 +1,171 @@
+"""Fitting a stitcher for a case and measuring the paper's alignment table.
+
+Source encoder on the source side of the case's paired dataset, target encoder on the target
+side; the stitcher is fitted on ``n_pairs`` training pairs and evaluated on the held-out test
+split: alignment MSE and CKA, and the *target decoder's* metric on source-native,
+target-native, direct and stitched latents.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from functools import partial
+from pathlib import Path
+
+import torch
+
+from torchrl_stitch.analysis import linear_cka
+from torchrl_stitch.figures import bev_comparison, detection_comparison
+from torchrl_stitch.models import decode_detections
+from torchrl_stitch.registry import MODELS, CaseSpec
+from torchrl_stitch.reporting import write_json
+from torchrl_stitch.stitching import make_stitcher, save_stitcher
+from torchrl_stitch.training.perception import (
+    encode,
+    evaluate_latents,
+    ground_truth_boxes,
+    load_perception,
+    manifest_hash,
+    side_data,
+    task_loss,
+)
+
+CLOSED_FORM_PAIRS = 2048
+"""Pairs the paper fits its linear stitcher on."""
+
+
+def peak_host_memory_gb() -> float:
+    """Peak resident memory of this process so far (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def stitch_case(
+    case: CaseSpec,
+    kind: str,
+    options: dict,
+    source_checkpoint: str | Path,
+    target_checkpoint: str | Path,
+    dataset_path: str | Path,
+    run_dir: str | Path,
+    n_pairs: int | None = CLOSED_FORM_PAIRS,
+    seed: int = 0,
+    downstream_parameters: int | None = None,
+) -> dict:
+    """Fit a ``kind`` stitcher for ``case`` on ``n_pairs`` training pairs (``None``: all);
+    write ``stitcher.*``, ``metrics.json`` and ``comparison.png`` to ``run_dir``; return the
+    metrics."""
+    if n_pairs is not None and n_pairs <= 0:
+        raise ValueError(f"n_pairs must be positive, got {n_pairs}")
+    run_dir = Path(run_dir)
+    source, src_meta = load_perception(source_checkpoint)
+    target, tgt_meta = load_perception(target_checkpoint)
+    for meta, name in ((src_meta, case.source), (tgt_meta, case.target)):
+        if meta["name"] != name:
+            raise ValueError(f"{case.name} needs {name}, but the checkpoint holds "
+                             f"{meta['name']}")
+    src_keys, tgt_keys = source.config.sensor_keys, target.config.sensor_keys
+    splits = {}
+    for split in ("train", "test"):
+        src = side_data(dataset_path, case.source_side, split, src_keys)
+        tgt = side_data(dataset_path, case.target_side, split, tgt_keys)
+        splits[split] = {
+            "z_src": encode(source.encoder, src["sensors"], src_keys),
+            "z_tgt": encode(target.encoder, tgt["sensors"], tgt_keys),
+            "labels": tgt["labels"],
+        }
+    train, test = splits["train"], splits["test"]
+    available = train["z_src"].shape[0]
+    pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
+    pick = pick[:n_pairs] if n_pairs is not None else pick
+    z_src, z_tgt, labels = train["z_src"][pick], train["z_tgt"][pick], train["labels"][pick]
+
+    supervision, extent = target.config.supervision, target.config.bev_extent_m
+    stitcher = make_stitcher(kind, source.config.latent_shape, target.config.latent_shape,
+                             **options)
+    fit_kwargs = {}
+    if kind == "conv":
+        fit_kwargs = {"decoder": target.decoder, "labels": labels,
+                      "task_loss": partial(_stitch_task_loss, supervision=supervision,
+                                           extent_m=extent)}
+    start = time.perf_counter()
+    stitcher.fit(z_src, z_tgt, **fit_kwargs)
+    fit_time = time.perf_counter() - start
+    stitcher.eval()
+
+    with torch.no_grad():
+        stitched = stitcher(test["z_src"])
+    same_shape = source.config.latent_shape == target.config.latent_shape
+    decoder_metric = "miou" if supervision == "bev" else "map50"
+
+    def score(decoder, latents, sup):
+        return evaluate_latents(decoder, latents, test["labels"], sup, extent)
+
+    table = {
+        "source_native": score(source.decoder, test["z_src"], source.config.supervision),
+        "target_native": score(target.decoder, test["z_tgt"], supervision),
+        "direct": score(target.decoder, test["z_src"], supervision) if same_shape else None,
+        "stitched": score(target.decoder, stitched, supervision),
+    }
+    alignment = {
+        "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
+        "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean()) if same_shape
+        else None,
+        "cka_stitched": linear_cka(stitched, test["z_tgt"]),
+        "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
+    }
+    n_params = stitcher.num_parameters()
+    metrics = {
+        "case": case.name, "factor": case.factor, "source": case.source, "target": case.target,
+        "stitcher": kind, "options": stitcher.options, "n_pairs": int(len(pick)),
+        "n_pairs_requested": n_pairs, "test_pairs": int(test["z_src"].shape[0]),
+        "fit_time_s": fit_time, "peak_host_memory_gb": peak_host_memory_gb(),
+        "stitcher_parameters": n_params,
+        "downstream_parameters": downstream_parameters,
+        "stitcher_parameters_pct_of_downstream": 100.0 * n_params / downstream_parameters
+        if downstream_parameters else None,
+        "decoder_metric": decoder_metric,
+        "alignment_table": {k: (v[decoder_metric] if v is not None else None)
+                            for k, v in table.items()},
+        "decoder_scores": table, "alignment": alignment,
+        "loss_curve": getattr(stitcher, "loss_curve", None),
+    }
+    save_stitcher(run_dir / "stitcher", stitcher, case=case.name,
+                  source_checkpoint=str(source_checkpoint),
+                  target_checkpoint=str(target_checkpoint),
+                  dataset={"path": str(dataset_path), "manifest_hash":
+                           manifest_hash(dataset_path)},
+                  n_pairs=int(len(pick)))
+    write_json(run_dir / "metrics.json", metrics)
+    comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
+    return metrics
+
+
+def _stitch_task_loss(decoder, z, labels, supervision, extent_m):
+    return task_loss(decoder, z, labels, supervision, None, extent_m)
+
+
+def comparison_figure(path, case: CaseSpec, kind: str, source, target, test: dict,
+                      stitched: torch.Tensor, n: int = 4) -> Path:
+    """The paper's visual comparison: ground truth / source native / target native / direct /
+    stitched, on ``n`` test frames."""
+    idx = torch.linspace(0, test["z_src"].shape[0] - 1, n).long()
+    labels = test["labels"][idx]
+    same_shape = source.config.latent_shape == target.config.latent_shape
+    latents = {f"source ({case.source})": (source.decoder, test["z_src"][idx]),
+               f"target ({case.target})": (target.decoder, test["z_tgt"][idx])}
+    if same_shape:
+        latents["direct"] = (target.decoder, test["z_src"][idx])
+    latents[kind] = (target.decoder, stitched[idx])
+    title = f"{case.name}: {MODELS[case.source].name} -> {MODELS[case.target].name}"
+    with torch.no_grad():
+        outputs = {name: decoder.eval()(z) for name, (decoder, z) in latents.items()}
+    extent = target.config.bev_extent_m
+    if target.config.supervision == "bev":
+        panels = {"ground truth": labels["bev"].numpy()}
+        panels.update({name: out.argmax(1).numpy() for name, out in outputs.items()})
+        return bev_comparison(path, panels, title=title)
+    panels = {name: [b for b, _ in decode_detections(out, extent)]
+              for name, out in outputs.items()}
+    return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
+                                panels, extent, title=title)
