@@ -1,0 +1,56 @@
+"""The stitch trainer on tiny models: the alignment table is filled from real runs."""
+
+import json
+
+import pytest
+import torch
+
+from torchrl_stitch.registry import CASES, MODELS
+from torchrl_stitch.training.perception import ensure_perception
+from torchrl_stitch.training.stitch import stitch_case
+from torchrl_stitch.transforms import StitchTransform
+
+TINY = {"steps": 90, "epochs": 1, "batch_size": 16, "lr": 2e-3}
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("stitch")
+
+
+def checkpoint(root, name):
+    return ensure_perception(MODELS[name], root / "data", root / "perception", "tiny", **TINY)
+
+
+@pytest.mark.parametrize("case, kind", [("case1", "linear"), ("case1", "conv"),
+                                        ("case5", "procrustes"), ("case7", "spatial_linear"),
+                                        ("case7", "conv")])
+@pytest.mark.filterwarnings("ignore:underdetermined affine fit")
+def test_stitch_case_fills_the_alignment_table(root, case, kind):
+    spec = CASES[case]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    dataset = spec.dataset.ensure(root / "data", "tiny", TINY["steps"])
+    run_dir = root / f"{case}_{kind}"
+    options = {"conv": {"epochs": 1, "batch_size": 8}, "linear": {"ridge": 1.0}}.get(kind, {})
+    metrics = stitch_case(spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64,
+                          downstream_parameters=1000)
+    table = metrics["alignment_table"]
+    assert metrics["decoder_metric"] == ("map50" if case == "case7" else "miou")
+    assert table["target_native"] is not None and table["stitched"] is not None
+    assert table["direct"] is not None  # every case pairs latents of one shape
+    assert metrics["n_pairs"] == 64 and metrics["fit_time_s"] > 0
+    assert metrics["stitcher_parameters_pct_of_downstream"] == pytest.approx(
+        100 * metrics["stitcher_parameters"] / 1000)
+    assert -1.0 <= metrics["alignment"]["cka_stitched"] <= 1.0
+    assert json.loads((run_dir / "metrics.json").read_text())["stitcher"] == kind
+    assert (run_dir / "comparison.png").stat().st_size > 0
+    transform = StitchTransform.from_checkpoint(run_dir / "stitcher")
+    z = torch.randn(2, *MODELS[spec.source].config.latent_shape)
+    assert transform._apply_transform(z).shape == (2, *MODELS[spec.target].config.latent_shape)
+
+
+def test_wrong_checkpoint_for_the_case_is_refused(root):
+    src = checkpoint(root, "m2")
+    dataset = CASES["case1"].dataset.ensure(root / "data", "tiny", TINY["steps"])
+    with pytest.raises(ValueError, match="case1 needs m1, but the checkpoint holds m2"):
+        stitch_case(CASES["case1"], "linear", {}, src, src, dataset, root / "bad")
