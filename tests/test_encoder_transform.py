@@ -40,8 +40,8 @@ def test_del_keys_and_out_key():
     env = TransformedEnv(ENV(), EncoderTransform(encoder(), out_key="z", del_keys=True))
     check_env_specs(env)
     td = env.reset()
-    assert "z" in td.keys() and ("sensors", "cameras") not in td.keys(True)
-    assert ("sensors", "lidar") not in env.observation_spec.keys(True)
+    assert "z" in td.keys() and "sensors" not in td.keys()
+    assert "sensors" not in env.observation_spec.keys()
 
 
 def test_serial_env_inside():

@@ -35,7 +35,7 @@ class EncoderTransform(Transform):
         sensors_key: where the sensor readings live (``"sensors"``, or ``("pair", "b",
             "sensors")`` on a paired env or dataset).
         out_key: the latent's key (default ``"latent"``).
-        del_keys: remove the sensor readings after encoding.
+        del_keys: remove the sensor readings after encoding (and their folder once empty).
 
     The encoder is frozen (``requires_grad=False``, eval mode, run under ``no_grad``). The
     transform checks, as soon as it is attached to an env, that the env's sensors are the ones
@@ -86,6 +86,9 @@ class EncoderTransform(Transform):
         tensordict.set(self.out_keys[0], z.to(inputs[0].device))
         if self.del_keys:
             tensordict.exclude(*self.in_keys, inplace=True)
+            prefix = self.in_keys[0][:-1]
+            if prefix and prefix in tensordict.keys(True) and tensordict.get(prefix).is_empty():
+                tensordict.exclude(prefix, inplace=True)
         return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -124,6 +127,10 @@ class EncoderTransform(Transform):
         if self.del_keys:
             for key in self.in_keys:
                 del observation_spec[key]
+            prefix = self.in_keys[0][:-1]
+            if prefix and prefix in observation_spec.keys(True) and not list(
+                    observation_spec[prefix].keys()):
+                del observation_spec[prefix]
         observation_spec[self.out_keys[0]] = Unbounded(
             shape=(*batch, *self.latent_shape), dtype=torch.float32, device=reading.device
         )

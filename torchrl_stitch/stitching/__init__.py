@@ -2,6 +2,7 @@
 
 from .stitchers import (
     STITCHERS,
+    ConstantStitcher,
     ConvStitcher,
     DirectStitcher,
     LinearStitcher,
@@ -15,6 +16,7 @@ from .stitchers import (
 
 __all__ = [
     "STITCHERS",
+    "ConstantStitcher",
     "ConvStitcher",
     "DirectStitcher",
     "LinearStitcher",

@@ -91,6 +91,25 @@ class DirectStitcher(Stitcher):
         return z
 
 
+class ConstantStitcher(Stitcher):
+    """The perception-blind control: every input maps to the mean target latent."""
+
+    kind = "constant"
+
+    def __init__(self, source_shape, target_shape):
+        super().__init__(source_shape, target_shape)
+        self.register_buffer("mean", torch.zeros(self.target_shape))
+
+    def fit(self, z_src, z_tgt, **kwargs) -> ConstantStitcher:
+        self._check_fit_inputs(z_src, z_tgt)
+        self.mean.copy_(z_tgt.mean(0))
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        return self.mean.expand(z.shape[0], *self.target_shape).clone()
+
+
 class LinearStitcher(Stitcher):
     """Affine ``z A^T + b`` on flattened latents, by closed-form least squares (Eq. 9)."""
 
@@ -287,14 +306,15 @@ class ConvStitcher(Stitcher):
 
 STITCHERS: dict[str, type[Stitcher]] = {
     cls.kind: cls
-    for cls in (DirectStitcher, LinearStitcher, ProcrustesStitcher, SpatialLinearStitcher,
-                ConvStitcher)
+    for cls in (DirectStitcher, ConstantStitcher, LinearStitcher, ProcrustesStitcher,
+                SpatialLinearStitcher, ConvStitcher)
 }
 """Stitcher classes by kind."""
 
 
 def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
-    """A stitcher by name: ``direct``, ``linear``, ``procrustes``, ``spatial_linear``, ``conv``."""
+    """A stitcher by name: ``direct``, ``constant`` (blind control), ``linear``, ``procrustes``,
+    ``spatial_linear``, ``conv``."""
     if kind not in STITCHERS:
         raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
     return STITCHERS[kind](source_shape, target_shape, **options)

@@ -6,3 +6,4 @@ domain: sim          # sim | real (a second domain standing for nuScenes)
 action: discrete     # discrete (meta-actions, 1 Hz) | continuous (acceleration, steering, 5 Hz)
 seed: 0              # seeds route draws and the order of evaluation routes
 device: cpu          # where the env's output tensors live
+transform: native    # sac.py: native | direct | stitched | blind (what perceives for the downstream)

@@ -6,3 +6,17 @@ perception:
   epochs: 16         # passes over the train split
   batch_size: 64
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
+sac:                 # downstream (world model + SAC)
+  total_frames: 12000  # environment steps of a train / retrain / finetune run
+  init_random_frames: 1000
+  frames_per_batch: 50
+  batch_size: 128
+  updates_per_frame: 1.0
+  eval_every_frames: 2000
+  eval_routes: 10    # routes of each evaluation during training
+  final_eval_routes: 25  # routes of the final evaluation (all eval routes)
+  checkpoint_every_frames: 2000
+  context: 4         # steps of (latent, last action) the world model attends over
+  d_model: 128
+  layers: 2
+  lr: 3.0e-4

@@ -6,3 +6,17 @@ perception:
   epochs: 4          # passes over the train split
   batch_size: 32
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
+sac:                 # downstream (world model + SAC)
+  total_frames: 600  # environment steps of a train / retrain / finetune run
+  init_random_frames: 200
+  frames_per_batch: 50
+  batch_size: 64
+  updates_per_frame: 1.0
+  eval_every_frames: 300
+  eval_routes: 5     # routes of each evaluation during training
+  final_eval_routes: 10  # routes of the final evaluation (eval has 25)
+  checkpoint_every_frames: 300
+  context: 4         # steps of (latent, last action) the world model attends over
+  d_model: 64
+  layers: 1
+  lr: 3.0e-4

@@ -1,0 +1,173 @@
+"""The downstream stack that stays frozen when perception changes: V -> M -> C.
+
+- The env's transforms turn sensors into the latent ``z`` (V), append the last action and keep a
+  ``context`` of the last ``K`` ``[z, last_action]`` steps (``CatFrames``), so the collector,
+  the replay buffer and both losses see the same thing.
+- M, the world model: a causal Transformer over the context whose last output is the summary
+  ``wm_state``; heads predict the next latent, the reward and done from ``(wm_state, action)``.
+  It is a ``torchrl.modules.WorldModel`` trained with ``torchrl.objectives.WorldModelLoss``.
+- C, the policy: SAC actor and critics on ``(z, wm_state)``. The acting policy computes the
+  summary with the live world model; the SAC losses read it from the batch, where the trainer
+  writes it without gradients (SAC does not train M, as in World Models / RAMBLE).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, WorldModel
+
+ACTION_SIZES = {"discrete": 5, "continuous": 2}
+
+
+@dataclass(frozen=True)
+class DownstreamConfig:
+    latent_shape: tuple[int, ...]
+    action: str
+    """``discrete`` (5 meta-actions) or ``continuous`` (acceleration, steering)."""
+    context: int = 4
+    """Steps of ``[z, last_action]`` the world model attends over."""
+    d_model: int = 128
+    layers: int = 2
+    heads: int = 4
+    hidden: int = 256
+    """Width of the SAC actor and critic MLPs and of the world-model heads."""
+
+    def __post_init__(self):
+        if self.action not in ACTION_SIZES:
+            raise ValueError(f"unknown action {self.action!r}; valid: {list(ACTION_SIZES)}")
+        if self.context < 1:
+            raise ValueError(f"context must be >= 1, got {self.context}")
+
+    @property
+    def latent_size(self) -> int:
+        n = 1
+        for d in self.latent_shape:
+            n *= d
+        return n
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_SIZES[self.action]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["latent_shape"] = list(self.latent_shape)
+        return d
+
+
+class ContextTransformer(nn.Module):
+    """Causal Transformer over ``context`` (..., K, latent + action) -> summary (..., d_model)."""
+
+    def __init__(self, config: DownstreamConfig):
+        super().__init__()
+        d = config.d_model
+        self.embed = nn.Linear(config.latent_size + config.action_size, d)
+        self.position = nn.Parameter(torch.zeros(config.context, d))
+        layer = nn.TransformerEncoderLayer(d, config.heads, 2 * d, dropout=0.0, batch_first=True,
+                                           norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        mask = torch.triu(torch.full((config.context, config.context), float("-inf")), 1)
+        self.register_buffer("mask", mask, persistent=False)
+
+    def forward(self, context: torch.Tensor) -> torch.Tensor:
+        batch = context.shape[:-2]
+        x = self.embed(context.reshape(-1, *context.shape[-2:])) + self.position
+        h = self.norm(self.encoder(x, mask=self.mask, is_causal=True))[:, -1]
+        return h.reshape(*batch, h.shape[-1])
+
+
+class Dynamics(nn.Module):
+    """``(wm_state, action)`` -> (hidden, predicted next latent)."""
+
+    def __init__(self, config: DownstreamConfig):
+        super().__init__()
+        self.net = MLP(in_features=config.d_model + config.action_size,
+                       out_features=config.hidden, depth=1, num_cells=config.hidden,
+                       activation_class=nn.SiLU, activate_last_layer=True)
+        self.next_latent = nn.Linear(config.hidden, config.latent_size)
+        self.latent_shape = tuple(config.latent_shape)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor):
+        hidden = self.net(torch.cat([state, action.to(state.dtype)], -1))
+        z = self.next_latent(hidden)
+        return hidden, z.view(*z.shape[:-1], *self.latent_shape)
+
+
+def make_world_model(config: DownstreamConfig) -> WorldModel:
+    """M as a ``torchrl.modules.WorldModel`` reading ``context`` and ``action``."""
+    transformer = ContextTransformer(config)
+    return WorldModel(
+        encoder=TensorDictModule(transformer, in_keys=["context"], out_keys=["wm_state"]),
+        dynamics=TensorDictModule(Dynamics(config), in_keys=["wm_state", "action"],
+                                  out_keys=[("next", "wm_hidden"), ("next", "pred_z")]),
+        reward_head=TensorDictModule(nn.Linear(config.hidden, 1), in_keys=[("next", "wm_hidden")],
+                                     out_keys=[("next", "reward")]),
+        done_head=TensorDictModule(nn.Sequential(nn.Linear(config.hidden, 1), nn.Sigmoid()),
+                                   in_keys=[("next", "wm_hidden")], out_keys=[("next", "done")]),
+    )
+
+
+def _policy_input(config: DownstreamConfig) -> int:
+    return config.latent_size + config.d_model
+
+
+class _Flatten(nn.Module):
+    """``z`` (..., *latent_shape) and ``wm_state`` -> one feature vector."""
+
+    def __init__(self, config: DownstreamConfig):
+        super().__init__()
+        self.dims = len(config.latent_shape)
+
+    def forward(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return torch.cat([z.flatten(-self.dims), state], -1)
+
+
+def make_sac_networks(config: DownstreamConfig, world_model: WorldModel, action_spec):
+    """``(actor, qvalue, policy)``: ``actor`` and ``qvalue`` read ``(z, wm_state)`` for
+    ``DiscreteSACLoss`` / ``SACLoss``; ``policy`` shares the actor's heads behind the world
+    model's encoder (``context`` -> ``wm_state``), to act in the env (and a collector's weight
+    sync carries M to its workers with it)."""
+    features = TensorDictModule(_Flatten(config), in_keys=["z", "wm_state"],
+                                out_keys=["features"])
+    n_in, h = _policy_input(config), config.hidden
+
+    def mlp(n_out, extra=0):
+        return MLP(in_features=n_in + extra, out_features=n_out, depth=2, num_cells=h,
+                   activation_class=nn.SiLU)
+
+    if config.action == "discrete":
+        head = TensorDictSequential(features, TensorDictModule(
+            mlp(config.action_size), in_keys=["features"], out_keys=["logits"]))
+        actor_kwargs = {"in_keys": ["logits"], "distribution_class": OneHotCategorical,
+                        "spec": action_spec, "return_log_prob": False}
+        qvalue = TensorDictSequential(features, TensorDictModule(
+            mlp(config.action_size), in_keys=["features"], out_keys=["action_value"]))
+    else:
+        head = TensorDictSequential(features, TensorDictModule(
+            nn.Sequential(mlp(2 * config.action_size), NormalParamExtractor()),
+            in_keys=["features"], out_keys=["loc", "scale"]))
+        actor_kwargs = {
+            "in_keys": ["loc", "scale"], "distribution_class": TanhNormal, "spec": action_spec,
+            "return_log_prob": False,
+            "distribution_kwargs": {"low": action_spec.space.low, "high": action_spec.space.high},
+        }
+        qvalue = TensorDictSequential(features, TensorDictModule(
+            _ActionCritic(mlp(1, config.action_size)), in_keys=["features", "action"],
+            out_keys=["state_action_value"]))
+    actor = ProbabilisticActor(head, **actor_kwargs)
+    policy = ProbabilisticActor(TensorDictSequential(world_model.encoder, head), **actor_kwargs)
+    return actor, qvalue, policy
+
+
+class _ActionCritic(nn.Module):
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([features, action], -1))

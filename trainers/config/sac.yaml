@@ -1,0 +1,28 @@
+# python trainers/sac.py env.transform=stitched mode=eval updated=m6 stitcher=linear
+defaults:
+  - env: default
+  - preset: quick
+  - _self_
+
+mode: train          # train (native, from scratch) | retrain (updated, from scratch) |
+                     # finetune (updated, from the downstream checkpoint) | eval (frozen)
+native: m1           # the perception model the downstream is trained with (registry id)
+updated: null        # the updated perception model (direct / stitched / retrain / finetune)
+stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
+downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
+collector:
+  backend: direct    # direct (one process) | process (worker processes) | ray (needs [ray])
+  workers: 1         # worker processes for process / ray
+data_root: runs/data
+perception_root: runs/perception
+stitch_root: runs/stitch
+sac_root: runs/sac   # downstream runs live in ${sac_root}/<native>_<preset>_<mode>_<transform>...
+run_dir: ${sac_root}/${native}_${preset.name}_${mode}_${env.transform}_${updated}
+logger:
+  backend: csv       # csv | wandb (offline unless you are logged in) | none
+  project: torchrl-stitch  # wandb project / csv experiment group
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra
+  output_subdir: null

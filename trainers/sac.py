@@ -1,0 +1,278 @@
+"""The downstream stack (transformer world model + SAC) and every baseline around it.
+
+    python trainers/sac.py env.transform=native mode=train            # the native stack on m1
+    python trainers/sac.py env.transform=direct mode=eval updated=m6    # no action (m6 -> m1)
+    python trainers/sac.py env.transform=stitched mode=eval updated=m6 stitcher=conv
+    python trainers/sac.py env.transform=direct mode=retrain updated=m6
+    python trainers/sac.py env.transform=direct mode=finetune updated=m6
+
+Perception models, datasets and stitchers are trained / collected / fitted first when missing.
+Writes ``downstream.safetensors`` + ``downstream.json`` (training modes), ``metrics.json`` and
+``learning_curve.png`` to ``run_dir``; a killed training run resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_stitch.models.downstream import DownstreamConfig
+from torchrl_stitch.registry import CASES, MODELS, get_model
+from torchrl_stitch.reporting import make_logger, write_json
+from torchrl_stitch.training.perception import ensure_perception, load_perception, side_data
+from torchrl_stitch.training.sac import (
+    Downstream,
+    TrainSettings,
+    action_discrepancy,
+    evaluate_downstream,
+    load_downstream,
+    make_driving_env,
+    parameter_hash,
+    policy_outputs,
+    save_downstream,
+    train_downstream,
+)
+from torchrl_stitch.training.stitch import ensure_stitcher, peak_host_memory_gb
+
+MODES = ("train", "retrain", "finetune", "eval")
+TRANSFORMS = ("native", "direct", "stitched", "blind")
+
+
+def check_cfg(cfg: DictConfig) -> None:
+    if cfg.mode not in MODES:
+        raise ValueError(f"unknown mode {cfg.mode!r}; valid modes: {list(MODES)}")
+    if cfg.env.transform not in TRANSFORMS:
+        raise ValueError(f"unknown env.transform {cfg.env.transform!r}; valid: {list(TRANSFORMS)}")
+    needs_update = cfg.env.transform in ("direct", "stitched") or cfg.mode in ("retrain",
+                                                                              "finetune")
+    if needs_update and cfg.updated is None:
+        raise ValueError(f"mode={cfg.mode} env.transform={cfg.env.transform} needs updated=<model>")
+    if cfg.mode == "train" and cfg.env.transform != "native":
+        raise ValueError("mode=train trains the native stack: use env.transform=native "
+                         "(retrain is training from scratch on the updated encoder)")
+    if cfg.mode in ("retrain", "finetune") and cfg.env.transform != "direct":
+        raise ValueError(f"mode={cfg.mode} adapts the downstream to the updated encoder as it is:"
+                         " use env.transform=direct")
+
+
+def make_perception(cfg: DictConfig, name: str) -> Path:
+    p = cfg.preset
+    return ensure_perception(get_model(name), cfg.data_root, cfg.perception_root, p.name,
+                             p.data.steps, p.perception.epochs, p.perception.batch_size,
+                             p.perception.lr)
+
+
+def make_case(cfg: DictConfig):
+    """The registry case whose source is ``updated`` and target ``native``."""
+    for case in CASES.values():
+        if (case.source, case.target) == (cfg.updated, cfg.native):
+            return case
+    valid = [(c.source, c.target) for c in CASES.values()]
+    raise ValueError(f"no case updates {cfg.native} with {cfg.updated}; valid (updated, native) "
+                     f"pairs: {valid}")
+
+
+def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
+    p = cfg.preset
+    run_dir = Path(cfg.stitch_root) / f"{case.name}_{kind}_{p.name}"
+    options = {"ridge": 0.0} if kind in ("linear", "spatial_linear") else {}
+    dataset = case.dataset.ensure(cfg.data_root, p.name, p.data.steps)
+    return ensure_stitcher(case, kind, options, make_perception(cfg, case.source),
+                           make_perception(cfg, case.target), dataset, run_dir,
+                           n_pairs=None if kind == "conv" else 2048)
+
+
+def make_blind_checkpoint(cfg: DictConfig) -> Path:
+    """A constant stitcher on the native latent: the perception-blind control."""
+    from torchrl_stitch.checkpoints import checkpoint_exists
+    from torchrl_stitch.stitching import ConstantStitcher, save_stitcher
+    from torchrl_stitch.training.perception import encode
+
+    path = Path(cfg.stitch_root) / f"blind_{cfg.native}_{cfg.preset.name}" / "stitcher"
+    if not checkpoint_exists(path):
+        spec = get_model(cfg.native)
+        model, _ = load_perception(make_perception(cfg, cfg.native))
+        dataset = spec.dataset.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
+        data = side_data(dataset, spec.side, "train", model.config.sensor_keys)
+        z = encode(model.encoder, data["sensors"], model.config.sensor_keys)
+        stitcher = ConstantStitcher(z.shape[1:], z.shape[1:]).fit(z, z)
+        save_stitcher(path, stitcher, case="blind", model=cfg.native)
+    return path
+
+
+def make_env_factory(cfg: DictConfig, routes: str):
+    """Encoder (+ stitcher) for ``env.transform``, as a factory of TorchRL envs."""
+    transform = cfg.env.transform
+    stitcher = None
+    if transform == "native":
+        encoder = make_perception(cfg, cfg.native)
+    elif transform == "blind":
+        encoder, stitcher = make_perception(cfg, cfg.native), make_blind_checkpoint(cfg)
+    else:
+        encoder = make_perception(cfg, cfg.updated)
+        if transform == "stitched":
+            stitcher = make_stitcher_checkpoint(cfg, make_case(cfg), cfg.stitcher)
+    return partial(make_driving_env, encoder, stitcher, cfg.preset.sac.context,
+                   scenario=cfg.env.scenario, action=cfg.env.action, routes=routes,
+                   seed=cfg.env.seed, device=cfg.env.device), {"encoder": str(encoder),
+                                                                "stitcher": str(stitcher)}
+
+
+def default_downstream(cfg: DictConfig) -> Path:
+    return (Path(cfg.sac_root) / f"{cfg.native}_{cfg.preset.name}_train_native_None"
+            / "downstream")
+
+
+def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
+    """A fresh stack (train, retrain) or the checkpoint (finetune, eval), whose latent shape
+    must be the one the env's perception writes."""
+    latent_shape = tuple(env.observation_spec["z"].shape)
+    s = cfg.preset.sac
+    if cfg.mode in ("train", "retrain"):
+        config = DownstreamConfig(latent_shape=latent_shape, action=cfg.env.action,
+                                  context=s.context, d_model=s.d_model, layers=s.layers)
+        return Downstream(config, env.action_spec, lr=s.lr, wm_lr=s.lr), {}
+    path = cfg.downstream or default_downstream(cfg)
+    downstream, meta = load_downstream(path, env.action_spec, lr=s.lr, wm_lr=s.lr)
+    if tuple(downstream.config.latent_shape) != latent_shape:
+        raise ValueError(f"the downstream at {path} reads {tuple(downstream.config.latent_shape)}"
+                         f" latents but env.transform={cfg.env.transform} writes {latent_shape}")
+    return downstream, meta
+
+
+def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
+    """The action discrepancy of the tested pipeline against the native one on paired test
+    states (the case's dataset; the native model's own for native / blind)."""
+    from torchrl_stitch.stitching import load_stitcher
+    from torchrl_stitch.training.perception import encode
+
+    spec = MODELS[cfg.native]
+    if cfg.env.transform in ("native", "blind"):
+        dataset_spec, native_side, tested_side, tested = spec.dataset, spec.side, spec.side, \
+            cfg.native
+    else:
+        case = make_case(cfg)
+        dataset_spec, native_side, tested_side, tested = case.dataset, case.target_side, \
+            case.source_side, cfg.updated
+    dataset = dataset_spec.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
+    from torchrl_stitch.data import load_dataset, load_manifest
+
+    rows = load_dataset(dataset, "test")
+    starts, offset = [], 0
+    for ep in load_manifest(dataset)["episodes"]:
+        if ep["split"] == "test":
+            starts.append(offset)
+            offset += ep["length"]
+    latents = {}
+    for role, name, side in (("native", cfg.native, native_side), ("tested", tested, tested_side)):
+        model, _ = load_perception(make_perception(cfg, name))
+        data = side_data(dataset, side, "test", model.config.sensor_keys)
+        latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
+    if pipeline["stitcher"] != "None":
+        stitcher, _ = load_stitcher(pipeline["stitcher"])
+        with torch.no_grad():
+            latents["tested"] = stitcher(latents["tested"])
+    actions = rows["action"].float()
+    native = policy_outputs(downstream, latents["native"], actions, starts)
+    tested_out = policy_outputs(downstream, latents["tested"], actions, starts)
+    return {**action_discrepancy(native, tested_out, downstream.config.action),
+            "states": int(latents["native"].shape[0])}
+
+
+def native_target_ds(cfg: DictConfig) -> float | None:
+    path = default_downstream(cfg).parent / "metrics.json"
+    if not path.exists():
+        return None
+    import json
+
+    return json.loads(path.read_text())["driving"]["ds"]["mean"]
+
+
+def learning_curve_png(path: Path, curve: list, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label="DS")
+    ax.plot([p["frames"] for p in curve], [p["rc"] for p in curve], "s--", label="RC")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("score (eval routes)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+@hydra.main(config_path="config", config_name="sac", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    check_cfg(cfg)
+    start = time.perf_counter()
+    torch.manual_seed(cfg.env.seed)
+    run_dir = Path(cfg.run_dir)
+    train_env_factory, pipeline = make_env_factory(cfg, routes="train")
+    eval_env = make_env_factory(cfg, routes="eval")[0]()
+    downstream, loaded_meta = make_downstream(cfg, eval_env)
+    logger = make_logger(cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}",
+                         cfg.logger.project)
+    s = cfg.preset.sac
+    before = parameter_hash(downstream)
+    record = {"frames": 0, "curve": [], "frames_to_target": None}
+    if cfg.mode != "eval":
+        settings = TrainSettings(
+            total_frames=s.total_frames, frames_per_batch=s.frames_per_batch,
+            init_random_frames=s.init_random_frames if cfg.mode != "finetune" else 0,
+            batch_size=s.batch_size, updates_per_frame=s.updates_per_frame,
+            eval_every_frames=s.eval_every_frames, eval_routes=s.eval_routes,
+            checkpoint_every_frames=s.checkpoint_every_frames,
+            collector_backend=cfg.collector.backend, num_workers=cfg.collector.workers,
+            target_ds=native_target_ds(cfg) if cfg.mode != "train" else None, seed=cfg.env.seed)
+        meta = {"mode": cfg.mode, "perception": pipeline, "native": cfg.native,
+                "updated": cfg.updated, "latent_shape": list(downstream.config.latent_shape)}
+        record = train_downstream(downstream, train_env_factory, eval_env, run_dir, settings,
+                                  meta, logger)
+        save_downstream(run_dir / "downstream", downstream, {**meta, "frames": record["frames"]})
+    from torchrl_stitch.envs import EVAL_ROUTES
+
+    score = evaluate_downstream(downstream, eval_env, EVAL_ROUTES[: s.final_eval_routes])
+    after = parameter_hash(downstream)
+    if cfg.mode == "eval" and before != after:
+        raise RuntimeError("evaluation changed downstream weights")
+    n_params = downstream.num_parameters()
+    updated = n_params if cfg.mode != "eval" else 0
+    metrics = {
+        "mode": cfg.mode, "transform": cfg.env.transform, "native": cfg.native,
+        "updated": cfg.updated, "stitcher": cfg.stitcher if cfg.env.transform == "stitched"
+        else None, "preset": cfg.preset.name, "perception": pipeline,
+        "driving": score, "d_A": d_a(cfg, downstream, pipeline),
+        "wall_time_s": time.perf_counter() - start, "peak_host_memory_gb": peak_host_memory_gb(),
+        "peak_cuda_memory_gb": (torch.cuda.max_memory_allocated() / 2**30
+                                if torch.cuda.is_available() else None),
+        "downstream_parameters": n_params, "parameters_updated": updated,
+        "parameters_updated_pct": 100.0 * updated / n_params,
+        "interaction_steps": record["frames"], "frames_to_90pct_native": record[
+            "frames_to_target"], "learning_curve": record["curve"],
+        "parameter_hash": after, "loaded": loaded_meta.get("perception"),
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    write_json(run_dir / "metrics.json", metrics)
+    if record["curve"]:
+        learning_curve_png(run_dir / "learning_curve.png", record["curve"],
+                           f"{cfg.mode} {cfg.env.transform} ({cfg.native}, {cfg.updated})")
+    ds, rc = score["ds"], score["rc"]
+    print(f"\n{cfg.mode} env.transform={cfg.env.transform}: RC {rc['mean']:.1f} ± "
+          f"{rc['std'] or 0:.1f}, DS {ds['mean']:.1f} ± {ds['std'] or 0:.1f} on "
+          f"{ds['n']} eval routes; d_A {metrics['d_A']}; {record['frames']} env steps; "
+          f"{metrics['wall_time_s']:.0f} s -> {run_dir}")
+
+
+if __name__ == "__main__":
+    main()
