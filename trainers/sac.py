@@ -29,6 +29,7 @@ from torchrl_stitch.training.sac import (
     Downstream,
     TrainSettings,
     action_discrepancy,
+    check_latent_shape,
     evaluate_downstream,
     load_downstream,
     make_driving_env,
@@ -80,7 +81,7 @@ def make_case(cfg: DictConfig):
 def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
     p = cfg.preset
     run_dir = Path(cfg.stitch_root) / f"{case.name}_{kind}_{p.name}"
-    options = {"ridge": 0.0} if kind in ("linear", "spatial_linear") else {}
+    options = {"ridge": cfg.ridge} if kind in ("linear", "spatial_linear") else {}
     dataset = case.dataset.ensure(cfg.data_root, p.name, p.data.steps)
     return ensure_stitcher(case, kind, options, make_perception(cfg, case.source),
                            make_perception(cfg, case.target), dataset, run_dir,
@@ -139,9 +140,7 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
         return Downstream(config, env.action_spec, lr=s.lr, wm_lr=s.lr), {}
     path = cfg.downstream or default_downstream(cfg)
     downstream, meta = load_downstream(path, env.action_spec, lr=s.lr, wm_lr=s.lr)
-    if tuple(downstream.config.latent_shape) != latent_shape:
-        raise ValueError(f"the downstream at {path} reads {tuple(downstream.config.latent_shape)}"
-                         f" latents but env.transform={cfg.env.transform} writes {latent_shape}")
+    check_latent_shape(downstream, env, f"the downstream at {path}")
     return downstream, meta
 
 

@@ -58,15 +58,15 @@ KIND = "downstream"
 
 # ---------------------------------------------------------------------------- environment
 def make_pipeline(encoder: EncoderTransform, stitcher: StitchTransform | None,
-                  context: int) -> Compose:
+                  context: int, action: str) -> Compose:
     """V and the context: sensors -> ``z`` -> (``z``, last action) x ``context`` steps."""
     transforms = [encoder]
     if stitcher is not None:
         transforms.append(stitcher)
+    transforms += [FlattenObservation(-3, -1, in_keys=["z"], out_keys=["z_flat"]), LastAction()]
+    if action == "discrete":  # one-hot actions are booleans
+        transforms.append(DTypeCastTransform(torch.bool, torch.float32, in_keys=["last_action"]))
     transforms += [
-        FlattenObservation(-3, -1, in_keys=["z"], out_keys=["z_flat"]),
-        LastAction(),
-        DTypeCastTransform(torch.bool, torch.float32, in_keys=["last_action"]),
         CatTensors(in_keys=["z_flat", "last_action"], out_key="step", del_keys=True),
         UnsqueezeTransform(-2, in_keys=["step"], out_keys=["context"]),
         CatFrames(N=context, dim=-2, in_keys=["context"]),
@@ -87,7 +87,7 @@ def make_driving_env(encoder_checkpoint: str | Path, stitcher_checkpoint: str | 
     cfg = encoder.config
     env = make_env(scenario=scenario, suite=cfg.suite, modality=cfg.modality, domain="sim",
                    action=action, routes=routes, seed=seed, labels=False, device=device)
-    return TransformedEnv(env, make_pipeline(encoder, stitcher, context))
+    return TransformedEnv(env, make_pipeline(encoder, stitcher, context, action))
 
 
 # ---------------------------------------------------------------------------- the stack
@@ -193,6 +193,15 @@ def load_downstream(path, action_spec, **kwargs) -> tuple[Downstream, dict]:
     downstream = Downstream(DownstreamConfig(**cfg), action_spec, **kwargs)
     downstream.load_state_dict(state)
     return downstream, meta
+
+
+def check_latent_shape(downstream: Downstream, env, source: str = "the downstream") -> None:
+    """Refuse an env whose perception writes latents of another shape than the downstream
+    reads, naming both."""
+    written = tuple(env.observation_spec["z"].shape[-len(downstream.config.latent_shape):])
+    if written != tuple(downstream.config.latent_shape):
+        raise ValueError(f"{source} reads {tuple(downstream.config.latent_shape)} latents but "
+                         f"the env's perception writes {tuple(env.observation_spec['z'].shape)}")
 
 
 # ---------------------------------------------------------------------------- evaluation

@@ -9,6 +9,7 @@ mode: train          # train (native, from scratch) | retrain (updated, from scr
 native: m1           # the perception model the downstream is trained with (registry id)
 updated: null        # the updated perception model (direct / stitched / retrain / finetune)
 stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
+ridge: 0.0           # ridge of a linear / spatial_linear stitcher fitted here
 downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
 collector:
   backend: direct    # direct (one process) | process (worker processes) | ray (needs [ray])

@@ -1,0 +1,153 @@
+"""The downstream stack and its trainer on tiny configs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_stitch.checkpoints import save_checkpoint
+from torchrl_stitch.envs import EVAL_ROUTES
+from torchrl_stitch.models import PerceptionModel
+from torchrl_stitch.models.downstream import DownstreamConfig
+from torchrl_stitch.registry import MODELS
+from torchrl_stitch.training.sac import (
+    Downstream,
+    TrainSettings,
+    action_discrepancy,
+    check_latent_shape,
+    evaluate_downstream,
+    load_downstream,
+    make_driving_env,
+    parameter_hash,
+    policy_outputs,
+    save_downstream,
+    train_downstream,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SETTINGS = dict(total_frames=40, frames_per_batch=10, init_random_frames=10, batch_size=8,
+                updates_per_frame=0.3, eval_every_frames=20, eval_routes=1,
+                checkpoint_every_frames=20)
+
+
+@pytest.fixture(scope="module")
+def encoder_checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("perception")
+    out = {}
+    for name in ("m1", "m7"):
+        torch.manual_seed(0)
+        config = MODELS[name].config
+        save_checkpoint(root / name, PerceptionModel(config).state_dict(),
+                        {"kind": "perception", "name": name, "config": config.to_dict()})
+        out[name] = root / name
+    return out
+
+
+def make(encoder, routes="train"):
+    return make_driving_env(encoder, None, context=2, routes=routes)
+
+
+def downstream(env, action="discrete"):
+    torch.manual_seed(0)
+    config = DownstreamConfig(latent_shape=(32, 4, 4), action=action, context=2, d_model=16,
+                              layers=1, hidden=32)
+    return Downstream(config, env.action_spec)
+
+
+class KillAt:
+    """A logger that kills the run once ``frames`` steps are logged."""
+
+    def __init__(self, frames):
+        self.frames = frames
+
+    def log_scalar(self, name, value, step=None):
+        if step is not None and step >= self.frames:
+            raise KeyboardInterrupt
+
+
+def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    ds = downstream(eval_env)
+    with pytest.raises(KeyboardInterrupt):
+        train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS),
+                         {}, logger=KillAt(30))
+    ds = downstream(eval_env)
+    record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path,
+                              TrainSettings(**SETTINGS), {})
+    assert record["frames"] == 40 and record["updates"] > 0
+    assert [p["frames"] for p in record["curve"]] == [20, 40]  # counters continued
+    save_downstream(tmp_path / "downstream", ds, {"perception": str(enc)})
+    loaded, meta = load_downstream(tmp_path / "downstream", eval_env.action_spec)
+    assert parameter_hash(loaded) == parameter_hash(ds) and meta["perception"] == str(enc)
+
+
+def test_updates_change_weights_and_eval_does_not(encoder_checkpoints):
+    env = make(encoder_checkpoints["m1"], "eval")
+    ds = downstream(env)
+    before = parameter_hash(ds)
+    evaluate_downstream(ds, env, EVAL_ROUTES[:1])
+    assert parameter_hash(ds) == before
+    batch = env.rollout(6, ds.policy(deterministic=False), break_when_any_done=False)
+    ds.update(batch)
+    assert parameter_hash(ds) != before
+
+
+def test_continuous_stack_updates(encoder_checkpoints):
+    env = make_driving_env(encoder_checkpoints["m1"], None, context=2, action="continuous")
+    ds = downstream(env, action="continuous")
+    batch = env.rollout(5, ds.policy(deterministic=False), break_when_any_done=False)
+    assert batch["action"].shape == (5, 2)
+    losses = ds.update(batch)
+    assert all(torch.isfinite(torch.tensor(v)) for v in losses.values())
+
+
+def test_identical_pipelines_have_zero_action_discrepancy(encoder_checkpoints):
+    env = make(encoder_checkpoints["m1"], "eval")
+    ds = downstream(env)
+    z = torch.randn(7, 32, 4, 4)
+    actions = torch.nn.functional.one_hot(torch.randint(0, 5, (7,)), 5)
+    native = policy_outputs(ds, z, actions, [0, 4])
+    assert action_discrepancy(native, native, "discrete") == {
+        "total_variation": 0.0, "greedy_disagreement": 0.0}
+    other = policy_outputs(ds, z + 3 * torch.randn_like(z), actions, [0, 4])
+    assert action_discrepancy(native, other, "discrete")["total_variation"] > 0
+
+
+def test_mismatched_latent_shape_names_both(encoder_checkpoints):
+    ds = downstream(make(encoder_checkpoints["m1"]))
+    with pytest.raises(ValueError, match=r"reads \(32, 4, 4\) latents .* writes .*16, 16"):
+        check_latent_shape(ds, make(encoder_checkpoints["m7"]))
+
+
+def run_sac(tmp_path, *overrides):
+    roots = [f"data_root={tmp_path}/data", f"perception_root={tmp_path}/perception",
+             f"stitch_root={tmp_path}/stitch", f"sac_root={tmp_path}/sac"]
+    return subprocess.run(
+        [sys.executable, str(ROOT / "trainers" / "sac.py"), "preset=tiny", "logger.backend=none",
+         *roots, *overrides], check=True, capture_output=True, text=True, cwd=ROOT)
+
+
+def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
+    run_sac(tmp_path, "mode=train", "env.transform=native")
+    train = json.loads(next((tmp_path / "sac").glob("*train_native*/metrics.json")).read_text())
+    assert train["interaction_steps"] == 60 and train["parameters_updated_pct"] == 100.0
+    assert train["d_A"]["total_variation"] == 0.0
+    for transform in ("direct", "stitched"):
+        out = run_sac(tmp_path, "mode=eval", f"env.transform={transform}", "updated=m2",
+                      "stitcher=spatial_linear")
+        assert f"eval env.transform={transform}" in out.stdout
+        run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2/metrics.json"))
+        metrics = json.loads(run.read_text())
+        assert metrics["parameters_updated"] == 0 and metrics["interaction_steps"] == 0
+        assert metrics["parameter_hash"] == train["parameter_hash"]
+        assert metrics["driving"]["ds"]["n"] == 2
+
+
+def test_trainer_refuses_bad_modes(tmp_path):
+    with pytest.raises(subprocess.CalledProcessError) as err:
+        run_sac(tmp_path, "mode=eval", "env.transform=stitched")
+    assert "needs updated=<model>" in err.value.stderr

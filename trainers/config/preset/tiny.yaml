@@ -1,0 +1,22 @@
+# Smallest sizes, for the tests: every stage runs in seconds (numbers are not meaningful).
+name: tiny           # names the datasets and run folders of this preset
+data:
+  steps: 90          # rows of each paired dataset
+perception:
+  epochs: 1          # passes over the train split
+  batch_size: 16
+  lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
+sac:                 # downstream (world model + SAC)
+  total_frames: 60   # environment steps of a train / retrain / finetune run
+  init_random_frames: 20
+  frames_per_batch: 10
+  batch_size: 16
+  updates_per_frame: 0.5
+  eval_every_frames: 30
+  eval_routes: 1     # routes of each evaluation during training
+  final_eval_routes: 2  # routes of the final evaluation (eval has 25)
+  checkpoint_every_frames: 30
+  context: 2         # steps of (latent, last action) the world model attends over
+  d_model: 32
+  layers: 1
+  lr: 3.0e-4
