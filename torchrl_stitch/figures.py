@@ -21,6 +21,16 @@ BEV_COLOURS = np.array(
 """RGB of each BEV class, in ``BEV_CLASSES`` order."""
 
 
+def save_figure(fig, path: str | Path, dpi: int = 90, rect=(0, 0, 1, 1)) -> Path:
+    """Lay out within ``rect``, write (creating parent folders) and close ``fig``."""
+    fig.tight_layout(rect=rect)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def colourize(bev: np.ndarray) -> np.ndarray:
     return BEV_COLOURS[np.asarray(bev, dtype=np.int64)]
 
@@ -44,12 +54,7 @@ def bev_comparison(path: str | Path, panels: Mapping[str, np.ndarray], title: st
     fig.legend(handles, BEV_CLASSES, loc="lower center", ncol=len(BEV_CLASSES), fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, rect=(0, 0.05, 1, 0.97))
 
 
 def _corners(box: np.ndarray) -> np.ndarray:
@@ -87,9 +92,4 @@ def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.n
                 ax.set_title(name, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

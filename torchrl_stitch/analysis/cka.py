@@ -34,6 +34,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_stitch.figures import save_figure  # noqa: E402
+
 
 def to_matrix(x: torch.Tensor | np.ndarray, name: str = "input") -> np.ndarray:
     """A float64 (n, features) array of a (n, ...) tensor or array: more than two dims are
@@ -181,9 +183,4 @@ def cka_heatmap(path: str | Path, names_a: Sequence[str], names_b: Sequence[str]
     fig.colorbar(image, ax=ax, label="CKA")
     if title:
         ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

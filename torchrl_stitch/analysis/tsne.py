@@ -20,6 +20,8 @@ from sklearn.cluster import KMeans  # noqa: E402
 from sklearn.manifold import TSNE  # noqa: E402
 from sklearn.metrics import adjusted_rand_score  # noqa: E402
 
+from torchrl_stitch.figures import save_figure  # noqa: E402
+
 from .cka import to_matrix  # noqa: E402
 
 
@@ -74,9 +76,4 @@ def tsne_figure(path: str | Path, result: dict, title_a: str = "model A",
         ax.set_title(name, fontsize=9)
     fig.suptitle(f"{title}  (cluster agreement ARI = {result['agreement']:.2f})".strip(),
                  fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
