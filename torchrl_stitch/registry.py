@@ -3,11 +3,14 @@
 Datasets are paired: the states of one ``world`` domain rendered for two sides. Side ``a`` is
 always rendered in the world's own domain; side ``b`` may use another suite and rendering.
 
-| dataset  | world | side a          | side b          | used for                           |
-|----------|-------|-----------------|-----------------|------------------------------------|
-| sim      | sim   | suite1 / sim    | suite2 / sim    | m1-m7, cases 1-5                   |
-| real     | real  | suite2 / real   | suite1 / real   | m8, m9 (the nuScenes stand-in)     |
-| sim_real | sim   | suite2 / sim    | suite2 / real   | cases 6-7: real encoders, sim data |
+| dataset | world | side a        | side b        | used for                                  |
+|---------|-------|---------------|---------------|-------------------------------------------|
+| sim     | sim   | suite1 / sim  | suite2 / sim  | m1-m7, every case (the downstream's world) |
+| real    | real  | suite2 / real | suite1 / real | m8, m9 (the nuScenes stand-in)            |
+
+Cases pair latents on ``sim``: as in the paper's real -> sim cases, the real-trained encoders
+read the same simulated observations as the simulated ones (their built-in camera geometry and
+their training palette no longer match: that is the domain shift).
 """
 
 from __future__ import annotations
@@ -60,9 +63,9 @@ DATASETS: dict[str, DatasetSpec] = {
     "sim": DatasetSpec("sim", world="sim", suite_a="suite1", suite_b="suite2", rendering_b="sim"),
     "real": DatasetSpec("real", world="real", suite_a="suite2", suite_b="suite1",
                         rendering_b="real"),
-    "sim_real": DatasetSpec("sim_real", world="sim", suite_a="suite2", suite_b="suite2",
-                            rendering_b="real"),
 }
+CASE_DOMAIN = "sim"
+"""Where the downstream drives, and so where every case's pairs are observed."""
 
 
 @dataclass(frozen=True)
@@ -133,19 +136,16 @@ class CaseSpec:
 
     @property
     def dataset(self) -> DatasetSpec:
-        """The paired data: the target's world, with each model's rendering on its side."""
-        real_source = MODELS[self.source].domain == "real"
-        return DATASETS["sim_real" if real_source else "sim"]
+        """The paired data: states of the downstream's world seen by both models' suites."""
+        return DATASETS[CASE_DOMAIN]
 
     @property
     def source_side(self) -> str:
-        src = MODELS[self.source]
-        return self.dataset.side(src.suite, src.domain)
+        return self.dataset.side(MODELS[self.source].suite, CASE_DOMAIN)
 
     @property
     def target_side(self) -> str:
-        tgt = MODELS[self.target]
-        return self.dataset.side(tgt.suite, tgt.domain)
+        return self.dataset.side(MODELS[self.target].suite, CASE_DOMAIN)
 
 
 CASES: dict[str, CaseSpec] = {

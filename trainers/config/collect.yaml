@@ -3,7 +3,7 @@ defaults:
   - env: default
   - _self_
 
-dataset: null        # a registry dataset (sim | real | sim_real): sets the world and both sides
+dataset: null        # a registry dataset (sim | real): sets the world and both sides
 pair:
   suite: suite2      # side b's suite (null: the env's suite)
   domain: null       # side b's rendering domain (null: the env's domain)
