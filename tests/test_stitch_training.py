@@ -43,7 +43,10 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
         100 * metrics["stitcher_parameters"] / 1000)
     assert -1.0 <= metrics["alignment"]["cka_stitched"] <= 1.0
     assert json.loads((run_dir / "metrics.json").read_text())["stitcher"] == kind
-    assert (run_dir / "comparison.png").stat().st_size > 0
+    for figure in ("comparison.png", "cka.png", "tsne.png"):
+        assert (run_dir / figure).stat().st_size > 0
+    cka = metrics["layerwise_cka"]
+    assert len(cka["matrix"]) == len(cka["source_layers"]) and cka["source_layers"][-1] == "head"
     transform = StitchTransform.from_checkpoint(run_dir / "stitcher")
     z = torch.randn(2, *MODELS[spec.source].config.latent_shape)
     assert transform._apply_transform(z).shape == (2, *MODELS[spec.target].config.latent_shape)

@@ -15,7 +15,14 @@ from pathlib import Path
 
 import torch
 
-from torchrl_stitch.analysis import linear_cka
+from torchrl_stitch.analysis import (
+    cka_heatmap,
+    feature_maps,
+    layerwise_cka,
+    linear_cka,
+    tsne_figure,
+    tsne_pair,
+)
 from torchrl_stitch.figures import bev_comparison, detection_comparison
 from torchrl_stitch.models import decode_detections
 from torchrl_stitch.registry import MODELS, CaseSpec
@@ -136,9 +143,39 @@ def stitch_case(
                   dataset={"path": str(dataset_path), "manifest_hash":
                            manifest_hash(dataset_path)},
                   n_pairs=int(len(pick)))
+    metrics["layerwise_cka"] = representation_figures(run_dir, case, source, target,
+                                                       dataset_path, seed)
     write_json(run_dir / "metrics.json", metrics)
     comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     return metrics
+
+
+ENCODER_LAYERS = ("camera_to_bev", "lidar_net", "fuse.0", "fuse.1", "fuse.2", "head")
+"""Encoder stages compared by the layer-wise CKA (those a modality lacks are skipped)."""
+
+
+def representation_figures(run_dir: Path, case: CaseSpec, source, target, dataset_path,
+                           seed: int, n: int = 256) -> dict:
+    """The paper's CKA heat-map (layer by layer, source against target encoder on the same
+    test states) and t-SNE of both latents with shared clusters: ``cka.png``, ``tsne.png``."""
+    feats = {}
+    for role, model, side in (("source", source, case.source_side),
+                              ("target", target, case.target_side)):
+        keys = model.config.sensor_keys
+        data = side_data(dataset_path, side, "test", keys)[:n]
+        modules = dict(model.encoder.named_modules())
+        layers = [name for name in ENCODER_LAYERS if name in modules]
+        feats[role] = feature_maps(model.encoder.eval(), layers,
+                                   *[data["sensors", k] for k in keys])
+    names_a, names_b, matrix = layerwise_cka(feats["source"], feats["target"])
+    cka_heatmap(run_dir / "cka.png", names_a, names_b, matrix,
+                title=f"{case.name}: layer-wise CKA ({case.factor})",
+                label_a=f"source {case.source}", label_b=f"target {case.target}")
+    z_src, z_tgt = feats["source"]["head"], feats["target"]["head"]
+    tsne_figure(run_dir / "tsne.png", tsne_pair(z_src, z_tgt, seed=seed),
+                title_a=f"source {case.source}", title_b=f"target {case.target}",
+                title=f"{case.name} latents")
+    return {"source_layers": names_a, "target_layers": names_b, "matrix": matrix.tolist()}
 
 
 def _stitch_task_loss(decoder, z, labels, supervision, extent_m):
