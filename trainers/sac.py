@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_stitch.models.downstream import DownstreamConfig
-from torchrl_stitch.registry import CASES, MODELS, get_model
+from torchrl_stitch.registry import CASE_DOMAIN, CASES, DATASETS, MODELS, get_model
 from torchrl_stitch.reporting import make_logger, write_json
 from torchrl_stitch.training.perception import ensure_perception, load_perception, side_data
 from torchrl_stitch.training.sac import (
@@ -146,18 +146,14 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
 
 def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
     """The action discrepancy of the tested pipeline against the native one on paired test
-    states (the case's dataset; the native model's own for native / blind)."""
+    states of the downstream's world (each encoder on its own suite's side)."""
     from torchrl_stitch.stitching import load_stitcher
     from torchrl_stitch.training.perception import encode
 
-    spec = MODELS[cfg.native]
-    if cfg.env.transform in ("native", "blind"):
-        dataset_spec, native_side, tested_side, tested = spec.dataset, spec.side, spec.side, \
-            cfg.native
-    else:
-        case = make_case(cfg)
-        dataset_spec, native_side, tested_side, tested = case.dataset, case.target_side, \
-            case.source_side, cfg.updated
+    tested = cfg.native if cfg.env.transform in ("native", "blind") else cfg.updated
+    dataset_spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
+    native_side = dataset_spec.side(MODELS[cfg.native].suite, CASE_DOMAIN)
+    tested_side = dataset_spec.side(MODELS[tested].suite, CASE_DOMAIN)
     dataset = dataset_spec.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
     from torchrl_stitch.data import load_dataset, load_manifest
 
