@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -103,6 +104,21 @@ def test_continuous_stack_updates(encoder_checkpoints):
     assert batch["action"].shape == (5, 2)
     losses = ds.update(batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in losses.values())
+
+
+def test_ray_collector_backend(encoder_checkpoints, tmp_path):
+    ray = pytest.importorskip("ray")  # the [ray] extra (installed by make test)
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    settings = TrainSettings(**{**SETTINGS, "total_frames": 20, "collector_backend": "ray",
+                                "num_workers": 1})
+    try:
+        factory = partial(make_driving_env, enc, None, 2)  # importable by the Ray workers
+        record = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings,
+                                  {})
+    finally:
+        ray.shutdown()
+    assert record["frames"] == 20 and record["updates"] > 0
 
 
 def test_identical_pipelines_have_zero_action_discrepancy(encoder_checkpoints):
