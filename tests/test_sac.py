@@ -156,7 +156,7 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
         out = run_sac(tmp_path, "mode=eval", f"env.transform={transform}", "updated=m2",
                       "stitcher=spatial_linear")
         assert f"eval env.transform={transform}" in out.stdout
-        run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2/metrics.json"))
+        run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2*/metrics.json"))
         metrics = json.loads(run.read_text())
         assert metrics["parameters_updated"] == 0 and metrics["interaction_steps"] == 0
         assert metrics["parameter_hash"] == train["parameter_hash"]

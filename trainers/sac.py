@@ -44,6 +44,17 @@ MODES = ("train", "retrain", "finetune", "eval")
 TRANSFORMS = ("native", "direct", "stitched", "blind")
 
 
+def run_tag(transform: str, updated, stitcher: str) -> str:
+    """The part of a run folder's name that says what perceives: ``native``, ``direct_m6``,
+    ``stitched_m6_conv``, ``blind``."""
+    if transform in ("native", "blind"):
+        return transform
+    return f"{transform}_{updated}" + (f"_{stitcher}" if transform == "stitched" else "")
+
+
+OmegaConf.register_new_resolver("run_tag", run_tag, replace=True)
+
+
 def check_cfg(cfg: DictConfig) -> None:
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; valid modes: {list(MODES)}")
@@ -125,8 +136,7 @@ def make_env_factory(cfg: DictConfig, routes: str):
 
 
 def default_downstream(cfg: DictConfig) -> Path:
-    return (Path(cfg.sac_root) / f"{cfg.native}_{cfg.preset.name}_train_native_None"
-            / "downstream")
+    return Path(cfg.sac_root) / f"{cfg.native}_{cfg.preset.name}_train_native" / "downstream"
 
 
 def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
