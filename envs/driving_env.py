@@ -182,6 +182,11 @@ class DrivingEnv(EnvBase):
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
         ).to(self.device)
 
+    @property
+    def max_route_steps(self) -> int:
+        """Env steps a route can last (its time limit at the decision frequency), plus one."""
+        return int(round(self.scenario.time_limit_s * self._sim.config["policy_frequency"])) + 1
+
     # -------------------------------------------------------------- TorchRL API
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
@@ -108,8 +109,6 @@ class _NoObservation(ObservationType):
     """highway-env computes an observation every step; ours are rendered elsewhere."""
 
     def space(self):
-        from gymnasium import spaces
-
         return spaces.Discrete(1)
 
     def observe(self):

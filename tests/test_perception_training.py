@@ -5,8 +5,9 @@ import json
 import pytest
 import torch
 
+from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import DATASETS, MODELS
-from torchrl_stitch.training.perception import load_perception, train_perception
+from torchrl_stitch.training.perception import train_perception
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,7 @@ from torchrl_stitch.metrics import RouteResult, driving_score
 
 def drive_route(env: EnvBase, policy: Callable | None, route_seed: int) -> RouteResult:
     """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``)."""
-    scenario = env.scenario
-    max_steps = int(round(scenario.time_limit_s * env._sim.config["policy_frequency"])) + 1
+    scenario, max_steps = env.scenario, env.max_route_steps
     start = env.reset(TensorDict({"route_seed": torch.tensor(route_seed)})).exclude("route_seed")
     with torch.no_grad():
         rollout = env.rollout(

@@ -93,3 +93,16 @@ def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.n
     if title:
         fig.suptitle(title, fontsize=10)
     return save_figure(fig, path)
+
+
+def learning_curve(path: str | Path, curve: Sequence[Mapping], title: str = "") -> Path:
+    """DS and RC of the evaluations during training, against environment steps."""
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label="DS")
+    ax.plot([p["frames"] for p in curve], [p["rc"] for p in curve], "s--", label="RC")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("score (eval routes)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend()
+    return save_figure(fig, path, dpi=100)

@@ -13,6 +13,7 @@ Writes ``downstream.safetensors`` + ``downstream.json`` (training modes), ``metr
 
 from __future__ import annotations
 
+import json
 import time
 from functools import partial
 from pathlib import Path
@@ -21,10 +22,20 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_stitch.checkpoints import checkpoint_exists
+from torchrl_stitch.data import load_dataset, load_manifest
+from torchrl_stitch.envs import EVAL_ROUTES
+from torchrl_stitch.figures import learning_curve
 from torchrl_stitch.models.downstream import DownstreamConfig
+from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASE_DOMAIN, CASES, DATASETS, MODELS, get_model
 from torchrl_stitch.reporting import make_logger, write_json
-from torchrl_stitch.training.perception import ensure_perception, load_perception, side_data
+from torchrl_stitch.stitching import ConstantStitcher, load_stitcher, save_stitcher
+from torchrl_stitch.training.perception import (
+    encode,
+    ensure_perception,
+    side_data,
+)
 from torchrl_stitch.training.sac import (
     Downstream,
     TrainSettings,
@@ -101,10 +112,6 @@ def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
 
 def make_blind_checkpoint(cfg: DictConfig) -> Path:
     """A constant stitcher on the native latent: the perception-blind control."""
-    from torchrl_stitch.checkpoints import checkpoint_exists
-    from torchrl_stitch.stitching import ConstantStitcher, save_stitcher
-    from torchrl_stitch.training.perception import encode
-
     path = Path(cfg.stitch_root) / f"blind_{cfg.native}_{cfg.preset.name}" / "stitcher"
     if not checkpoint_exists(path):
         spec = get_model(cfg.native)
@@ -157,16 +164,11 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
 def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
     """The action discrepancy of the tested pipeline against the native one on paired test
     states of the downstream's world (each encoder on its own suite's side)."""
-    from torchrl_stitch.stitching import load_stitcher
-    from torchrl_stitch.training.perception import encode
-
     tested = cfg.native if cfg.env.transform in ("native", "blind") else cfg.updated
     dataset_spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
     native_side = dataset_spec.side(MODELS[cfg.native].suite, CASE_DOMAIN)
     tested_side = dataset_spec.side(MODELS[tested].suite, CASE_DOMAIN)
     dataset = dataset_spec.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
-    from torchrl_stitch.data import load_dataset, load_manifest
-
     rows = load_dataset(dataset, "test")
     starts, offset = [], 0
     for ep in load_manifest(dataset)["episodes"]:
@@ -193,28 +195,7 @@ def native_target_ds(cfg: DictConfig) -> float | None:
     path = default_downstream(cfg).parent / "metrics.json"
     if not path.exists():
         return None
-    import json
-
     return json.loads(path.read_text())["driving"]["ds"]["mean"]
-
-
-def learning_curve_png(path: Path, curve: list, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label="DS")
-    ax.plot([p["frames"] for p in curve], [p["rc"] for p in curve], "s--", label="RC")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("score (eval routes)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=9)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 @hydra.main(config_path="config", config_name="sac", version_base="1.3")
@@ -245,8 +226,6 @@ def main(cfg: DictConfig) -> None:
         record = train_downstream(downstream, train_env_factory, eval_env, run_dir, settings,
                                   meta, logger)
         save_downstream(run_dir / "downstream", downstream, {**meta, "frames": record["frames"]})
-    from torchrl_stitch.envs import EVAL_ROUTES
-
     score = evaluate_downstream(downstream, eval_env, EVAL_ROUTES[: s.final_eval_routes])
     after = parameter_hash(downstream)
     if cfg.mode == "eval" and before != after:
@@ -270,8 +249,8 @@ def main(cfg: DictConfig) -> None:
     }
     write_json(run_dir / "metrics.json", metrics)
     if record["curve"]:
-        learning_curve_png(run_dir / "learning_curve.png", record["curve"],
-                           f"{cfg.mode} {cfg.env.transform} ({cfg.native}, {cfg.updated})")
+        learning_curve(run_dir / "learning_curve.png", record["curve"],
+                       f"{cfg.mode} {cfg.env.transform} ({cfg.native}, {cfg.updated})")
     ds, rc = score["ds"], score["rc"]
     print(f"\n{cfg.mode} env.transform={cfg.env.transform}: RC {rc['mean']:.1f} ± "
           f"{rc['std'] or 0:.1f}, DS {ds['mean']:.1f} ± {ds['std'] or 0:.1f} on "

@@ -19,6 +19,7 @@ from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_stitch.envs import SUITES, get_suite
+from torchrl_stitch.models.perception import load_perception
 
 
 def _as_key(key: NestedKey) -> tuple[str, ...]:
@@ -63,8 +64,6 @@ class EncoderTransform(Transform):
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs) -> EncoderTransform:
         """The encoder of a perception checkpoint (see ``trainers/perception.py``)."""
-        from torchrl_stitch.training.perception import load_perception
-
         model, _ = load_perception(path)
         return cls(model.encoder, **kwargs)
 

@@ -27,7 +27,8 @@ import torchrl
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_stitch.envs import train_routes
+from torchrl_stitch.envs import make_env, train_routes
+from torchrl_stitch.envs.drivers import driver_policy, get_driver
 from torchrl_stitch.reporting import write_json
 
 MANIFEST = "manifest.json"
@@ -178,9 +179,6 @@ def collect_paired(
     both sides (``scenario``, ``suite``, ``domain``, ``pair_suite``, ``pair_domain``, ...); with
     ``behaviour`` and ``expert_noise`` they identify the dataset in its manifest.
     """
-    from torchrl_stitch.envs import make_env
-    from torchrl_stitch.envs.drivers import driver_policy, get_driver
-
     driver = get_driver(behaviour)
     noise = float(expert_noise) if driver.ego == "idm" else 0.0
     factory = partial(make_env, **env_kwargs, device=device, ego=driver.ego,

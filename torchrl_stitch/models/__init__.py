@@ -11,6 +11,7 @@ from .perception import (
     decode_detections,
     detection_loss,
     detection_targets,
+    load_perception,
 )
 
 __all__ = [
@@ -24,4 +25,5 @@ __all__ = [
     "decode_detections",
     "detection_loss",
     "detection_targets",
+    "load_perception",
 ]

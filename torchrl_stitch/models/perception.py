@@ -24,6 +24,8 @@ from torch import nn
 from torchrl_stitch.envs import BEV_CLASSES, get_domain, get_suite
 from torchrl_stitch.envs.sensors import camera_rig, ego_to_grid
 
+KIND = "perception"
+"""``kind`` of a perception checkpoint's JSON."""
 REPRESENTATIONS = ("vae", "ae", "cnn_mlp")
 SUPERVISIONS = ("bev", "detection")
 BEV_FEATURE_SIZE = 32
@@ -285,3 +287,13 @@ class PerceptionModel(nn.Module):
         self.encoder = BEVFusionEncoder(config)
         self.decoder = (BEVDecoder(config.latent_shape, config.width)
                         if config.supervision == "bev" else DetectionHead(config.latent_shape))
+
+
+def load_perception(path) -> tuple[PerceptionModel, dict]:
+    """A trained perception model (eval mode) and its checkpoint description."""
+    from torchrl_stitch.checkpoints import load_checkpoint
+
+    state, meta = load_checkpoint(path, kind=KIND)
+    model = PerceptionModel(PerceptionConfig(**meta["config"]))
+    model.load_state_dict(state)
+    return model.eval(), meta

@@ -36,9 +36,9 @@ from torchrl_stitch.models import (
     detection_loss,
     detection_targets,
 )
+from torchrl_stitch.models.perception import KIND
 from torchrl_stitch.reporting import write_json
 
-KIND = "perception"
 KL_WEIGHT = 0.01
 """Weight of the VAE's per-dimension KL term against the per-pixel cross-entropy."""
 
@@ -115,14 +115,6 @@ def ground_truth_boxes(labels: TensorDict, extent_m: float) -> list[np.ndarray]:
     boxes, mask = labels["boxes"].numpy(), labels["boxes_mask"].numpy()
     inside = mask & (np.abs(boxes[..., 0]) < extent_m) & (np.abs(boxes[..., 1]) < extent_m)
     return [b[m, :5] for b, m in zip(boxes, inside, strict=True)]
-
-
-def load_perception(path: str | Path) -> tuple[PerceptionModel, dict]:
-    """A trained perception model (eval mode) and its checkpoint description."""
-    state, meta = load_checkpoint(path, kind=KIND)
-    model = PerceptionModel(PerceptionConfig(**meta["config"]))
-    model.load_state_dict(state)
-    return model.eval(), meta
 
 
 def train_perception(

@@ -9,9 +9,10 @@ the critic).
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -269,7 +270,6 @@ class TrainSettings:
     target_ds: float | None = None
     """90 % of this native DS counts as recovered (the paper's interaction-step column)."""
     seed: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str | Path,
@@ -374,8 +374,6 @@ def checkpoint_training(run_dir: Path, downstream: Downstream, rb: ReplayBuffer,
 
 def parameter_hash(downstream: Downstream) -> str:
     """A fingerprint of every downstream weight (to prove evaluation changes none)."""
-    import hashlib
-
     h = hashlib.sha256()
     for _, v in sorted(downstream.state_dict().items()):
         h.update(np.ascontiguousarray(v.detach().cpu().numpy()).tobytes())

@@ -23,8 +23,10 @@ from torchrl_stitch.analysis import (
     tsne_figure,
     tsne_pair,
 )
+from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.figures import bev_comparison, detection_comparison
 from torchrl_stitch.models import decode_detections
+from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import MODELS, CaseSpec
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stitching import make_stitcher, save_stitcher
@@ -32,7 +34,6 @@ from torchrl_stitch.training.perception import (
     encode,
     evaluate_latents,
     ground_truth_boxes,
-    load_perception,
     manifest_hash,
     side_data,
     task_loss,
@@ -212,8 +213,6 @@ def ensure_stitcher(case: CaseSpec, kind: str, options: dict, source_checkpoint,
                     target_checkpoint, dataset_path, run_dir, n_pairs=CLOSED_FORM_PAIRS,
                     seed: int = 0) -> Path:
     """The stitcher checkpoint in ``run_dir``, fitted first if missing."""
-    from torchrl_stitch.checkpoints import checkpoint_exists
-
     path = Path(run_dir) / "stitcher"
     if not checkpoint_exists(path):
         stitch_case(case, kind, options, source_checkpoint, target_checkpoint, dataset_path,
