@@ -86,6 +86,18 @@ def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
     assert parameter_hash(loaded) == parameter_hash(ds) and meta["perception"] == str(enc)
 
 
+def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    ds = downstream(eval_env)
+    train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {})
+    longer = TrainSettings(**{**SETTINGS, "total_frames": 60})
+    record = train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
+                              longer, {})
+    assert record["frames"] == 60 and record["buffer_capacity"] == 60
+    assert [p["frames"] for p in record["curve"]] == [20, 40, 60]
+
+
 def test_updates_change_weights_and_eval_does_not(encoder_checkpoints):
     env = make(encoder_checkpoints["m1"], "eval")
     ds = downstream(env)

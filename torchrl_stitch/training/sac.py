@@ -290,7 +290,14 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
         downstream.load_optim_state(resume["optim"])
         record = resume["record"]
         torch.set_rng_state(resume["rng"])
-        rb.loads(run_dir / "last_buffer")
+        saved = record.get("buffer_capacity", min(settings.buffer_size, record["frames"]))
+        if saved == capacity:
+            rb.loads(run_dir / "last_buffer")
+        else:  # the run was extended: move the transitions into the larger (or smaller) buffer
+            old = ReplayBuffer(storage=LazyTensorStorage(saved))
+            old.loads(run_dir / "last_buffer")
+            rb.extend(old[: len(old)][-capacity:])
+    record["buffer_capacity"] = capacity
     remaining = settings.total_frames - record["frames"]
     if remaining <= 0:
         return record
