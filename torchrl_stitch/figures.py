@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from torchrl_stitch.envs import BEV_CLASSES  # noqa: E402
+from torchrl_stitch.metrics.perception import box_polygon  # noqa: E402
 
 BEV_COLOURS = np.array(
     [[30, 30, 30], [120, 120, 120], [250, 250, 250], [40, 120, 230], [230, 70, 50]],
@@ -57,14 +58,6 @@ def bev_comparison(path: str | Path, panels: Mapping[str, np.ndarray], title: st
     return save_figure(fig, path, rect=(0, 0.05, 1, 0.97))
 
 
-def _corners(box: np.ndarray) -> np.ndarray:
-    x, y, length, width, heading = box[:5]
-    c, s = np.cos(heading), np.sin(heading)
-    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * [length / 2, width / 2]
-    return np.stack([x + local[:, 0] * c - local[:, 1] * s, y + local[:, 0] * s + local[:, 1] * c],
-                    -1)
-
-
 def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.ndarray],
                          panels: Mapping[str, Sequence[np.ndarray]], extent_m: float,
                          title: str = "") -> Path:
@@ -81,7 +74,7 @@ def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.n
             ax.imshow(colourize(bev[i]), interpolation="nearest", alpha=0.6)
             for boxes, colour in ((truth[i], "lime"), (panels[name][i], "red")):
                 for box in np.asarray(boxes).reshape(-1, 5):
-                    corners = _corners(box)
+                    corners = box_polygon(box)
                     # ego frame -> image: column along +y, row along -x
                     xy = np.stack([(corners[:, 1] + extent_m) * scale - 0.5,
                                    (extent_m - corners[:, 0]) * scale - 0.5], -1)

@@ -123,8 +123,8 @@ def _as_boxes(boxes: np.ndarray | torch.Tensor | Sequence, name: str) -> np.ndar
     return arr
 
 
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The four corners of a box, counter-clockwise, shape (4, 2)."""
+def box_polygon(box: np.ndarray) -> np.ndarray:
+    """The four corners (4, 2) of a box row ``x, y, length, width, heading``, counter-clockwise."""
     x, y, length, width, heading = box
     local = 0.5 * np.array([[length, width], [-length, width], [-length, -width], [length, -width]])
     c, s = np.cos(heading), np.sin(heading)
@@ -172,10 +172,10 @@ def box_iou_bev(
     radius_a = 0.5 * np.hypot(a[:, 2], a[:, 3])
     radius_b = 0.5 * np.hypot(b[:, 2], b[:, 3])
     centre_dist = np.linalg.norm(a[:, None, :2] - b[None, :, :2], axis=-1)
-    corners_b = [_corners(box) for box in b]
+    corners_b = [box_polygon(box) for box in b]
     # Boxes whose circumscribed circles do not meet cannot overlap.
     for i, j in zip(*np.nonzero(centre_dist < radius_a[:, None] + radius_b[None, :]), strict=True):
-        inter = _area(_clip(_corners(a[i]), corners_b[j]))
+        inter = _area(_clip(box_polygon(a[i]), corners_b[j]))
         union = a[i, 2] * a[i, 3] + b[j, 2] * b[j, 3] - inter
         iou[i, j] = inter / union
     return iou
