@@ -26,13 +26,17 @@ ACTION_SIZES = {"discrete": 5, "continuous": 2}
 @dataclass(frozen=True)
 class DownstreamConfig:
     latent_shape: tuple[int, ...]
+    """Shape of the perception latent ``z`` the stack reads (part of its checkpoint contract)."""
     action: str
     """``discrete`` (5 meta-actions) or ``continuous`` (acceleration, steering)."""
     context: int = 4
     """Steps of ``[z, last_action]`` the world model attends over."""
     d_model: int = 128
+    """Width of the world model's Transformer (and of its summary ``wm_state``)."""
     layers: int = 2
+    """Transformer layers."""
     heads: int = 4
+    """Attention heads per layer."""
     hidden: int = 256
     """Width of the SAC actor and critic MLPs and of the world-model heads."""
 

@@ -256,20 +256,31 @@ def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) 
 @dataclass
 class TrainSettings:
     total_frames: int
+    """Environment steps of the whole run (a resumed run counts the steps already done)."""
     frames_per_batch: int = 50
+    """Steps the collector gathers between two rounds of updates."""
     init_random_frames: int = 500
+    """Steps of random actions before the policy acts and updates start."""
     batch_size: int = 128
+    """Transitions per update."""
     updates_per_frame: float = 1.0
+    """World-model + SAC updates per collected step."""
     buffer_size: int = 100_000
+    """Replay capacity (capped at ``total_frames``)."""
     eval_every_frames: int = 1000
+    """Closed-loop evaluation period, in steps."""
     eval_routes: int = 10
+    """Evaluation routes per evaluation (the first of ``EVAL_ROUTES``)."""
     checkpoint_every_frames: int = 1000
+    """Checkpoint period: a killed run loses at most this many steps."""
     collector_backend: str = "direct"
     """``direct`` (one process), ``process`` (worker processes) or ``ray``."""
     num_workers: int = 1
+    """Worker processes (or Ray actors) for the ``process`` and ``ray`` backends."""
     target_ds: float | None = None
     """90 % of this native DS counts as recovered (the paper's interaction-step column)."""
     seed: int = 0
+    """Seeds torch for collection and updates."""
 
 
 def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str | Path,
