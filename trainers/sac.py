@@ -49,7 +49,11 @@ from torchrl_stitch.training.sac import (
     save_downstream,
     train_downstream,
 )
-from torchrl_stitch.training.stitch import ensure_stitcher, peak_host_memory_gb
+from torchrl_stitch.training.stitch import (
+    CLOSED_FORM_PAIRS,
+    ensure_stitcher,
+    peak_host_memory_gb,
+)
 
 MODES = ("train", "retrain", "finetune", "eval")
 TRANSFORMS = ("native", "direct", "stitched", "blind")
@@ -107,7 +111,7 @@ def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
     dataset = case.dataset.ensure(cfg.data_root, p.name, p.data.steps)
     return ensure_stitcher(case, kind, options, make_perception(cfg, case.source),
                            make_perception(cfg, case.target), dataset, run_dir,
-                           n_pairs=None if kind == "conv" else 2048)
+                           n_pairs=None if kind == "conv" else CLOSED_FORM_PAIRS)
 
 
 def make_blind_checkpoint(cfg: DictConfig) -> Path:
