@@ -142,8 +142,8 @@ def make_env_factory(cfg: DictConfig, routes: str):
             stitcher = make_stitcher_checkpoint(cfg, make_case(cfg), cfg.stitcher)
     return partial(make_driving_env, encoder, stitcher, cfg.preset.sac.context,
                    scenario=cfg.env.scenario, action=cfg.env.action, routes=routes,
-                   seed=cfg.env.seed, device=cfg.env.device), {"encoder": str(encoder),
-                                                                "stitcher": str(stitcher)}
+                   seed=cfg.env.seed, device=cfg.env.device), {
+        "encoder": str(encoder), "stitcher": None if stitcher is None else str(stitcher)}
 
 
 def default_downstream(cfg: DictConfig) -> Path:
@@ -184,7 +184,7 @@ def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
         model, _ = load_perception(make_perception(cfg, name))
         data = side_data(dataset, side, "test", model.config.sensor_keys)
         latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
-    if pipeline["stitcher"] != "None":
+    if pipeline["stitcher"] is not None:
         stitcher, _ = load_stitcher(pipeline["stitcher"])
         with torch.no_grad():
             latents["tested"] = stitcher(latents["tested"])
