@@ -28,10 +28,10 @@ lint: setup
 test: lint
 	$(BIN)/pytest
 
-# Main job on a small embedded default: a paired dataset, then the reference drivers' table.
+# Main job on a small embedded default: the experiment on cases 1 and 5 at the quick preset
+# (every stage trained here; prints Tables 1 and 2, writes runs/experiment/quick_discrete/).
 demo: setup
-	$(BIN)/python trainers/collect.py steps=400 out_dir=runs/demo/data
-	$(BIN)/python trainers/drive.py out_dir=runs/demo/drive
+	$(BIN)/python trainers/experiment.py preset=quick cases=[case1,case5]
 
 bench: setup
 	$(BIN)/python benchmarks/env_speed.py

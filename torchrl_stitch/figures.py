@@ -99,3 +99,20 @@ def learning_curve(path: str | Path, curve: Sequence[Mapping], title: str = "") 
     ax.set_title(title, fontsize=9)
     ax.legend()
     return save_figure(fig, path, dpi=100)
+
+
+def adaptation_curves(path: str | Path, curves: Mapping[str, Sequence[Mapping]],
+                      native_ds: float, title: str = "") -> Path:
+    """DS against environment steps of several training runs (native, retrain, finetune),
+    with the native stack's final DS and the 90 % line that counts as recovered."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for label, curve in curves.items():
+        ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label=label)
+    ax.axhline(native_ds, color="k", lw=0.8, label="native DS")
+    ax.axhline(0.9 * native_ds, color="k", lw=0.8, ls=":", label="90 % of native")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("DS (eval routes)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path, dpi=100)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from torchrl_stitch.data import collect_paired
+from torchrl_stitch.layout import dataset_dir
 from torchrl_stitch.models import PerceptionConfig
 
 
@@ -49,7 +50,7 @@ class DatasetSpec:
                 "pair_suite": self.suite_b, "pair_domain": self.rendering_b}
 
     def path(self, root: str | Path, preset: str) -> Path:
-        return Path(root) / f"{self.name}_{preset}"
+        return dataset_dir(root, self.name, preset)
 
     def ensure(self, root: str | Path, preset: str, steps: int, seed: int = 0) -> Path:
         """The dataset's folder, collected first (or resumed) if it is not complete."""

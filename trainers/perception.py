@@ -12,9 +12,12 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.registry import get_model
 from torchrl_stitch.reporting import make_logger
 from torchrl_stitch.training.perception import train_perception
+
+register_resolvers()
 
 
 @hydra.main(config_path="config", config_name="perception", version_base="1.3")

@@ -26,6 +26,7 @@ from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import EVAL_ROUTES
 from torchrl_stitch.figures import learning_curve
+from torchrl_stitch.layout import native_downstream_dir, register_resolvers, stitch_dir
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASE_DOMAIN, CASES, DATASETS, MODELS, get_model
@@ -59,15 +60,7 @@ MODES = ("train", "retrain", "finetune", "eval")
 TRANSFORMS = ("native", "direct", "stitched", "blind")
 
 
-def run_tag(transform: str, updated, stitcher: str) -> str:
-    """The part of a run folder's name that says what perceives: ``native``, ``direct_m6``,
-    ``stitched_m6_conv``, ``blind``."""
-    if transform in ("native", "blind"):
-        return transform
-    return f"{transform}_{updated}" + (f"_{stitcher}" if transform == "stitched" else "")
-
-
-OmegaConf.register_new_resolver("run_tag", run_tag, replace=True)
+register_resolvers()
 
 
 def check_cfg(cfg: DictConfig) -> None:
@@ -106,7 +99,7 @@ def make_case(cfg: DictConfig):
 
 def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
     p = cfg.preset
-    run_dir = Path(cfg.stitch_root) / f"{case.name}_{kind}_{p.name}"
+    run_dir = stitch_dir(cfg.stitch_root, case.name, kind, p.name)
     options = {"ridge": cfg.ridge} if kind in ("linear", "spatial_linear") else {}
     dataset = case.dataset.ensure(cfg.data_root, p.name, p.data.steps)
     return ensure_stitcher(case, kind, options, make_perception(cfg, case.source),
@@ -115,8 +108,9 @@ def make_stitcher_checkpoint(cfg: DictConfig, case, kind: str) -> Path:
 
 
 def make_blind_checkpoint(cfg: DictConfig) -> Path:
-    """A constant stitcher on the native latent: the perception-blind control."""
-    path = Path(cfg.stitch_root) / f"blind_{cfg.native}_{cfg.preset.name}" / "stitcher"
+    """A constant stitcher on the native latent (the perception-blind control), kept in the
+    blind run's folder."""
+    path = Path(cfg.run_dir) / "constant_stitcher"
     if not checkpoint_exists(path):
         spec = get_model(cfg.native)
         model, _ = load_perception(make_perception(cfg, cfg.native))
@@ -147,7 +141,8 @@ def make_env_factory(cfg: DictConfig, routes: str):
 
 
 def default_downstream(cfg: DictConfig) -> Path:
-    return Path(cfg.sac_root) / f"{cfg.native}_{cfg.preset.name}_train_native" / "downstream"
+    return native_downstream_dir(cfg.sac_root, cfg.native, cfg.preset.name,
+                                 cfg.env.action) / "downstream"
 
 
 def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
@@ -158,16 +153,22 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     if cfg.mode in ("train", "retrain"):
         config = DownstreamConfig(latent_shape=latent_shape, action=cfg.env.action,
                                   context=s.context, d_model=s.d_model, layers=s.layers)
-        return Downstream(config, env.action_spec, lr=s.lr, wm_lr=s.lr), {}
+        return Downstream(config, env.action_spec, lr=s.lr, wm_lr=s.lr,
+                          alpha_init=s.alpha_init), {}
     path = cfg.downstream or default_downstream(cfg)
     downstream, meta = load_downstream(path, env.action_spec, lr=s.lr, wm_lr=s.lr)
     check_latent_shape(downstream, env, f"the downstream at {path}")
     return downstream, meta
 
 
-def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
-    """The action discrepancy of the tested pipeline against the native one on paired test
-    states of the downstream's world (each encoder on its own suite's side)."""
+def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict,
+        native_downstream: Downstream | None) -> dict | None:
+    """The action discrepancy of the tested pipeline (its perception, ``downstream``) against
+    the native one (the native encoder, ``native_downstream``) on paired test states of the
+    downstream's world (each encoder on its own suite's side). ``None`` without a native
+    stack to compare with."""
+    if native_downstream is None:
+        return None
     tested = cfg.native if cfg.env.transform in ("native", "blind") else cfg.updated
     dataset_spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
     native_side = dataset_spec.side(MODELS[cfg.native].suite, CASE_DOMAIN)
@@ -189,10 +190,17 @@ def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict) -> dict | None:
         with torch.no_grad():
             latents["tested"] = stitcher(latents["tested"])
     actions = rows["action"].float()
-    native = policy_outputs(downstream, latents["native"], actions, starts)
+    native = policy_outputs(native_downstream, latents["native"], actions, starts)
     tested_out = policy_outputs(downstream, latents["tested"], actions, starts)
     return {**action_discrepancy(native, tested_out, downstream.config.action),
             "states": int(latents["native"].shape[0])}
+
+
+def mode_frames(cfg: DictConfig) -> int:
+    """The preset's interaction budget of a training mode."""
+    s = cfg.preset.sac
+    return {"train": s.total_frames, "retrain": s.retrain_frames,
+            "finetune": s.finetune_frames}[cfg.mode]
 
 
 def native_target_ds(cfg: DictConfig) -> float | None:
@@ -211,6 +219,11 @@ def main(cfg: DictConfig) -> None:
     train_env_factory, pipeline = make_env_factory(cfg, routes="train")
     eval_env = make_env_factory(cfg, routes="eval")[0]()
     downstream, loaded_meta = make_downstream(cfg, eval_env)
+    native_downstream = downstream  # what d_A compares against: the stack before any update
+    if cfg.mode in ("retrain", "finetune"):
+        path = cfg.downstream or default_downstream(cfg)
+        native_downstream = (load_downstream(path, eval_env.action_spec)[0]
+                             if checkpoint_exists(path) else None)
     logger = make_logger(cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}",
                          cfg.logger.project)
     s = cfg.preset.sac
@@ -218,7 +231,7 @@ def main(cfg: DictConfig) -> None:
     record = {"frames": 0, "curve": [], "frames_to_target": None}
     if cfg.mode != "eval":
         settings = TrainSettings(
-            total_frames=s.total_frames, frames_per_batch=s.frames_per_batch,
+            total_frames=mode_frames(cfg), frames_per_batch=s.frames_per_batch,
             init_random_frames=s.init_random_frames if cfg.mode != "finetune" else 0,
             batch_size=s.batch_size, updates_per_frame=s.updates_per_frame,
             eval_every_frames=s.eval_every_frames, eval_routes=s.eval_routes,
@@ -240,8 +253,10 @@ def main(cfg: DictConfig) -> None:
         "mode": cfg.mode, "transform": cfg.env.transform, "native": cfg.native,
         "updated": cfg.updated, "stitcher": cfg.stitcher if cfg.env.transform == "stitched"
         else None, "preset": cfg.preset.name, "perception": pipeline,
-        "driving": score, "d_A": d_a(cfg, downstream, pipeline),
-        "wall_time_s": time.perf_counter() - start, "peak_host_memory_gb": peak_host_memory_gb(),
+        "driving": score, "d_A": d_a(cfg, downstream, pipeline, native_downstream),
+        "wall_time_s": time.perf_counter() - start,
+        "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),
+        "peak_host_memory_gb": peak_host_memory_gb(),
         "peak_cuda_memory_gb": (torch.cuda.max_memory_allocated() / 2**30
                                 if torch.cuda.is_available() else None),
         "downstream_parameters": n_params, "parameters_updated": updated,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import make_logger, markdown_table
 from torchrl_stitch.training.perception import ensure_perception
@@ -24,6 +25,8 @@ def make_options(cfg: DictConfig) -> dict:
     if cfg.stitcher == "conv":
         return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
     return {}
+
+register_resolvers()
 
 
 @hydra.main(config_path="config", config_name="stitch", version_base="1.3")

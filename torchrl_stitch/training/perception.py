@@ -27,6 +27,7 @@ from torchrl_stitch.checkpoints import (
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import BEV_CLASSES
 from torchrl_stitch.figures import bev_comparison, detection_comparison
+from torchrl_stitch.layout import perception_dir
 from torchrl_stitch.metrics import mean_average_precision, miou_from_confusion
 from torchrl_stitch.metrics.perception import confusion_matrix
 from torchrl_stitch.models import (
@@ -245,7 +246,7 @@ def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch
 def ensure_perception(spec, data_root: str | Path, run_root: str | Path, preset: str,
                       steps: int, epochs: int, batch_size: int, lr: float, logger=None) -> Path:
     """The checkpoint of registry model ``spec`` for ``preset``, trained first if missing."""
-    run_dir = Path(run_root) / f"{spec.name}_{preset}"
+    run_dir = perception_dir(run_root, spec.name, preset)
     if not checkpoint_exists(run_dir / "model"):
         dataset = spec.dataset.ensure(data_root, preset, steps)
         train_perception(spec.config, spec.name, spec.seed, dataset, spec.side, run_dir,

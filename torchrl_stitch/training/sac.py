@@ -96,7 +96,8 @@ class Downstream:
     """M and C with their losses and optimisers."""
 
     def __init__(self, config: DownstreamConfig, action_spec, lr: float = 3e-4,
-                 wm_lr: float = 3e-4, gamma: float = 0.95, target_eps: float = 0.995):
+                 wm_lr: float = 3e-4, gamma: float = 0.95, target_eps: float = 0.995,
+                 alpha_init: float = 1.0):
         self.config = config
         self.world_model = make_world_model(config)
         self.actor, self.qvalue, self.acting_policy = make_sac_networks(
@@ -104,9 +105,10 @@ class Downstream:
         if config.action == "discrete":
             self.sac_loss = DiscreteSACLoss(self.actor, self.qvalue, action_space=action_spec,
                                             num_actions=config.action_size,
-                                            target_entropy_weight=0.3)
+                                            target_entropy_weight=0.3, alpha_init=alpha_init)
         else:
-            self.sac_loss = SACLoss(self.actor, self.qvalue, num_qvalue_nets=2)
+            self.sac_loss = SACLoss(self.actor, self.qvalue, num_qvalue_nets=2,
+                                    alpha_init=alpha_init)
         self.sac_loss.make_value_estimator(gamma=gamma)
         self.updater = SoftUpdate(self.sac_loss, eps=target_eps)
         self.wm_loss = WorldModelLoss(self.world_model, losses=["reward", "done", "latent"])

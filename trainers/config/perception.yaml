@@ -5,7 +5,7 @@ defaults:
 
 model: m1            # a registry model: m1 ... m9 (the paper's Table 3)
 data_root: runs/data # where the paired datasets live (collected here when missing)
-run_dir: runs/perception/${model}_${preset.name}  # checkpoint, metrics.json, samples.png
+run_dir: ${perception_dir:runs/perception,${model},${preset.name}}  # checkpoint, metrics.json, samples.png
 device: cpu          # training device
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none

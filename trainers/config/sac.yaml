@@ -18,7 +18,7 @@ data_root: runs/data
 perception_root: runs/perception
 stitch_root: runs/stitch
 sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>
-run_dir: ${sac_root}/${native}_${preset.name}_${mode}_${run_tag:${env.transform},${updated},${stitcher}}
+run_dir: ${sac_dir:${sac_root},${native},${preset.name},${mode},${env.transform},${updated},${stitcher},${env.action}}
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group

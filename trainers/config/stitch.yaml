@@ -17,7 +17,7 @@ conv:                # the conv stitcher (paper: 1x1 conv + BN, 1 epoch, batch 1
 seed: 0              # pair sampling and conv training
 data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
-run_dir: runs/stitch/${case}_${stitcher}_${preset.name}  # stitcher checkpoint and metrics.json
+run_dir: ${stitch_dir:runs/stitch,${case},${stitcher},${preset.name}}  # stitcher checkpoint and metrics.json
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group

@@ -7,16 +7,19 @@ perception:
   batch_size: 32
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 600  # environment steps of a train / retrain / finetune run
+  total_frames: 2000 # environment steps of the native train run
+  retrain_frames: 1000 # environment steps of a retrain run (from scratch, updated encoder)
+  finetune_frames: 500 # environment steps of a finetune run (from the native stack)
   init_random_frames: 200
   frames_per_batch: 50
   batch_size: 64
   updates_per_frame: 1.0
-  eval_every_frames: 300
+  eval_every_frames: 500
   eval_routes: 5     # routes of each evaluation during training
   final_eval_routes: 10  # routes of the final evaluation (eval has 25)
-  checkpoint_every_frames: 300
+  checkpoint_every_frames: 500
   context: 4         # steps of (latent, last action) the world model attends over
   d_model: 64
   layers: 1
   lr: 3.0e-4
+  alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)

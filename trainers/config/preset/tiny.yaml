@@ -7,7 +7,9 @@ perception:
   batch_size: 16
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 60   # environment steps of a train / retrain / finetune run
+  total_frames: 60  # environment steps of the native train run
+  retrain_frames: 60  # environment steps of a retrain run (from scratch, updated encoder)
+  finetune_frames: 60  # environment steps of a finetune run (from the native stack)
   init_random_frames: 20
   frames_per_batch: 10
   batch_size: 16
@@ -20,3 +22,4 @@ sac:                 # downstream (world model + SAC)
   d_model: 32
   layers: 1
   lr: 3.0e-4
+  alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)

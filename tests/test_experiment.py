@@ -1,0 +1,92 @@
+"""The experiment runner end to end on the tiny preset, and its cache."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchrl_stitch.experiment import NO_ACTION
+
+ROOT = Path(__file__).resolve().parents[1]
+# tiny datasets have fewer pairs than a latent has inputs: the closed forms need a ridge
+TINY = ["preset=tiny", "cases=[case1]", "extra_stitchers=[]", "ridge=1.0", "logger.backend=none"]
+
+
+def experiment(root, *overrides):
+    out = subprocess.run([sys.executable, str(ROOT / "trainers" / "experiment.py"), *TINY,
+                          f"root={root}", *overrides], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    report = root / "experiment" / "tiny_discrete"
+    return json.loads((report / "results.json").read_text()), report
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiment")
+    results, report = experiment(root)
+    return root, results, report
+
+
+def test_runner_fills_the_three_tables_from_real_runs(first_run):
+    root, results, report = first_run
+    case = results["cases"]["case1"]
+    assert list(case["driving"]) == ["no shift", NO_ACTION, "retrain", "finetune", "linear",
+                                     "conv"]
+    for method, row in case["driving"].items():
+        assert row["ds"]["n"] == 2 and 0.0 <= row["ds"]["mean"] <= 100.0, method
+        assert row["d_A"] is not None and row["d_A"] >= 0.0, method
+    assert case["driving"]["no shift"]["d_A"] == 0.0
+    # the rows are the stages' own measurements
+    evals = json.loads((root / "sac" / "m1_tiny_eval_stitched_m2_conv" / "metrics.json")
+                       .read_text())
+    assert case["driving"]["conv"]["ds"] == evals["driving"]["ds"]
+
+    efficiency = case["efficiency"]
+    assert efficiency["retrain"]["parameters_pct_of_downstream"] == 100.0
+    assert efficiency["retrain"]["interaction_steps"] == 60
+    assert efficiency["finetune"]["interaction_steps"] == 60
+    assert efficiency["retrain"]["runtime_s"] > 0 and efficiency["retrain"][
+        "runtime_s_pct_of_retrain"] == 100.0
+    for kind in ("linear", "conv"):
+        assert efficiency[kind]["interaction_steps"] == 0
+        assert 0 < efficiency[kind]["parameters_trained"]
+        assert efficiency[kind]["runtime_s_pct_of_retrain"] > 0
+    assert efficiency[NO_ACTION]["parameters_trained"] == 0
+
+    alignment = case["alignment"]
+    assert alignment["metric"] == "miou"
+    for key in ("source_native", "target_native", "direct", "linear", "conv"):
+        assert 0.0 <= alignment[key] <= 1.0, key
+    assert set(results["blind"]) == {"m1"}
+
+    text = (report / "REPORT.md").read_text()
+    for title in ("Table 1: driving", "Table 2: update efficiency", "Table 3: alignment"):
+        assert title in text
+    assert "preset `tiny`" in text.lower() and "torchrl 0.15" in text
+    for path in results["figures"].values():
+        assert (report / path).stat().st_size > 0
+    assert "case1: learning curves of retraining and fine-tuning" in results["figures"]
+
+
+def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
+    root, results, _ = first_run
+    assert all(s["status"] == "ran" for s in results["meta"]["stages"])
+
+    again, _ = experiment(root)
+    assert {s["status"] for s in again["meta"]["stages"]} == {"cached"}
+    assert again["cases"]["case1"]["driving"] == results["cases"]["case1"]["driving"]
+
+    changed, _ = experiment(root, "conv.lr=0.002")
+    ran = {s["name"] for s in changed["meta"]["stages"] if s["status"] == "ran"}
+    assert ran == {"stitch/case1/conv", "eval/case1/conv"}
+
+
+def test_bad_case_is_named(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "trainers" / "experiment.py"),
+                          "cases=[case9]", f"root={tmp_path}"], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode != 0
+    assert "unknown case 'case9'" in out.stderr

@@ -1,0 +1,118 @@
+"""Stage caching: a rerun does nothing, a change reruns its stage and what reads it."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchrl_stitch.stages import RECORD, Stage, StageFailed, order, run_stages, stage_key
+
+# a stand-in trainer: writes <out>/metrics.json holding its arguments, counts its runs
+TRAINER = """
+import json, sys
+from pathlib import Path
+args = dict(a.split("=", 1) for a in sys.argv[1:])
+if args.get("fail") == "true":
+    print("boom: bad input")
+    sys.exit(3)
+out = Path(args["out"])
+out.mkdir(parents=True, exist_ok=True)
+(out / "metrics.json").write_text(json.dumps(args))
+with open(args["counter"], "a") as f:
+    f.write(args["name"] + "\\n")
+"""
+
+
+@pytest.fixture
+def trainer(tmp_path):
+    path = tmp_path / "trainer.py"
+    path.write_text(TRAINER)
+    return path
+
+
+def make_stages(tmp_path, trainer, lr=0.1, fail=False):
+    counter = tmp_path / "runs.txt"
+
+    def stage(name, config, needs=()):
+        out = tmp_path / "out" / name
+        return Stage(name, trainer, {"name": name, **config}, out,
+                     paths={"out": out, "counter": counter}, needs=needs)
+
+    # listed out of order on purpose: the runner orders them by what they need
+    return [stage("fit", {"lr": lr, "fail": fail}, needs=["data"]),
+            stage("data", {"steps": 10}),
+            stage("eval", {"routes": 2}, needs=["fit", "data"]),
+            stage("other", {"routes": 3}, needs=["data"])]
+
+
+def runs(tmp_path):
+    path = tmp_path / "runs.txt"
+    return path.read_text().split() if path.exists() else []
+
+
+def test_second_run_does_no_work_and_a_change_reruns_only_its_stage(tmp_path, trainer):
+    first = run_stages(make_stages(tmp_path, trainer), tmp_path / "logs")
+    assert [o.name for o in first] == ["data", "fit", "eval", "other"]
+    assert all(o.status == "ran" for o in first)
+    assert runs(tmp_path) == ["data", "fit", "eval", "other"]
+
+    again = run_stages(make_stages(tmp_path, trainer), tmp_path / "logs")
+    assert all(o.status == "cached" for o in again)
+    assert runs(tmp_path) == ["data", "fit", "eval", "other"]  # nothing ran
+
+    changed = run_stages(make_stages(tmp_path, trainer, lr=0.2), tmp_path / "logs")
+    status = {o.name: o.status for o in changed}
+    assert status == {"data": "cached", "fit": "ran", "eval": "ran", "other": "cached"}
+    assert json.loads((tmp_path / "out" / "fit" / "metrics.json").read_text())["lr"] == "0.2"
+    # the stale output was moved aside, not deleted
+    stale = [p for p in (tmp_path / "out").iterdir() if p.name.startswith("fit.stale-")]
+    assert len(stale) == 1 and json.loads((stale[0] / "metrics.json").read_text())["lr"] == "0.1"
+
+
+def test_moving_the_outputs_keeps_the_keys(tmp_path, trainer):
+    stages = make_stages(tmp_path, trainer)
+    keys = {}
+    for s in order(stages):
+        keys[s.name] = stage_key(s, keys)
+    moved = [Stage(s.name, s.script, s.config, Path("/elsewhere") / s.name,
+                   paths={"out": "/elsewhere"}, needs=s.needs) for s in stages]
+    moved_keys = {}
+    for s in order(moved):
+        moved_keys[s.name] = stage_key(s, moved_keys)
+    assert moved_keys == keys
+
+
+def test_an_interrupted_stage_is_handed_back_to_its_trainer(tmp_path, trainer):
+    run_stages(make_stages(tmp_path, trainer), tmp_path / "logs")
+    (tmp_path / "out" / "eval" / RECORD).unlink()  # killed before its record was written
+    status = {o.name: o.status for o in run_stages(make_stages(tmp_path, trainer),
+                                                     tmp_path / "logs")}
+    assert status["eval"] == "ran" and status["fit"] == "cached"
+    assert not any(p.name.startswith("eval.stale") for p in (tmp_path / "out").iterdir())
+
+
+def test_a_failed_stage_names_itself_and_its_log(tmp_path, trainer):
+    with pytest.raises(StageFailed, match=r"stage fit failed \(exit code 3\); its log: .*fit\.log"
+                       r"(.|\n)*boom: bad input"):
+        run_stages(make_stages(tmp_path, trainer, fail=True), tmp_path / "logs")
+    assert runs(tmp_path) == ["data"]
+    assert not (tmp_path / "out" / "fit" / RECORD).exists()
+
+
+def test_order_rejects_cycles_and_unknown_stages(trainer, tmp_path):
+    a = Stage("a", trainer, {}, tmp_path / "a", needs=["b"])
+    b = Stage("b", trainer, {}, tmp_path / "b", needs=["a"])
+    with pytest.raises(ValueError, match="cycle"):
+        order([a, b])
+    with pytest.raises(ValueError, match="stage 'a' needs unknown stage 'b'"):
+        order([a])
+    with pytest.raises(ValueError, match="unique"):
+        order([b, b])
+
+
+def test_command_quotes_hydra_values(tmp_path):
+    stage = Stage("s", "t.py", {"cases": ["case1", "case5"], "x": None, "flag": True,
+                                "name": "a b"}, tmp_path)
+    assert stage.command() == [sys.executable, "t.py", "cases=[case1,case5]", "x=null",
+                               "flag=true", "name='a b'"]

@@ -1,0 +1,162 @@
+"""Stages of a long experiment, cached by a hash of their config and inputs.
+
+A :class:`Stage` is one trainer command (``python trainers/<script> key=value ...``) that writes
+one folder. When it succeeds, the runner writes ``stage.json`` into that folder: the stage's
+*key*, a hash of its script, its config overrides and the keys of the stages it reads. A
+rerun skips a stage whose folder holds the same key, resumes one that was interrupted (the
+trainers resume from their own checkpoints) and reruns one whose config or inputs changed,
+after moving the stale folder aside (nothing written is deleted).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from torchrl_stitch.reporting import write_json
+
+RECORD = "stage.json"
+"""The file in a stage's folder that says which key produced it."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    """Unique id, e.g. ``perception/m1`` (also names the stage's log)."""
+    script: str
+    """The trainer, a path to a Python script."""
+    config: Mapping[str, object]
+    """Hydra overrides that define what the stage computes (hashed into its key)."""
+    output: Path
+    """The folder the stage writes, where its record lives."""
+    paths: Mapping[str, object] = field(default_factory=dict)
+    """Overrides that only say where things are (passed, not hashed: moving ``runs/`` keeps
+    the cache valid)."""
+    needs: Sequence[str] = ()
+    """Names of the stages whose outputs this one reads."""
+
+    def command(self) -> list[str]:
+        overrides = {**self.config, **self.paths}
+        return [sys.executable, str(self.script), *(f"{k}={_override(v)}"
+                                                     for k, v in overrides.items())]
+
+
+def _override(value) -> str:
+    """A Hydra override value: ``null``, lists as ``[a,b]``, strings quoted when needed."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_override(v) for v in value) + "]"
+    text = str(value)
+    if isinstance(value, str) and any(c in text for c in " ,[]{}()=:'\"\\"):
+        return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+    return text
+
+
+def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
+    """The hash of what a stage computes: its script's name, config and inputs' keys."""
+    payload = {"script": Path(stage.script).name, "config": {k: _override(v) for k, v in
+                                                             sorted(stage.config.items())},
+               "needs": {name: upstream[name] for name in sorted(stage.needs)}}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def read_record(stage: Stage) -> dict | None:
+    path = Path(stage.output) / RECORD
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def order(stages: Sequence[Stage]) -> list[Stage]:
+    """``stages`` with every stage after the stages it needs (their order kept otherwise)."""
+    by_name = {s.name: s for s in stages}
+    if len(by_name) != len(stages):
+        raise ValueError("stage names must be unique")
+    done, ordered = set(), []
+
+    def visit(stage: Stage, chain: tuple[str, ...]) -> None:
+        if stage.name in done:
+            return
+        if stage.name in chain:
+            raise ValueError(f"stages depend on each other in a cycle: {' -> '.join(chain)}")
+        for need in stage.needs:
+            if need not in by_name:
+                raise ValueError(f"stage {stage.name!r} needs unknown stage {need!r}")
+            visit(by_name[need], (*chain, stage.name))
+        done.add(stage.name)
+        ordered.append(stage)
+
+    for stage in stages:
+        visit(stage, ())
+    return ordered
+
+
+class StageFailed(RuntimeError):
+    """A stage's command exited with an error; the message names the stage and its log."""
+
+
+@dataclass
+class Outcome:
+    name: str
+    key: str
+    status: str
+    """``ran`` (its trainer ran now) or ``cached`` (its record holds the same key)."""
+    seconds: float
+    output: str
+    log: str | None
+
+
+def run_stages(stages: Sequence[Stage], log_dir: str | Path,
+               env: Mapping[str, str] | None = None, progress=None) -> list[Outcome]:
+    """Run ``stages`` in dependency order, skipping those whose record holds their key; each
+    command's output goes to ``log_dir/<stage>.log``.
+
+    ``progress(stage, status)`` is called before (``running``) and after (``ran``,
+    ``cached``) each stage. Raises :class:`StageFailed` on the first failing stage."""
+    log_dir = Path(log_dir)
+    keys: dict[str, str] = {}
+    outcomes = []
+    for stage in order(stages):
+        key = keys[stage.name] = stage_key(stage, keys)
+        output = Path(stage.output)
+        record = read_record(stage)
+        if record is not None and record["key"] == key:
+            outcomes.append(Outcome(stage.name, key, "cached", 0.0, str(output), None))
+            if progress:
+                progress(stage, "cached")
+            continue
+        if record is not None:  # another config or other inputs made it: keep it, aside
+            stale = output.with_name(f"{output.name}.stale-{record['key']}")
+            while stale.exists():
+                stale = stale.with_name(stale.name + "+")
+            output.rename(stale)
+        if progress:
+            progress(stage, "running")
+        log = log_dir / (stage.name.replace("/", "__") + ".log")
+        log.parent.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with open(log, "a") as f:
+            f.write(f"$ {' '.join(stage.command())}\n")
+            f.flush()
+            rc = subprocess.call(stage.command(), stdout=f, stderr=subprocess.STDOUT,
+                                 env={**os.environ, **(env or {})})
+        seconds = time.perf_counter() - start
+        if rc != 0:
+            tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
+            raise StageFailed(f"stage {stage.name} failed (exit code {rc}); its log: {log}\n"
+                              f"{tail}")
+        write_json(output / RECORD, {"key": key, "stage": stage.name, "seconds": seconds,
+                                     "command": stage.command(), "needs": list(stage.needs)})
+        outcomes.append(Outcome(stage.name, key, "ran", seconds, str(output), str(log)))
+        if progress:
+            progress(stage, "ran")
+    return outcomes
+

@@ -1,0 +1,246 @@
+"""The experiment: does stitching keep a frozen driving stack working, and at what cost?
+
+    python trainers/experiment.py preset=quick cases=[case1,case5]        # make demo
+    python trainers/experiment.py preset=full cases=[case1,case5,case6]
+
+Runs every stage the cases need through the other trainers: collect the paired datasets, train
+the perception models, train the native downstream stack on each target, then per case drive
+with the updated encoder as is (no action), stitched (each stitcher), retrained and fine-tuned,
+and write ``results.json`` and ``REPORT.md`` (the paper's Tables 1-3, figures) to ``out_dir``.
+Stages are cached by a hash of their config and inputs (:mod:`torchrl_stitch.stages`): a rerun
+skips what is done, resumes what was interrupted and reruns what changed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import time
+from datetime import datetime, timezone
+from importlib.metadata import version
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from torchrl_stitch.experiment import (
+    NO_ACTION,
+    blind_stage,
+    build_results,
+    driving_table,
+    efficiency_table,
+    native_stage,
+    render_report,
+    stage_names,
+    stitch_stage,
+)
+from torchrl_stitch.figures import adaptation_curves
+from torchrl_stitch.layout import (
+    dataset_dir,
+    native_downstream_dir,
+    perception_dir,
+    register_resolvers,
+    sac_dir,
+    stitch_dir,
+)
+from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
+from torchrl_stitch.reporting import write_json
+from torchrl_stitch.stages import Stage, StageFailed, run_stages
+
+register_resolvers()
+TRAINERS = Path(__file__).resolve().parent
+VERSIONS = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "torchrl-stitch")
+
+
+def preset_overrides(cfg: DictConfig, *sections: str) -> dict:
+    """The preset's values for ``sections`` as overrides: every stage runs with exactly the
+    runner's preset (and hashes only the sections it uses)."""
+    out = {"preset": cfg.preset.name}
+    for section in sections:
+        for key, value in OmegaConf.to_container(cfg.preset[section]).items():
+            out[f"preset.{section}.{key}"] = value
+    return out
+
+
+def make_roots(cfg: DictConfig) -> dict:
+    root = Path(cfg.root)
+    return {"data_root": root / "data", "perception_root": root / "perception",
+            "stitch_root": root / "stitch", "sac_root": root / "sac"}
+
+
+def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
+    """Every stage the cases need, each naming the stages it reads."""
+    roots = make_roots(cfg)
+    preset = cfg.preset.name
+    logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
+    cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
+    models = dict.fromkeys(m for c in cases for m in (c.source, c.target))
+    datasets = dict.fromkeys([CASE_DOMAIN, *(MODELS[m].dataset.name for m in models)])
+    stages = [Stage(f"collect/{d}", TRAINERS / "collect.py",
+                    {"dataset": d, "steps": cfg.preset.data.steps, "env.seed": 0},
+                    dataset_dir(roots["data_root"], d, preset),
+                    paths={"out_dir": dataset_dir(roots["data_root"], d, preset), **logger})
+              for d in datasets]
+    for m in models:
+        stages.append(Stage(
+            f"perception/{m}", TRAINERS / "perception.py",
+            {"model": m, **preset_overrides(cfg, "data", "perception")},
+            perception_dir(roots["perception_root"], m, preset),
+            paths={"data_root": roots["data_root"], **logger,
+                   "run_dir": perception_dir(roots["perception_root"], m, preset)},
+            needs=[f"collect/{MODELS[m].dataset.name}"]))
+    for case in cases:
+        for kind in kinds:
+            options = {"ridge": cfg.ridge} if kind in ("linear", "spatial_linear") else {}
+            if kind == "conv":
+                options = {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
+            out = stitch_dir(roots["stitch_root"], case.name, kind, preset)
+            stages.append(Stage(
+                stitch_stage(case.name, kind), TRAINERS / "stitch.py",
+                {"case": case.name, "stitcher": kind, "seed": cfg.seed, **options,
+                 **preset_overrides(cfg, "data", "perception")}, out,
+                paths={"data_root": roots["data_root"],
+                       "perception_root": roots["perception_root"], "run_dir": out, **logger},
+                needs=[f"perception/{case.source}", f"perception/{case.target}",
+                       f"collect/{CASE_DOMAIN}"]))
+
+    def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=()):
+        out = sac_dir(roots["sac_root"], native, preset, mode, transform, updated, stitcher,
+                      cfg.action)
+        return Stage(name, TRAINERS / "sac.py", {
+            "mode": mode, "env.transform": transform, "native": native, "updated": updated,
+            "stitcher": stitcher, "env.seed": cfg.seed, "env.action": cfg.action,
+            **preset_overrides(cfg, "data", "perception", "sac")}, out,
+            paths={**roots, "run_dir": out, "collector.backend": cfg.collector.backend,
+                   "collector.workers": cfg.collector.workers, **logger},
+            needs=[f"collect/{CASE_DOMAIN}", *needs])
+
+    targets = dict.fromkeys(get_case(c).target for c in driven)
+    for t in targets:
+        stages.append(downstream(native_stage(t), "train", "native", t,
+                                 needs=[f"perception/{t}"]))
+        if cfg.blind:
+            stages.append(downstream(blind_stage(t), "eval", "blind", t,
+                                     needs=[native_stage(t)]))
+    for name in driven:
+        case = get_case(name)
+        s, t = case.source, case.target
+        names = stage_names(name, kinds, cfg.baselines)
+        native = [native_stage(t), f"perception/{s}"]
+        stages.append(downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native))
+        for kind in kinds:
+            stages.append(downstream(names[kind], "eval", "stitched", t, s, kind,
+                                     needs=[*native, stitch_stage(name, kind)]))
+        for mode in cfg.baselines:
+            stages.append(downstream(names[mode], mode, "direct", t, s, needs=native))
+    return stages
+
+
+def check_cfg(cfg: DictConfig) -> None:
+    for name in [*cfg.cases, *(cfg.alignment_cases or [])]:
+        get_case(name)
+    if not cfg.stitchers:
+        raise ValueError("stitchers must name at least one stitcher (e.g. [linear, conv])")
+    unknown = set(cfg.baselines) - {"retrain", "finetune"}
+    if unknown:
+        raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
+
+
+def copy_figures(cfg: DictConfig, results: dict, stages: dict, out: Path) -> dict:
+    """The run's figures, copied into ``out/figures`` (label -> relative path)."""
+    figures_dir = out / "figures"
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    figures = {}
+    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
+
+    def take(label, src: Path, name: str):
+        if src.exists():
+            shutil.copyfile(src, figures_dir / name)
+            figures[label] = f"figures/{name}"
+
+    for case, entry in results["cases"].items():
+        fitted = stages[stitch_stage(case, kinds[0])].output
+        take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
+        take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
+        for kind in kinds:
+            take(f"{case}: decoded BEV / detections, {kind}",
+                 stages[stitch_stage(case, kind)].output / "comparison.png",
+                 f"{case}_{kind}_comparison.png")
+        if "driving" in entry:
+            names = stage_names(case, kinds, cfg.baselines)
+            curves = {mode: json.loads((stages[names[mode]].output / "metrics.json")
+                                       .read_text())["learning_curve"]
+                      for mode in cfg.baselines}
+            native = results["native"][entry["target"]]
+            if curves:
+                name = f"{case}_adaptation.png"
+                adaptation_curves(figures_dir / name, {"native": native["learning_curve"],
+                                                       **curves}, native["ds"]["mean"],
+                                  title=f"{case}: retraining and fine-tuning")
+                figures[f"{case}: learning curves of retraining and fine-tuning"] = \
+                    f"figures/{name}"
+    return figures
+
+
+def machine() -> str:
+    return f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} " \
+           f"{platform.release()}, Python {platform.python_version()}"
+
+
+@hydra.main(config_path="config", config_name="experiment", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    check_cfg(cfg)
+    start = time.perf_counter()
+    driven = list(cfg.cases)
+    aligned = list(cfg.alignment_cases or driven)
+    out = Path(cfg.out_dir)
+    stages = make_stages(cfg, driven, aligned)
+    bar = tqdm(total=len(stages), desc="experiment", unit="stage")
+
+    def progress(stage, status):
+        if status == "running":
+            bar.set_postfix_str(stage.name)
+            return
+        bar.update(1)
+        bar.write(f"{stage.name}: {status}")
+
+    try:
+        outcomes = run_stages(stages, out / "logs", progress=progress)
+    except StageFailed as error:
+        bar.close()
+        raise SystemExit(str(error)) from None
+    bar.close()
+    by_name = {s.name: s for s in stages}
+    metrics = {s.name: json.loads((s.output / "metrics.json").read_text())
+               for s in stages if (s.output / "metrics.json").exists()}
+    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
+    results = build_results(metrics, driven, aligned, kinds, list(cfg.baselines), cfg.blind)
+    meta = {
+        "preset": cfg.preset.name, "cases": driven, "alignment_cases": aligned,
+        "seed": cfg.seed, "machine": machine(), "wall_time_s": time.perf_counter() - start,
+        "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "versions": {p: version(p) for p in VERSIONS},
+        "stages_ran": sum(o.status == "ran" for o in outcomes),
+        "stages_cached": sum(o.status == "cached" for o in outcomes),
+        "stages": [vars(o) for o in outcomes],
+        "action": cfg.action,
+        "native_runs": {t: str(native_downstream_dir(make_roots(cfg)["sac_root"], t,
+                                                     cfg.preset.name, cfg.action))
+                        for t in results["native"]},
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    figures = copy_figures(cfg, results, by_name, out)
+    write_json(out / "results.json", {"meta": meta, **results, "figures": figures})
+    (out / "REPORT.md").write_text(render_report(results, kinds, figures, meta))
+    print("\nTable 1: driving\n\n" + driving_table(results))
+    print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
+    print(f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached; "
+          f"{meta['wall_time_s'] / 60:.1f} min -> {out / 'REPORT.md'}")
+
+
+if __name__ == "__main__":
+    main()
