@@ -202,7 +202,10 @@ def render_report(results: Mapping, stitchers: Sequence[str], figures: Mapping[s
         "paired test states.", "", driving_table(results), "",
         "## Table 2: update efficiency", "",
         "Runtime is the training time of retrain / finetune and the fitting time of a "
-        "stitcher, on this machine.", "", efficiency_table(results), "",
+        "stitcher, on this machine. Steps to 90 % native DS: the first evaluation during "
+        "training (on the first `eval_routes` routes) at or above 90 % of the native stack's "
+        "final DS; for a method without interaction, 0 if its final DS reaches that line.", "",
+        efficiency_table(results), "",
         "## Table 3: alignment (target decoder on the test split)", "",
         alignment_table(results, stitchers), "", "## Figures", "",
     ]
