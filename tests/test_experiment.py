@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_stitch.experiment import NO_ACTION
+from torchrl_stitch.experiment import NO_ACTION, alignment_table, build_results
 
 ROOT = Path(__file__).resolve().parents[1]
 # tiny datasets have fewer pairs than a latent has inputs: the closed forms need a ridge
@@ -90,3 +90,17 @@ def test_bad_case_is_named(tmp_path):
                          cwd=ROOT)
     assert out.returncode != 0
     assert "unknown case 'case9'" in out.stderr
+
+
+def test_alignment_only_case_reports_stitchers_that_do_not_apply():
+    fit = {"decoder_metric": "map50", "alignment_table": {
+        "source_native": 0.05, "target_native": 0.5, "direct": 0.0, "stitched": 0.3},
+        "alignment": {"cka_source_target": 0.8, "cka_stitched": 0.9}}
+    results = build_results({"stitch/case7/conv": fit}, driven=[], aligned=["case7"],
+                            stitchers={"case7": ["conv"]},
+                            not_applicable={"case7": {"linear": "too large"}}, baselines=[],
+                            blind=False)
+    case = results["cases"]["case7"]
+    assert "driving" not in case and case["not_applicable"] == {"linear": "too large"}
+    row = alignment_table(results, ["linear", "conv"]).splitlines()[-1]
+    assert row.split(" | ")[4:9] == ["0.050", "0.500", "0.000", "n/a", "0.300"]

@@ -13,6 +13,7 @@ from torchrl_stitch.stitching import (
     LinearStitcher,
     load_stitcher,
     make_stitcher,
+    not_applicable,
     save_stitcher,
 )
 
@@ -133,3 +134,17 @@ def test_bad_inputs():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         LinearStitcher(SHAPE, SHAPE).fit(latents(64), latents(64))  # no warning when determined
+
+
+def test_dense_stitchers_do_not_apply_to_detection_maps():
+    bev, detection = (32, 4, 4), (32, 16, 16)
+    for kind in STITCHERS:
+        assert not_applicable(kind, bev, bev) is None, kind
+    for kind in ("linear", "procrustes"):
+        assert "8192 -> 8192 latent values exceed the 4096" in not_applicable(
+            kind, detection, detection)
+    for kind in ("spatial_linear", "conv", "direct"):
+        assert not_applicable(kind, detection, detection) is None, kind
+    assert "equal size" in not_applicable("procrustes", (32, 4, 4), (16, 4, 4))
+    with pytest.raises(ValueError, match="unknown stitcher 'affine'"):
+        not_applicable("affine", bev, bev)

@@ -46,20 +46,24 @@ def _driving(metrics: Mapping) -> dict:
 
 
 def build_results(metrics: Mapping[str, Mapping], driven: Sequence[str],
-                  aligned: Sequence[str], stitchers: Sequence[str], baselines: Sequence[str],
+                  aligned: Sequence[str], stitchers: Mapping[str, Sequence[str]],
+                  not_applicable: Mapping[str, Mapping[str, str]], baselines: Sequence[str],
                   blind: bool) -> dict:
-    """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``)."""
+    """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``);
+    ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why the others
+    were not."""
     cases = {}
-    for name in dict.fromkeys([*driven, *aligned]):
-        case = CASES[name]
+    for name in (c for c in CASES if c in {*driven, *aligned}):
+        case, kinds = CASES[name], stitchers[name]
         entry = {"factor": case.factor, "source": case.source, "target": case.target,
-                 "alignment": _alignment(metrics, name, stitchers)}
+                 "alignment": _alignment(metrics, name, kinds),
+                 "not_applicable": dict(not_applicable.get(name, {}))}
         if name in driven:
-            methods = stage_names(name, stitchers, baselines)
+            methods = stage_names(name, kinds, baselines)
             entry["driving"] = {m: _driving(metrics[s]) for m, s in methods.items()}
-            entry["efficiency"] = _efficiency(metrics, name, methods, stitchers)
+            entry["efficiency"] = _efficiency(metrics, name, methods, kinds)
             native_ds = entry["driving"]["no shift"]["ds"]["mean"]
-            for method in (NO_ACTION, *stitchers):  # no interaction: recovered or not at all
+            for method in (NO_ACTION, *kinds):  # no interaction: recovered or not at all
                 recovered = entry["driving"][method]["ds"]["mean"] >= 0.9 * native_ds
                 entry["efficiency"][method]["steps_to_90pct_native"] = 0 if recovered else None
         cases[name] = entry
@@ -169,8 +173,9 @@ def alignment_table(results: Mapping, stitchers: Sequence[str]) -> str:
     for name, case in results["cases"].items():
         a = case["alignment"]
         rows.append([name, case["factor"], f"{case['source']} -> {case['target']}",
-                     a["metric"], *(_fmt(a[k], 3) for k in ("source_native", "target_native",
-                                                            "direct", *stitchers)),
+                     a["metric"], *(_fmt(a[k], 3) if k in a else "n/a"
+                                    for k in ("source_native", "target_native", "direct",
+                                              *stitchers)),
                      _fmt(a["cka_raw"], 3)])
     return markdown_table(["case", "factor", "update", "metric", "source native",
                            "target native", "direct", *stitchers, "CKA raw"], rows)
@@ -207,7 +212,10 @@ def render_report(results: Mapping, stitchers: Sequence[str], figures: Mapping[s
         "final DS; for a method without interaction, 0 if its final DS reaches that line.", "",
         efficiency_table(results), "",
         "## Table 3: alignment (target decoder on the test split)", "",
-        alignment_table(results, stitchers), "", "## Figures", "",
+        alignment_table(results, stitchers), "",
     ]
+    lines += [f"n/a: {kind} for {name}: {reason}." for name, case in results["cases"].items()
+              for kind, reason in case["not_applicable"].items()]
+    lines += ["", "## Figures", ""]
     lines += [f"- [{label}]({path})" for label, path in figures.items()]
     return "\n".join(lines) + "\n"

@@ -49,6 +49,7 @@ from torchrl_stitch.layout import (
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
+from torchrl_stitch.stitching import not_applicable
 
 register_resolvers()
 TRAINERS = Path(__file__).resolve().parent
@@ -71,12 +72,25 @@ def make_roots(cfg: DictConfig) -> dict:
             "stitch_root": root / "stitch", "sac_root": root / "sac"}
 
 
+def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str]]:
+    """The configured stitchers that apply to ``case``, and why the others do not."""
+    spec = get_case(case)
+    shapes = [MODELS[m].config.latent_shape for m in (spec.source, spec.target)]
+    kinds, skipped = [], {}
+    for kind in [*cfg.stitchers, *cfg.extra_stitchers]:
+        reason = not_applicable(kind, *shapes)
+        if reason is None:
+            kinds.append(kind)
+        else:
+            skipped[kind] = reason
+    return kinds, skipped
+
+
 def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
     """Every stage the cases need, each naming the stages it reads."""
     roots = make_roots(cfg)
     preset = cfg.preset.name
     logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
-    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
     models = dict.fromkeys(m for c in cases for m in (c.source, c.target))
     datasets = dict.fromkeys([CASE_DOMAIN, *(MODELS[m].dataset.name for m in models)])
@@ -94,7 +108,7 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
                    "run_dir": perception_dir(roots["perception_root"], m, preset)},
             needs=[f"collect/{MODELS[m].dataset.name}"]))
     for case in cases:
-        for kind in kinds:
+        for kind in case_stitchers(cfg, case.name)[0]:
             options = {"ridge": cfg.ridge} if kind in ("linear", "spatial_linear") else {}
             if kind == "conv":
                 options = {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
@@ -129,6 +143,7 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     for name in driven:
         case = get_case(name)
         s, t = case.source, case.target
+        kinds = case_stitchers(cfg, name)[0]
         names = stage_names(name, kinds, cfg.baselines)
         native = [native_stage(t), f"perception/{s}"]
         stages.append(downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native))
@@ -142,7 +157,9 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
 
 def check_cfg(cfg: DictConfig) -> None:
     for name in [*cfg.cases, *(cfg.alignment_cases or [])]:
-        get_case(name)
+        kinds, skipped = case_stitchers(cfg, name)
+        if not kinds:
+            raise ValueError(f"no configured stitcher applies to {name}: {skipped}")
     if not cfg.stitchers:
         raise ValueError("stitchers must name at least one stitcher (e.g. [linear, conv])")
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
@@ -155,7 +172,6 @@ def copy_figures(cfg: DictConfig, results: dict, stages: dict, out: Path) -> dic
     figures_dir = out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
-    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
 
     def take(label, src: Path, name: str):
         if src.exists():
@@ -163,6 +179,7 @@ def copy_figures(cfg: DictConfig, results: dict, stages: dict, out: Path) -> dic
             figures[label] = f"figures/{name}"
 
     for case, entry in results["cases"].items():
+        kinds = case_stitchers(cfg, case)[0]
         fitted = stages[stitch_stage(case, kinds[0])].output
         take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
         take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
@@ -218,7 +235,10 @@ def main(cfg: DictConfig) -> None:
     metrics = {s.name: json.loads((s.output / "metrics.json").read_text())
                for s in stages if (s.output / "metrics.json").exists()}
     kinds = [*cfg.stitchers, *cfg.extra_stitchers]
-    results = build_results(metrics, driven, aligned, kinds, list(cfg.baselines), cfg.blind)
+    applicable = {c: case_stitchers(cfg, c) for c in dict.fromkeys([*driven, *aligned])}
+    results = build_results(metrics, driven, aligned, {c: a[0] for c, a in applicable.items()},
+                            {c: a[1] for c, a in applicable.items() if a[1]},
+                            list(cfg.baselines), cfg.blind)
     meta = {
         "preset": cfg.preset.name, "cases": driven, "alignment_cases": aligned,
         "seed": cfg.seed, "machine": machine(), "wall_time_s": time.perf_counter() - start,

@@ -11,6 +11,7 @@ from .stitchers import (
     Stitcher,
     load_stitcher,
     make_stitcher,
+    not_applicable,
     save_stitcher,
 )
 
@@ -25,5 +26,6 @@ __all__ = [
     "Stitcher",
     "load_stitcher",
     "make_stitcher",
+    "not_applicable",
     "save_stitcher",
 ]

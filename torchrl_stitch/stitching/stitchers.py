@@ -20,6 +20,10 @@ from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
 from . import functional as F
 
 KIND = "stitcher"
+DENSE_MAX_VALUES = 4096
+"""Largest latent (values per sample) a dense map (``linear``, ``procrustes``) is fitted on: the
+paper's linear stitcher does not apply to the 32x16x16 detection maps (a 67M-entry matrix
+from 2,048 pairs), where the position-shared maps do."""
 
 
 class Stitcher(nn.Module):
@@ -310,6 +314,20 @@ STITCHERS: dict[str, type[Stitcher]] = {
                 SpatialLinearStitcher, ConvStitcher)
 }
 """Stitcher classes by kind."""
+
+
+def not_applicable(kind: str, source_shape, target_shape) -> str | None:
+    """Why a ``kind`` stitcher does not apply between these latent shapes (``None`` if it
+    does)."""
+    if kind not in STITCHERS:
+        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
+    n, k = _numel(source_shape), _numel(target_shape)
+    if kind in ("linear", "procrustes") and max(n, k) > DENSE_MAX_VALUES:
+        return (f"{kind} is a dense map: {n} -> {k} latent values exceed the "
+                f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)")
+    if kind == "procrustes" and n != k:
+        return f"procrustes needs latents of equal size, got {n} and {k} values"
+    return None
 
 
 def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:

@@ -7,6 +7,7 @@ cases: [case1, case5]  # the perception updates driven in closed loop (case1 ...
 alignment_cases: null  # cases whose alignment row (Table 3) is also measured, without driving
                        # (null: the driven cases; e.g. [case1,case2,case3,case4,case5,case6,case7])
 stitchers: [linear, conv]  # the paper's stitchers: fitted, aligned and driven for every case
+                     # (n/a where one does not apply: linear on case7's detection maps)
 extra_stitchers: [spatial_linear]  # more stitchers, measured the same way (procrustes, ...)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
