@@ -9,7 +9,7 @@ perception:
 sac:                 # downstream (world model + SAC)
   total_frames: 12000  # environment steps of the native train run
   retrain_frames: 12000  # environment steps of a retrain run (from scratch, updated encoder)
-  finetune_frames: 6000 # environment steps of a finetune run (from the native stack)
+  finetune_frames: 6000  # environment steps of a finetune run (from the native stack)
   init_random_frames: 1000
   frames_per_batch: 50
   batch_size: 128

@@ -7,9 +7,9 @@ perception:
   batch_size: 32
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 2000 # environment steps of the native train run
-  retrain_frames: 1000 # environment steps of a retrain run (from scratch, updated encoder)
-  finetune_frames: 500 # environment steps of a finetune run (from the native stack)
+  total_frames: 2000  # environment steps of the native train run
+  retrain_frames: 1000  # environment steps of a retrain run (from scratch, updated encoder)
+  finetune_frames: 500  # environment steps of a finetune run (from the native stack)
   init_random_frames: 200
   frames_per_batch: 50
   batch_size: 64
