@@ -18,7 +18,7 @@ def perception_dir(root: str | Path, model: str, preset: str) -> Path:
 
 
 def stitch_dir(root: str | Path, case: str, kind: str, preset: str) -> Path:
-    """A ``kind`` stitcher fitted for ``case`` (``blind_<model>`` for the blind control)."""
+    """A ``kind`` stitcher fitted for ``case``."""
     return Path(root) / f"{case}_{kind}_{preset}"
 
 

@@ -3,16 +3,16 @@
 A :class:`Stage` is one trainer command (``python trainers/<script> key=value ...``) that writes
 one folder. When it succeeds, the runner writes ``stage.json`` into that folder: the stage's
 *key*, a hash of its script, its config overrides and the keys of the stages it reads. A
-rerun skips a stage whose folder holds the same key, resumes one that was interrupted (the
-trainers resume from their own checkpoints) and reruns one whose config or inputs changed,
-after moving the stale folder aside (nothing written is deleted).
+rerun skips a stage whose folder holds the same key; a folder without a record (a stage
+interrupted, or a trainer run by hand) is handed to the trainer, which resumes from its own
+checkpoints; a stage whose config or inputs changed reruns after its stale folder is moved
+aside (nothing written is deleted).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -30,7 +30,7 @@ RECORD = "stage.json"
 class Stage:
     name: str
     """Unique id, e.g. ``perception/m1`` (also names the stage's log)."""
-    script: str
+    script: str | Path
     """The trainer, a path to a Python script."""
     config: Mapping[str, object]
     """Hydra overrides that define what the stage computes (hashed into its key)."""
@@ -114,8 +114,7 @@ class Outcome:
     log: str | None
 
 
-def run_stages(stages: Sequence[Stage], log_dir: str | Path,
-               env: Mapping[str, str] | None = None, progress=None) -> list[Outcome]:
+def run_stages(stages: Sequence[Stage], log_dir: str | Path, progress=None) -> list[Outcome]:
     """Run ``stages`` in dependency order, skipping those whose record holds their key; each
     command's output goes to ``log_dir/<stage>.log``.
 
@@ -146,8 +145,7 @@ def run_stages(stages: Sequence[Stage], log_dir: str | Path,
         with open(log, "a") as f:
             f.write(f"$ {' '.join(stage.command())}\n")
             f.flush()
-            rc = subprocess.call(stage.command(), stdout=f, stderr=subprocess.STDOUT,
-                                 env={**os.environ, **(env or {})})
+            rc = subprocess.call(stage.command(), stdout=f, stderr=subprocess.STDOUT)
         seconds = time.perf_counter() - start
         if rc != 0:
             tail = "".join(log.read_text().splitlines(keepends=True)[-15:])

@@ -167,7 +167,7 @@ def check_cfg(cfg: DictConfig) -> None:
         raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
 
 
-def copy_figures(cfg: DictConfig, results: dict, stages: dict, out: Path) -> dict:
+def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
     """The run's figures, copied into ``out/figures`` (label -> relative path)."""
     figures_dir = out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)
@@ -189,9 +189,7 @@ def copy_figures(cfg: DictConfig, results: dict, stages: dict, out: Path) -> dic
                  f"{case}_{kind}_comparison.png")
         if "driving" in entry:
             names = stage_names(case, kinds, cfg.baselines)
-            curves = {mode: json.loads((stages[names[mode]].output / "metrics.json")
-                                       .read_text())["learning_curve"]
-                      for mode in cfg.baselines}
+            curves = {mode: metrics[names[mode]]["learning_curve"] for mode in cfg.baselines}
             native = results["native"][entry["target"]]
             if curves:
                 name = f"{case}_adaptation.png"
@@ -253,7 +251,7 @@ def main(cfg: DictConfig) -> None:
                         for t in results["native"]},
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
-    figures = copy_figures(cfg, results, by_name, out)
+    figures = copy_figures(cfg, results, metrics, by_name, out)
     write_json(out / "results.json", {"meta": meta, **results, "figures": figures})
     (out / "REPORT.md").write_text(render_report(results, kinds, figures, meta))
     print("\nTable 1: driving\n\n" + driving_table(results))

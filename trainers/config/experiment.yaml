@@ -1,6 +1,7 @@
 # python trainers/experiment.py preset=quick cases=[case1,case5]
 defaults:
   - preset: quick
+  - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
   - _self_
 
 cases: [case1, case5]  # the perception updates driven in closed loop (case1 ... case7)
@@ -13,13 +14,6 @@ baselines: [retrain, finetune]  # downstream adaptations compared against (Table
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
 ridge: 0.0           # ridge term of linear / spatial_linear stitchers
-conv:                # the conv stitcher (paper: 1x1 conv + BN, 1 epoch, batch 16, lr 1e-3)
-  depth: 1           # 1: conv + BN; 2: conv + BN + ReLU + conv + BN
-  epochs: 1
-  batch_size: 16
-  lr: 1.0e-3
-  align_weight: 1.0  # lambda: weight of the feature-alignment MSE to the target latent
-  init: closed_form  # closed_form (start from the spatial-linear solution) | identity
 seed: 0              # env seed of every downstream run, and the stitchers' pair sampling
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
