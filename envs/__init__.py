@@ -4,7 +4,15 @@ Installed as ``torchrl_stitch.envs``. Nothing here knows about perception models
 """
 
 from .domains import DOMAINS, Domain, Palette, Rendering, World, get_domain
-from .driving_env import ACTIONS, EGO_DRIVERS, INFO_DTYPES, DrivingEnv, make_env
+from .driving_env import (
+    ACTIONS,
+    EGO_DRIVERS,
+    INFO_DTYPES,
+    ROUTE_KEY,
+    DrivingEnv,
+    make_env,
+    route_state,
+)
 from .raster import BEV_CLASSES
 from .scenarios import (
     EVAL_ROUTES,
@@ -28,6 +36,7 @@ __all__ = [
     "INFO_DTYPES",
     "MODALITIES",
     "ROUTES",
+    "ROUTE_KEY",
     "SCENARIOS",
     "SUITES",
     "TRAIN_ROUTE_LIMIT",
@@ -45,5 +54,6 @@ __all__ = [
     "get_scenario",
     "get_suite",
     "make_env",
+    "route_state",
     "train_routes",
 ]

@@ -8,6 +8,8 @@ Output keys (single view)::
     ("labels", "boxes")      float32 (K, 7) ``BOX_FIELDS`` in the ego frame
     ("labels", "boxes_mask") bool (K,)
     ("info", ...)            route bookkeeping: route_seed, progress, collision, offroad, ...
+    ("privileged", ...)      the true kinematics of the ego and its nearest cars, if
+                             ``privileged`` (see :mod:`~torchrl_stitch.envs.privileged`)
 
 With a pair (``pair_suite`` and/or ``pair_domain``) the same simulator state is rendered twice,
 under ``("pair", "a", ...)`` (this env's suite and domain) and ``("pair", "b", ...)`` (the pair's),
@@ -17,13 +19,19 @@ Reward (for learning, documented so that SAC neither spins nor stops):
 ``10 * (metres of route progress this step) / route_length`` - 5 on a collision - 5 on leaving
 the road. A whole route is worth 10; standing still earns nothing; both infractions end the route.
 
-Reset input: an optional ``"route_seed"`` entry (int) picks the route (drop it from the
-tensordict before a long rollout, or every auto-reset replays that route); otherwise
-``routes="train"`` draws a fresh training route from the env's seed and ``routes="eval"`` cycles
-through :data:`EVAL_ROUTES` in order.
+Choosing the route: TorchRL's deterministic reset. The route being driven,
+``("info", "route_seed")`` (:data:`ROUTE_KEY`), is the env's state (in ``state_spec`` as well as
+in ``observation_spec``), so ``env.reset(route_state(r), set_state=True)`` drives route ``r``
+through any stack of transforms (``TransformedEnv`` forwards state entries to the base env) and
+in ``SerialEnv`` / ``ParallelEnv``. Without ``set_state=True``, and on every auto-reset of a
+rollout or a collector, the entry is ignored, as TorchRL specifies: ``routes="train"`` draws a
+fresh training route from the env's seed and ``routes="eval"`` cycles through
+:data:`EVAL_ROUTES` in order.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -34,6 +42,7 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
 from .domains import get_domain
+from .privileged import privileged_spec, privileged_state
 from .raster import RoadRaster
 from .scenarios import EVAL_ROUTES, ROUTES, TRAIN_ROUTE_LIMIT, get_scenario, make_simulator
 from .sensors import LabelConfig, Scene, View
@@ -62,6 +71,9 @@ EXPERT_IDM = {
 TRAFFIC_RADIUS_M = 50.0
 """Other vehicles this close count as the ego's surrounding traffic (minimum-speed metric)."""
 
+ROUTE_KEY = ("info", "route_seed")
+"""The route being driven: an observation, and the state a deterministic reset sets."""
+
 INFO_DTYPES = {
     "route_seed": torch.int64,
     "progress_m": torch.float32,
@@ -74,6 +86,13 @@ INFO_DTYPES = {
     "route_complete": torch.bool,
 }
 """The ``("info", ...)`` entries of every step: route bookkeeping for the driving score."""
+
+
+def route_state(route_seed: int | Sequence[int]) -> TensorDict:
+    """The reset input that picks a route (a list of seeds for a batched env):
+    ``env.reset(route_state(r), set_state=True)``."""
+    seed = torch.as_tensor(route_seed, dtype=torch.int64)
+    return TensorDict({ROUTE_KEY: seed}, batch_size=seed.shape)
 
 
 def _check(name: str, value, valid) -> None:
@@ -94,6 +113,7 @@ class DrivingEnv(EnvBase):
         seed: seeds the route draws (and the order of eval routes).
         pair_suite / pair_domain / pair_modality: render a second side ``b`` of every state.
         labels: a :class:`LabelConfig`, ``True`` for the default one, ``False`` for none.
+        privileged: also emit the true state (``("privileged", "ego" | "vehicles")``).
         ego: who drives (see :data:`EGO_DRIVERS`); ``cruise_speed`` for ``ego="cruise"``.
         expert_noise: in [0, 1], for ``ego="idm"``: each route draws a less ideal expert (lower
             desired speed, other time gap, some politeness), a behaviour policy for datasets.
@@ -101,6 +121,7 @@ class DrivingEnv(EnvBase):
     """
 
     batch_locked = True
+    _supports_set_state = True  # reset(route_state(r), set_state=True) drives route r
 
     def __init__(
         self,
@@ -115,6 +136,7 @@ class DrivingEnv(EnvBase):
         pair_domain: str | None = None,
         pair_modality: str | None = None,
         labels: LabelConfig | bool = True,
+        privileged: bool = False,
         ego: str = "agent",
         cruise_speed: float = 20.0,
         expert_noise: float = 0.0,
@@ -133,6 +155,7 @@ class DrivingEnv(EnvBase):
         label_cfg = LabelConfig() if labels is True else (labels or None)
         super().__init__(device=device, batch_size=())
         self.action_kind, self.routes, self.ego_driver = action, routes, ego
+        self.privileged = bool(privileged)
         self.cruise_speed, self.expert_noise = float(cruise_speed), float(expert_noise)
         self._sim = make_simulator(self.scenario, self.domain.world, action)
         self._road_raster: RoadRaster | None = None
@@ -163,6 +186,8 @@ class DrivingEnv(EnvBase):
             obs = Composite(pair=Composite({k: v.spec() for k, v in self._views.items()}))
         else:
             obs = self._views["a"].spec()
+        if self.privileged:
+            obs["privileged"] = privileged_spec()
         obs["info"] = Composite(
             {
                 k: Categorical(2, shape=(), dtype=dt) if dt == torch.bool
@@ -175,6 +200,8 @@ class DrivingEnv(EnvBase):
             self.action_spec = OneHot(5, device=self.device)
         else:
             self.action_spec = Bounded(-1.0, 1.0, shape=(2,), device=self.device)
+        self.state_spec = Composite(
+            info=Composite(route_seed=Unbounded(shape=(), dtype=torch.int64)), device=self.device)
         self.reward_spec = Unbounded(shape=(1,), device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool),
@@ -199,9 +226,10 @@ class DrivingEnv(EnvBase):
             return seed
         return int(self._rng.integers(TRAIN_ROUTE_LIMIT))
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if tensordict is not None and "route_seed" in tensordict.keys():
-            route_seed = int(tensordict["route_seed"])
+    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False,
+               **kwargs) -> TensorDictBase:
+        if set_state and tensordict is not None and ROUTE_KEY in tensordict.keys(True):
+            route_seed = int(tensordict[ROUTE_KEY])
         else:
             route_seed = self._next_route()
         self._route_seed = route_seed
@@ -285,9 +313,10 @@ class DrivingEnv(EnvBase):
         scene = self._scene()
         self._last_scene = scene
         rendered = {k: v.observe(scene, self._road_raster, reset) for k, v in self._views.items()}
-        if self.paired:
-            return TensorDict({"pair": rendered})
-        return rendered["a"]
+        out = TensorDict({"pair": rendered}) if self.paired else rendered["a"]
+        if self.privileged:
+            out["privileged"] = privileged_state(self._sim, self._sim.config["lanes_count"])
+        return out
 
     def _info(self, collision: bool, offroad: bool, complete: bool) -> TensorDict:
         scene, ego = self._last_scene, self._sim.vehicle
@@ -329,7 +358,8 @@ def make_env(
     """A TorchRL environment of ``scenario`` observed by ``suite`` / ``modality`` in ``domain``.
 
     Extra keyword arguments go to :class:`DrivingEnv` (``action``, ``routes``, ``pair_suite``,
-    ``pair_domain``, ``pair_modality``, ``labels``, ``ego``, ``cruise_speed``).
+    ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``ego``, ``cruise_speed``,
+    ``expert_noise``).
     """
     return DrivingEnv(scenario=scenario, suite=suite, modality=modality, domain=domain, seed=seed,
                       device=device, **kwargs)

@@ -56,6 +56,9 @@ class Scenario:
     merging_vehicles: int
     """Cars entering from the ramp (merge only)."""
     simulation_frequency: int
+    traffic_lane_changes: bool = False
+    """Whether the flowing traffic changes lanes (the ramp's cars always merge). highway-env's
+    MOBIL misjudges a car alongside, so lane-changing traffic sideswipes a careful ego."""
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -63,13 +66,13 @@ SCENARIOS: dict[str, Scenario] = {
         name="merge",
         lanes_count=2,
         route_length_m=300.0,
-        time_limit_s=18.0,
+        time_limit_s=17.0,
         ego_start_m=40.0,
         ego_speeds=(20.0, 25.0),
         traffic_gap_m=(35.0, 70.0),
         traffic_speed=(22.0, 27.0),
-        leader_ahead_m=(45.0, 110.0),
-        leader_speed=(10.0, 14.0),
+        leader_ahead_m=(35.0, 90.0),
+        leader_speed=(8.0, 12.0),
         merging_vehicles=2,
         simulation_frequency=10,
     ),
@@ -151,10 +154,10 @@ class _RouteTraffic:
         x = self.vehicle.position[0] - distance_m
         self.road.vehicles = [v for v in self.road.vehicles if v.position[0] >= x]
 
-    def _new_car(self, lane, x: float, speed: float) -> IDMVehicle:
+    def _new_car(self, lane, x: float, speed: float, kind: type = IDMVehicle) -> IDMVehicle:
         cfg = self.config
-        car = IDMVehicle(self.road, lane.position(x, 0.0), lane.heading_at(x), speed=speed,
-                         target_speed=speed)
+        car = kind(self.road, lane.position(x, 0.0), lane.heading_at(x), speed=speed,
+                   target_speed=speed)
         car.randomize_behavior()
         car.TIME_WANTED = cfg["time_wanted_s"]
         car.POLITENESS = cfg["politeness"]
@@ -162,11 +165,13 @@ class _RouteTraffic:
         car.DISTANCE_WANTED = 5.0 + car.LENGTH
         car.diagonal = float(np.hypot(car.LENGTH, car.WIDTH))
         car.check_collisions = cfg["others_collide"]
+        car.enable_lane_change = cfg["traffic_lane_changes"]
         self.road.vehicles.append(car)
         return car
 
     def _spawn_route_traffic(self, lanes: list) -> None:
-        """Ego, flowing traffic in every lane, and a slower leader ahead in the ego's lane."""
+        """Ego, flowing traffic in every lane, and a slower leader ahead in the ego's lane with
+        nothing in between."""
         cfg, rng = self.config, self.np_random
         density = cfg["density"]
         ego_lane_id = int(rng.integers(len(lanes)))
@@ -185,9 +190,9 @@ class _RouteTraffic:
         for lane_id, lane in enumerate(lanes):
             x = ego_x - 40.0 + rng.uniform(0, gap_hi)
             while x < x_end:
-                clear_of_ego = lane_id != ego_lane_id or abs(x - ego_x) > 20.0
-                clear_of_leader = lane_id != ego_lane_id or abs(x - leader_x) > 15.0
-                if clear_of_ego and clear_of_leader:
+                # the ego's lane is free from 20 m behind it to past the leader: traffic
+                # braking hard for the leader would rear-end-trap anyone behind it
+                if lane_id != ego_lane_id or not ego_x - 20.0 < x < leader_x + 15.0:
                     self._new_car(lane, x, rng.uniform(speed_lo, speed_hi))
                 x += cfg["vehicle_size"][0] + rng.uniform(gap_lo, gap_hi)
         self._new_car(ego_lane, leader_x, rng.uniform(*cfg["leader_speed"]))
@@ -224,7 +229,18 @@ def _route_config(scenario: Scenario, world: World, action: str) -> dict:
         "politeness": world.politeness,
         "vehicle_size": (world.vehicle_length_m, world.vehicle_width_m),
         "others_collide": False,
+        "traffic_lane_changes": scenario.traffic_lane_changes,
     }
+
+
+class RampVehicle(IDMVehicle):
+    """A car from the ramp: it changes lanes (MOBIL) only to leave the merge lane, then keeps
+    to the main road's right lane like the rest of the traffic."""
+
+    def act(self, action=None):
+        _, _, lane_id = self.lane_index
+        self.enable_lane_change = lane_id >= self.road.network.lanes_count_main
+        super().act(action)
 
 
 class RouteMergeEnv(_RouteTraffic, MergeGenericEnv):
@@ -232,6 +248,7 @@ class RouteMergeEnv(_RouteTraffic, MergeGenericEnv):
 
     def _make_vehicles(self) -> None:
         network = self.road.network
+        network.lanes_count_main = self.config["lanes_count"]
         self._spawn_route_traffic(
             [network.get_lane(("a", "b", i)) for i in range(self.config["lanes_count"])]
         )
@@ -239,7 +256,7 @@ class RouteMergeEnv(_RouteTraffic, MergeGenericEnv):
         ramp = self.road.network.get_lane(("j", "k", 0))
         x = rng.uniform(40.0, 70.0)
         for _ in range(cfg["merging_vehicles"]):
-            car = self._new_car(ramp, x, rng.uniform(18.0, 24.0))
+            car = self._new_car(ramp, x, rng.uniform(18.0, 24.0), kind=RampVehicle)
             car.target_speed = 26.0 + cfg["speed_offset"]
             x += cfg["vehicle_size"][0] + rng.uniform(12.0, 30.0)
 

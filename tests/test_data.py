@@ -10,12 +10,12 @@ from torchrl_stitch.data import collect, is_test_route, load_dataset, load_manif
 from torchrl_stitch.envs import make_env
 from torchrl_stitch.envs.drivers import DRIVERS, driver_policy
 
-ENV = partial(make_env, pair_suite="suite2", pair_domain="real", ego="idm", expert_noise=0.5)
+ENV = partial(make_env, pair_suite="suite2", pair_domain="real", privileged=True)
 DESCRIPTION = {"scenario": "merge", "pair": "suite1/sim-suite2/real"}
 
 
 def policy():
-    return driver_policy(DRIVERS["expert"], ENV().action_spec)
+    return driver_policy(DRIVERS["expert"], ENV().action_spec, noise=0.5)
 
 
 def test_round_trip(tmp_path):
@@ -34,6 +34,11 @@ def test_round_trip(tmp_path):
         seeds = data["info", "route_seed"][ep["start"] : ep["start"] + ep["length"]]
         assert (seeds == ep["route_seed"]).all()
         assert ep["split"] == ("test" if is_test_route(ep["route_seed"], 0.2) else "train")
+    # the rows hold what drove the car: the expert's own meta-actions, replayable from its
+    # privileged state (not a placeholder IDLE)
+    replay = policy()(data.select("privileged", "info").clone())["action"]
+    assert torch.equal(replay, data["action"])
+    assert data["action"].float().mean(0).max() < 1.0  # more than one action is recorded
     n_test = sum(e["length"] for e in episodes if e["split"] == "test")
     assert load_dataset(tmp_path, "test").shape == (n_test,)
     assert load_dataset(tmp_path, "train").shape == (30 - n_test,)

@@ -4,7 +4,6 @@ from functools import partial
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -14,13 +13,10 @@ from torchrl_stitch.envs import (
     SUITES,
     TRAIN_ROUTE_LIMIT,
     make_env,
+    route_state,
     train_routes,
 )
 from torchrl_stitch.envs.driving_env import PROGRESS_REWARD
-
-
-def route(seed):
-    return TensorDict({"route_seed": torch.tensor(seed)})
 
 
 @pytest.mark.parametrize("scenario", ["merge", "highway"])
@@ -80,12 +76,14 @@ def test_eval_routes_are_fixed_and_disjoint_from_training():
     env = make_env(routes="eval", labels=False, modality="lidar")
     seeds = [int(env.reset()["info", "route_seed"]) for _ in range(3)]
     assert seeds == list(EVAL_ROUTES[:3])
-    assert int(env.reset(route(42))["info", "route_seed"]) == 42
+    assert int(env.reset(route_state(42), set_state=True)["info", "route_seed"]) == 42
+    # without set_state a reset ignores the state, as TorchRL specifies: the next eval route
+    assert int(env.reset(route_state(42))["info", "route_seed"]) == EVAL_ROUTES[3]
 
 
 def test_reward_is_route_progress():
     env = make_env(ego="cruise", cruise_speed=10.0, labels=False, modality="lidar")
-    start = env.reset(route(7)).exclude("route_seed")
+    start = env.reset(route_state(7), set_state=True)
     td = env.rollout(50, tensordict=start, auto_reset=False)
     assert not td["next", "info", "collision"].any()
     total = td["next", "reward"].sum()

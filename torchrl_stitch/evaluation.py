@@ -5,19 +5,29 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import torch
-from tensordict import TensorDict
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
-from torchrl_stitch.envs import EVAL_ROUTES, make_env
+from torchrl_stitch.envs import EVAL_ROUTES, ROUTE_KEY, make_env, route_state
 from torchrl_stitch.envs.drivers import driver_policy, get_driver
 from torchrl_stitch.metrics import RouteResult, driving_score
 
 
+class RouteMismatch(RuntimeError):
+    """The env drove another route than the one requested."""
+
+
 def drive_route(env: EnvBase, policy: Callable | None, route_seed: int) -> RouteResult:
-    """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``)."""
+    """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``).
+
+    Raises :class:`RouteMismatch` if the route the env reports driving is not ``route_seed``:
+    a result is only ever labelled with the route that produced it."""
     scenario, max_steps = env.scenario, env.max_route_steps
-    start = env.reset(TensorDict({"route_seed": torch.tensor(route_seed)})).exclude("route_seed")
+    start = env.reset(route_state(route_seed), set_state=True)
+    driven = int(start[ROUTE_KEY])
+    if driven != route_seed:
+        raise RouteMismatch(f"asked for route {route_seed}, the env drove route {driven}: the "
+                            f"reset's {ROUTE_KEY} did not reach the simulator through {env}")
     with torch.no_grad():
         rollout = env.rollout(
             max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=True
@@ -64,7 +74,7 @@ def evaluate_drivers(
         torch.manual_seed(seed)
         env = make_env(
             **env_kwargs, labels=False, modality="lidar", ego=driver.ego,
-            cruise_speed=driver.cruise_speed,
+            cruise_speed=driver.cruise_speed, privileged=driver.privileged,
         )
         env.set_seed(seed)
         results = evaluate_routes(env, driver_policy(driver, env.action_spec), route_seeds,

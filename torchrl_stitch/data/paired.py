@@ -7,7 +7,8 @@ interrupted run resumes at the first unfinished route and rewrites exactly the r
 committed: no step is lost or duplicated, and the result equals an uninterrupted run.
 
 Rows hold the observation of step ``t`` (``("pair", side, "sensors"|"labels", ...)``,
-``("info", ...)``), the ``"action"`` taken, and ``("next", "reward"|"done"|"terminated"|
+``("privileged", ...)``, ``("info", ...)``), the ``"action"`` that drove the car (the expert's
+own action, in the env's action space), and ``("next", "reward"|"done"|"terminated"|
 "truncated")``. The last route is cut to fit ``steps``; its last row is then marked truncated.
 """
 
@@ -17,6 +18,7 @@ import hashlib
 import json
 import shutil
 from collections.abc import Callable
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
 
@@ -27,13 +29,14 @@ import torchrl
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_stitch.envs import make_env, train_routes
+from torchrl_stitch.envs import get_domain, get_scenario, make_env, route_state, train_routes
 from torchrl_stitch.envs.drivers import driver_policy, get_driver
 from torchrl_stitch.reporting import write_json
 
 MANIFEST = "manifest.json"
 DATA = "data"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: rows hold the action that drove the car and the privileged state."""
 NEXT_KEYS = ("reward", "done", "terminated", "truncated")
 
 
@@ -53,6 +56,16 @@ def _versions() -> dict:
         "highway_env": getattr(highway_env, "__version__", "unknown"),
         "numpy": np.__version__,
     }
+
+
+def world_fingerprint(env_kwargs: dict) -> str:
+    """A hash of every parameter of the scenario and domains a dataset is collected in, so a
+    dataset of another world (after a change to a scenario's traffic, say) is never reused."""
+    scenario = get_scenario(env_kwargs.get("scenario", "merge"))
+    domains = [get_domain(env_kwargs.get(k) or env_kwargs.get("domain", "sim"))
+               for k in ("domain", "pair_domain")]
+    payload = json.dumps([asdict(scenario), *map(asdict, domains)], sort_keys=True, default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
 def load_manifest(path: str | Path) -> dict:
@@ -134,8 +147,7 @@ def collect(
         episode = len(manifest["episodes"])
         route_seed = routes[episode]
         torch.manual_seed(seed * 1_000_003 + episode)
-        start = env.reset(TensorDict({"route_seed": torch.tensor(route_seed)}))
-        start = start.exclude("route_seed")
+        start = env.reset(route_state(route_seed), set_state=True)
         rollout = env.rollout(
             10_000, policy, tensordict=start, auto_reset=False, break_when_any_done=True
         )
@@ -180,11 +192,12 @@ def collect_paired(
     ``behaviour`` and ``expert_noise`` they identify the dataset in its manifest.
     """
     driver = get_driver(behaviour)
-    noise = float(expert_noise) if driver.ego == "idm" else 0.0
+    noise = float(expert_noise) if driver.ego == "idm" or driver.privileged else 0.0
     factory = partial(make_env, **env_kwargs, device=device, ego=driver.ego,
-                      cruise_speed=driver.cruise_speed, expert_noise=noise)
+                      cruise_speed=driver.cruise_speed, privileged=True,
+                      expert_noise=noise if driver.ego == "idm" else 0.0)
     description = {"env": dict(sorted(env_kwargs.items())), "behaviour": behaviour,
-                   "expert_noise": noise}
-    policy = driver_policy(driver, factory().action_spec)
+                   "expert_noise": noise, "world": world_fingerprint(env_kwargs)}
+    policy = driver_policy(driver, factory().action_spec, noise=noise)
     return collect(path, factory, policy, steps=steps, seed=seed, description=description,
                    test_fraction=test_fraction, overwrite=overwrite)
