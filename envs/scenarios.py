@@ -56,6 +56,8 @@ class Scenario:
     merging_vehicles: int
     """Cars entering from the ramp (merge only)."""
     simulation_frequency: int
+    """Simulation steps a second (5 Hz, as ``highway-fast-v0``: twice the speed of 10 Hz, and
+    the experts drive as well)."""
     traffic_lane_changes: bool = False
     """Whether the flowing traffic changes lanes (the ramp's cars always merge). highway-env's
     MOBIL misjudges a car alongside, so lane-changing traffic sideswipes a careful ego."""
@@ -74,7 +76,7 @@ SCENARIOS: dict[str, Scenario] = {
         leader_ahead_m=(35.0, 90.0),
         leader_speed=(8.0, 12.0),
         merging_vehicles=2,
-        simulation_frequency=10,
+        simulation_frequency=5,
     ),
     "highway": Scenario(
         name="highway",
