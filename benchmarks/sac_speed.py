@@ -1,65 +1,192 @@
-"""Downstream training speed: collection frames/s (one process vs worker processes) and SAC +
-world-model updates/s.
+"""Downstream training speed: the TorchRL update against the same update in plain PyTorch, and
+the training loop's environment steps per second.
 
-    python benchmarks/sac_speed.py --encoder runs/perception/m1_quick/model
+    python benchmarks/sac_speed.py --encoder runs/perception/m1_full/model
 
-Needs a perception checkpoint (``python trainers/perception.py model=m1``). Prints a table.
+Builds the full preset's networks (or ``--d-model`` / ``--layers`` / ``--hidden``) and times,
+on one batch of real transitions, in the same process and thread setting:
+
+- ``torchrl``: :meth:`Downstream.update` (``WorldModelLoss`` + ``DiscreteSACLoss``, Adam,
+  ``SoftUpdate``);
+- ``plain``: the same networks (copies of the same weights) and the same losses written with
+  plain tensors: no TensorDict, no vmap, the two critics called in turn.
+
+Then ``--train-frames`` steps of :func:`train_downstream` at one update per step, with the
+trainer's collector settings (a worker process collecting while the trainer updates, one torch
+thread each), reporting environment steps per second of wall time. Prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import math
+import os
+import statistics
+import tempfile
 import time
 from functools import partial
 
 import torch
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer
+import torch.nn.functional as F
+from omegaconf import OmegaConf
 
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.reporting import markdown_table
-from torchrl_stitch.training.sac import Downstream, make_driving_env
+from torchrl_stitch.training.sac import (
+    TRANSITION_KEYS,
+    Downstream,
+    TrainSettings,
+    make_driving_env,
+    train_downstream,
+)
+
+FULL = OmegaConf.load(os.path.join(os.path.dirname(__file__), "..", "trainers", "config",
+                                   "preset", "full.yaml")).sac
 
 
-def collect_rate(factory, policy, backend: str, workers: int, frames: int) -> float:
-    collector = Collector(factory() if backend == "direct" else factory, policy,
-                          frames_per_batch=50, total_frames=frames, backend=backend,
-                          num_collectors=None if backend == "direct" else workers)
-    start, seen = None, 0
-    for data in collector:
-        if start is None:  # the first batch pays for start-up
+class PlainUpdate:
+    """One world-model step and one discrete-SAC step, as :meth:`Downstream.update`, on plain
+    tensors. It holds its own copies of ``downstream``'s modules and weights."""
+
+    def __init__(self, downstream: Downstream, lr: float, gamma: float = 0.95,
+                 tau: float = 0.005, target_entropy_weight: float = 0.3):
+        wm = downstream.world_model
+        self.transformer = copy.deepcopy(wm.encoder.module)
+        self.dynamics = copy.deepcopy(wm.dynamics.module)
+        self.reward_head = copy.deepcopy(wm.reward_head.module)
+        self.done_head = copy.deepcopy(wm.done_head.module)
+        actor_mlp = downstream.actor.module[0].module.net  # features -> logits
+        critic_mlp = downstream.qvalue.module.net  # features -> action values
+        self.actor = copy.deepcopy(actor_mlp)
+        self.critics = [copy.deepcopy(critic_mlp) for _ in range(2)]
+        self.targets = [copy.deepcopy(c).requires_grad_(False) for c in self.critics]
+        self.log_alpha = torch.zeros((), requires_grad=True)
+        self.gamma, self.tau = gamma, tau
+        n = downstream.config.action_size
+        self.target_entropy = -math.log(1.0 / n) * target_entropy_weight
+        wm_params = [p for m in (self.transformer, self.dynamics, self.reward_head,
+                                 self.done_head) for p in m.parameters()]
+        sac_params = [*self.actor.parameters(), *(p for c in self.critics
+                                                  for p in c.parameters()), self.log_alpha]
+        self.optim_wm = torch.optim.Adam(wm_params, lr=lr, foreach=True)
+        self.optim_sac = torch.optim.Adam(sac_params, lr=lr, foreach=True)
+        self.latent_dims = len(downstream.config.latent_shape)
+
+    def __call__(self, b: dict) -> None:
+        # world model: next latent, reward and done from (summary, action)
+        summary = self.transformer(b["context"])
+        hidden, pred_z = self.dynamics(summary, b["action"])
+        loss_wm = (F.mse_loss(pred_z, b["next_z"]) + F.mse_loss(self.reward_head(hidden),
+                                                                 b["reward"])
+                   + F.mse_loss(self.done_head(hidden), b["done"].float()))
+        self.optim_wm.zero_grad(set_to_none=True)
+        loss_wm.backward()
+        self.optim_wm.step()
+        # SAC on (z, summary), the summaries (one pass over both contexts) without gradients
+        with torch.no_grad():
+            h, h2 = self.transformer(torch.cat([b["context"], b["next_context"]])).chunk(2)
+            s = torch.cat([b["z"].flatten(-self.latent_dims), h], -1)
+            s2 = torch.cat([b["next_z"].flatten(-self.latent_dims), h2], -1)
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            next_logp = self.actor(s2).log_softmax(-1)
+            next_q = torch.minimum(*(t(s2) for t in self.targets))
+            next_v = (next_logp.exp() * (next_q - alpha * next_logp)).sum(-1, keepdim=True)
+            target = b["reward"] + self.gamma * (1.0 - b["terminated"].float()) * next_v
+        action = b["action"].float()
+        loss_q = sum(F.smooth_l1_loss((c(s) * action).sum(-1, keepdim=True), target)
+                     for c in self.critics)
+        logp = self.actor(s).log_softmax(-1)
+        with torch.no_grad():
+            min_q = torch.minimum(*(c(s) for c in self.critics))
+        loss_actor = (logp.exp() * (alpha * logp - min_q)).sum(-1).mean()
+        entropy_term = (logp.exp() * logp).sum(-1).detach()
+        loss_alpha = (-self.log_alpha * (entropy_term + self.target_entropy)).mean()
+        self.optim_sac.zero_grad(set_to_none=True)
+        (loss_q + loss_actor + loss_alpha).backward()
+        self.optim_sac.step()
+        with torch.no_grad():
+            for c, t in zip(self.critics, self.targets, strict=True):
+                torch._foreach_lerp_(list(t.parameters()), list(c.parameters()), self.tau)
+
+
+def as_plain(batch) -> dict:
+    return {"context": batch["context"], "z": batch["z"], "action": batch["action"],
+            "next_context": batch["next", "context"], "next_z": batch["next", "z"],
+            "reward": batch["next", "reward"], "done": batch["next", "done"],
+            "terminated": batch["next", "terminated"]}
+
+
+def per_second(fns: dict, n: int, rounds: int = 5) -> dict:
+    """Calls per second of each function: the median of ``rounds`` rounds of ``n`` calls, the
+    functions taking turns so that both see the same machine load."""
+    for fn in fns.values():
+        for _ in range(3):
+            fn()
+    times = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
             start = time.perf_counter()
-            continue
-        seen += data.numel()
-    collector.shutdown()
-    return seen / (time.perf_counter() - start)
+            for _ in range(n):
+                fn()
+            times[name].append((time.perf_counter() - start) / n)
+    return {name: 1.0 / statistics.median(t) for name, t in times.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--encoder", required=True)
-    parser.add_argument("--frames", type=int, default=500)
+    parser.add_argument("--encoder", required=True, help="a perception checkpoint")
+    parser.add_argument("--batch", type=int, default=FULL.batch_size)
+    parser.add_argument("--d-model", type=int, default=FULL.d_model)
+    parser.add_argument("--layers", type=int, default=FULL.layers)
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--updates", type=int, default=20, help="updates per timing round")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--train-frames", type=int, default=1500,
+                        help="steps of the training loop to time (0: skip)")
     args = parser.parse_args()
-    factory = partial(make_driving_env, args.encoder, None, 4)
+    torch.set_num_threads(args.threads)
+    os.environ["OMP_NUM_THREADS"] = str(args.threads)
+    factory = partial(make_driving_env, args.encoder, None, FULL.context)
     env = factory()
     config = DownstreamConfig(latent_shape=tuple(env.observation_spec["z"].shape),
-                              action="discrete")
-    downstream = Downstream(config, env.action_spec)
-    rows = [[f"collect, {b}, {w} worker(s)",
-             f"{collect_rate(factory, downstream.acting_policy, b, w, args.frames):.1f} frames/s"]
-            for b, w in (("direct", 1), ("process", 2))]
-    data = env.rollout(200, downstream.policy(False), break_when_any_done=False)
-    rb = ReplayBuffer(storage=LazyTensorStorage(1000), batch_size=128)
-    rb.extend(data)
-    for _ in range(3):
-        downstream.update(rb.sample())
-    start = time.perf_counter()
-    for _ in range(20):
-        downstream.update(rb.sample())
-    rows.append(["update (world model + SAC), batch 128",
-                 f"{20 / (time.perf_counter() - start):.1f} updates/s"])
-    print(markdown_table(["what", "speed"], rows))
-    print(f"\n(torch {torch.__version__}, {torch.get_num_threads()} threads)")
+                              action="discrete", context=FULL.context, d_model=args.d_model,
+                              layers=args.layers, hidden=args.hidden)
+    torch.manual_seed(0)
+    downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.lr)
+    batch = env.rollout(args.batch, downstream.policy(False), break_when_any_done=False)
+    batch = batch.select(*TRANSITION_KEYS)
+    plain = PlainUpdate(downstream, lr=FULL.lr)
+    rows = []
+    rates = per_second({"torchrl": lambda: downstream.update(batch),
+                        "plain": lambda: plain(as_plain(batch))}, args.updates)
+    torchrl_rate, plain_rate = rates["torchrl"], rates["plain"]
+    rows += [
+        [f"update, TorchRL losses (batch {args.batch})", f"{torchrl_rate:.1f} updates/s",
+         f"{1000 / torchrl_rate:.1f} ms"],
+        [f"update, plain PyTorch (batch {args.batch})", f"{plain_rate:.1f} updates/s",
+         f"{1000 / plain_rate:.1f} ms"],
+        ["TorchRL / plain time", f"{plain_rate / torchrl_rate:.2f}x", ""],
+    ]
+    if args.train_frames > 0:
+        settings = TrainSettings(
+            total_frames=args.train_frames, frames_per_batch=FULL.frames_per_batch,
+            init_random_frames=FULL.frames_per_batch, batch_size=args.batch,
+            updates_per_frame=1.0, eval_every_frames=10**9, eval_routes=1,
+            checkpoint_every_frames=10**9, collector_backend="process", num_workers=1,
+            collector_sync=False)
+        with tempfile.TemporaryDirectory() as run_dir:
+            start = time.perf_counter()
+            record = train_downstream(downstream, factory, env, run_dir, settings, {})
+            wall = time.perf_counter() - start - record["eval_s"]
+        rows.append([f"training loop, 1 update/step, async collector ({record['frames']} steps)",
+                     f"{record['frames'] / wall:.1f} env steps/s",
+                     f"{record['updates']} updates"])
+    print(markdown_table(["what", "speed", ""], rows))
+    print(f"\n(d_model {args.d_model}, {args.layers} layers, hidden {args.hidden}; torch "
+          f"{torch.__version__}, {args.threads} thread(s) per process, "
+          f"{os.cpu_count()} cores)")
 
 
 if __name__ == "__main__":

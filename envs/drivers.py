@@ -101,8 +101,7 @@ def driver_policy(driver: Driver, action_spec, noise: float = 0.0):
     if driver.actions == "random":
         return None
     if driver.actions == "expert":
-        return ExpertPolicy("discrete" if isinstance(action_spec, OneHot) else "continuous",
-                            noise=noise)
+        return ExpertPolicy.for_spec(action_spec, noise)
     if driver.actions == "plan":
         return PlanPolicy(driver.plan, action_spec)
     return ConstantActionPolicy(action_spec)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import OneHot
 
 from .privileged import EGO_FEATURES, LANE_WIDTH_M, VEHICLE_FEATURES
 
@@ -209,6 +210,11 @@ class ExpertPolicy:
             raise ValueError(f"noise must be in [0, 1], got {noise}")
         self.action, self.noise, self.params = action, float(noise), params or ExpertParams()
         self._route_params: dict[int, ExpertParams] = {}
+
+    @classmethod
+    def for_spec(cls, action_spec, noise: float = 0.0) -> ExpertPolicy:
+        """The expert for an env's action spec (one-hot: discrete, else continuous)."""
+        return cls("discrete" if isinstance(action_spec, OneHot) else "continuous", noise)
 
     def _params(self, route_seed: int) -> ExpertParams:
         if self.noise == 0.0:

@@ -31,6 +31,10 @@ SENSING_RANGE_M = 120.0
 """Cars farther than this (either way along the road) are not listed."""
 LANE_WIDTH_M = 4.0
 """Lane spacing of every scenario's road (highway-env's default lane width)."""
+EGO_SCALE = (30.0, 30.0, 1.0, 1.0, LANE_WIDTH_M, 0.2, 1.0, 1.0)
+"""Typical magnitude of each ego feature (to normalise by)."""
+VEHICLE_SCALE = (1.0, 50.0, 2 * LANE_WIDTH_M, 30.0, 5.0)
+"""Typical magnitude of each vehicle feature (to normalise by)."""
 
 
 def privileged_spec() -> Composite:

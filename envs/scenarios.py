@@ -25,8 +25,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 from .domains import World
 
-EVAL_ROUTES: tuple[int, ...] = tuple(range(1_000_000, 1_000_025))
-"""The fixed evaluation routes (25 seeds); training routes are drawn below ``TRAIN_ROUTE_LIMIT``."""
+EVAL_ROUTES: tuple[int, ...] = tuple(range(1_000_000, 1_000_100))
+"""The fixed evaluation routes (100 seeds); training routes are drawn below
+``TRAIN_ROUTE_LIMIT``. Learning curves use their first ones (``preset.sac.eval_routes``)."""
 TRAIN_ROUTE_LIMIT = 1_000_000
 ROUTES = ("train", "eval")
 PRUNE_BEHIND_M = 60.0

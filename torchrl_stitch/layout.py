@@ -22,27 +22,35 @@ def stitch_dir(root: str | Path, case: str, kind: str, preset: str) -> Path:
     return Path(root) / f"{case}_{kind}_{preset}"
 
 
+ORACLE_TRANSFORMS = ("privileged", "bev_label")
+"""``env.transform`` values that feed the truth in place of a latent (the perception ladder;
+the transforms are :data:`torchrl_stitch.transforms.ORACLES`)."""
+
+
 def run_tag(transform: str, updated: str | None, stitcher: str | None) -> str:
     """The part of a downstream run's name that says what perceives: ``native``,
-    ``direct_m6``, ``stitched_m6_conv``, ``blind``."""
-    if transform in ("native", "blind"):
+    ``direct_m6``, ``stitched_m6_conv``, ``blind``, ``privileged``."""
+    if transform in ("native", "blind", *ORACLE_TRANSFORMS):
         return transform
     return f"{transform}_{updated}" + (f"_{stitcher}" if transform == "stitched" else "")
 
 
 def sac_dir(root: str | Path, native: str, preset: str, mode: str, transform: str,
             updated: str | None = None, stitcher: str | None = None,
-            action: str = "discrete") -> Path:
-    """A downstream run: ``<native>_<preset>_<mode>_<run_tag>``, ``_continuous`` appended for
-    continuous control."""
+            action: str = "discrete", seed: int = 0) -> Path:
+    """A downstream run: ``<native>_<preset>_<mode>_<run_tag>_s<seed>``, ``_continuous``
+    appended for continuous control. A rung of the perception ladder reads no perception
+    model: ``oracle_<preset>_train_<privileged|bev_label>_s<seed>``."""
     suffix = "" if action == "discrete" else f"_{action}"
-    return Path(root) / f"{native}_{preset}_{mode}_{run_tag(transform, updated, stitcher)}{suffix}"
+    owner = "oracle" if transform in ORACLE_TRANSFORMS else native
+    tag = run_tag(transform, updated, stitcher)
+    return Path(root) / f"{owner}_{preset}_{mode}_{tag}_s{int(seed)}{suffix}"
 
 
 def native_downstream_dir(root: str | Path, native: str, preset: str,
-                          action: str = "discrete") -> Path:
-    """The native stack's training run (its checkpoint is ``downstream`` inside)."""
-    return sac_dir(root, native, preset, "train", "native", action=action)
+                          action: str = "discrete", seed: int = 0) -> Path:
+    """The native stack's training run of ``seed`` (its checkpoint is ``downstream`` inside)."""
+    return sac_dir(root, native, preset, "train", "native", action=action, seed=seed)
 
 
 def register_resolvers() -> None:

@@ -124,7 +124,7 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
 
     def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=()):
         out = sac_dir(roots["sac_root"], native, preset, mode, transform, updated, stitcher,
-                      cfg.action)
+                      cfg.action, cfg.seed)
         return Stage(name, TRAINERS / "sac.py", {
             "mode": mode, "env.transform": transform, "native": native, "updated": updated,
             "stitcher": stitcher, "env.seed": cfg.seed, "env.action": cfg.action,
@@ -247,7 +247,7 @@ def main(cfg: DictConfig) -> None:
         "stages": [vars(o) for o in outcomes],
         "action": cfg.action,
         "native_runs": {t: str(native_downstream_dir(make_roots(cfg)["sac_root"], t,
-                                                     cfg.preset.name, cfg.action))
+                                                     cfg.preset.name, cfg.action, cfg.seed))
                         for t in results["native"]},
         "config": OmegaConf.to_container(cfg, resolve=True),
     }

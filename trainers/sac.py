@@ -14,6 +14,7 @@ Writes ``downstream.safetensors`` + ``downstream.json`` (training modes), ``metr
 from __future__ import annotations
 
 import json
+import os
 import time
 from functools import partial
 from pathlib import Path
@@ -55,9 +56,10 @@ from torchrl_stitch.training.stitch import (
     ensure_stitcher,
     peak_host_memory_gb,
 )
+from torchrl_stitch.transforms import ORACLES
 
 MODES = ("train", "retrain", "finetune", "eval")
-TRANSFORMS = ("native", "direct", "stitched", "blind")
+TRANSFORMS = ("native", "direct", "stitched", "blind", *ORACLES)
 
 
 register_resolvers()
@@ -72,9 +74,13 @@ def check_cfg(cfg: DictConfig) -> None:
                                                                               "finetune")
     if needs_update and cfg.updated is None:
         raise ValueError(f"mode={cfg.mode} env.transform={cfg.env.transform} needs updated=<model>")
-    if cfg.mode == "train" and cfg.env.transform != "native":
-        raise ValueError("mode=train trains the native stack: use env.transform=native "
-                         "(retrain is training from scratch on the updated encoder)")
+    if cfg.mode == "train" and cfg.env.transform not in ("native", *ORACLES):
+        raise ValueError("mode=train trains the native stack: use env.transform=native, or an "
+                         f"oracle of the perception ladder ({'/'.join(ORACLES)}); retrain is "
+                         "training from scratch on the updated encoder")
+    if cfg.env.transform in ORACLES and cfg.mode != "train":
+        raise ValueError(f"env.transform={cfg.env.transform} is a rung of the perception ladder: "
+                         "it only trains (mode=train)")
     if cfg.mode in ("retrain", "finetune") and cfg.env.transform != "direct":
         raise ValueError(f"mode={cfg.mode} adapts the downstream to the updated encoder as it is:"
                          " use env.transform=direct")
@@ -126,7 +132,9 @@ def make_env_factory(cfg: DictConfig, routes: str):
     """Encoder (+ stitcher) for ``env.transform``, as a factory of TorchRL envs."""
     transform = cfg.env.transform
     stitcher = None
-    if transform == "native":
+    if transform in ORACLES:
+        encoder = transform
+    elif transform == "native":
         encoder = make_perception(cfg, cfg.native)
     elif transform == "blind":
         encoder, stitcher = make_perception(cfg, cfg.native), make_blind_checkpoint(cfg)
@@ -142,7 +150,7 @@ def make_env_factory(cfg: DictConfig, routes: str):
 
 def default_downstream(cfg: DictConfig) -> Path:
     return native_downstream_dir(cfg.sac_root, cfg.native, cfg.preset.name,
-                                 cfg.env.action) / "downstream"
+                                 cfg.env.action, cfg.env.seed) / "downstream"
 
 
 def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
@@ -167,7 +175,7 @@ def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict,
     the native one (the native encoder, ``native_downstream``) on paired test states of the
     downstream's world (each encoder on its own suite's side). ``None`` without a native
     stack to compare with."""
-    if native_downstream is None:
+    if native_downstream is None or cfg.env.transform in ORACLES:
         return None
     tested = cfg.native if cfg.env.transform in ("native", "blind") else cfg.updated
     dataset_spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
@@ -203,16 +211,26 @@ def mode_frames(cfg: DictConfig) -> int:
             "finetune": s.finetune_frames}[cfg.mode]
 
 
-def native_target_ds(cfg: DictConfig) -> float | None:
+def native_target_ds(cfg: DictConfig, routes) -> float | None:
+    """The native stack's final DS on ``routes`` (the learning curves' routes), or ``None``
+    before it is trained."""
     path = default_downstream(cfg).parent / "metrics.json"
     if not path.exists():
         return None
-    return json.loads(path.read_text())["driving"]["ds"]["mean"]
+    by_route = {r["route_seed"]: r["ds"] for r in
+                json.loads(path.read_text())["driving"]["routes"]}
+    missing = [r for r in routes if r not in by_route]
+    if missing:
+        raise ValueError(f"the native stack at {path} was not evaluated on the curve routes "
+                         f"{missing}: rerun its final evaluation on at least these")
+    return sum(by_route[r] for r in routes) / len(routes)
 
 
 @hydra.main(config_path="config", config_name="sac", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     check_cfg(cfg)
+    torch.set_num_threads(cfg.threads)
+    os.environ["OMP_NUM_THREADS"] = str(cfg.threads)  # collector workers are spawned with it
     start = time.perf_counter()
     torch.manual_seed(cfg.env.seed)
     run_dir = Path(cfg.run_dir)
@@ -234,12 +252,16 @@ def main(cfg: DictConfig) -> None:
             total_frames=mode_frames(cfg), frames_per_batch=s.frames_per_batch,
             init_random_frames=s.init_random_frames if cfg.mode != "finetune" else 0,
             batch_size=s.batch_size, updates_per_frame=s.updates_per_frame,
+            demo_frames=s.demo_frames, demo_ratio=s.demo_ratio,
             eval_every_frames=s.eval_every_frames, eval_routes=s.eval_routes,
             checkpoint_every_frames=s.checkpoint_every_frames,
             collector_backend=cfg.collector.backend, num_workers=cfg.collector.workers,
-            target_ds=native_target_ds(cfg) if cfg.mode != "train" else None, seed=cfg.env.seed)
+            collector_sync=cfg.collector.sync, seed=cfg.env.seed)
+        if cfg.mode != "train":
+            settings.target_ds = native_target_ds(cfg, settings.curve_routes)
         meta = {"mode": cfg.mode, "perception": pipeline, "native": cfg.native,
-                "updated": cfg.updated, "latent_shape": list(downstream.config.latent_shape)}
+                "updated": cfg.updated, "latent_shape": list(downstream.config.latent_shape),
+                "scenario": cfg.env.scenario, "action": cfg.env.action}
         record = train_downstream(downstream, train_env_factory, eval_env, run_dir, settings,
                                   meta, logger)
         save_downstream(run_dir / "downstream", downstream, {**meta, "frames": record["frames"]})

@@ -116,62 +116,43 @@ def make_world_model(config: DownstreamConfig) -> WorldModel:
     )
 
 
-def _policy_input(config: DownstreamConfig) -> int:
-    return config.latent_size + config.d_model
+class Head(nn.Module):
+    """An MLP on ``(z, wm_state[, action])``: ``z`` flattened, everything concatenated."""
 
-
-class _Flatten(nn.Module):
-    """``z`` (..., *latent_shape) and ``wm_state`` -> one feature vector."""
-
-    def __init__(self, config: DownstreamConfig):
+    def __init__(self, config: DownstreamConfig, n_out: int, extra: int = 0):
         super().__init__()
         self.dims = len(config.latent_shape)
+        self.net = MLP(in_features=config.latent_size + config.d_model + extra,
+                       out_features=n_out, depth=2, num_cells=config.hidden,
+                       activation_class=nn.SiLU)
 
-    def forward(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        return torch.cat([z.flatten(-self.dims), state], -1)
+    def forward(self, z: torch.Tensor, state: torch.Tensor, *extra: torch.Tensor
+                ) -> torch.Tensor:
+        return self.net(torch.cat([z.flatten(-self.dims), state, *extra], -1))
 
 
 def make_sac_networks(config: DownstreamConfig, world_model: WorldModel, action_spec):
     """``(actor, qvalue, policy)``: ``actor`` and ``qvalue`` read ``(z, wm_state)`` for
-    ``DiscreteSACLoss`` / ``SACLoss``; ``policy`` shares the actor's heads behind the world
+    ``DiscreteSACLoss`` / ``SACLoss``; ``policy`` shares the actor's head behind the world
     model's encoder (``context`` -> ``wm_state``), to act in the env (and a collector's weight
     sync carries M to its workers with it)."""
-    features = TensorDictModule(_Flatten(config), in_keys=["z", "wm_state"],
-                                out_keys=["features"])
-    n_in, h = _policy_input(config), config.hidden
-
-    def mlp(n_out, extra=0):
-        return MLP(in_features=n_in + extra, out_features=n_out, depth=2, num_cells=h,
-                   activation_class=nn.SiLU)
-
+    n = config.action_size
     if config.action == "discrete":
-        head = TensorDictSequential(features, TensorDictModule(
-            mlp(config.action_size), in_keys=["features"], out_keys=["logits"]))
+        head = TensorDictModule(Head(config, n), in_keys=["z", "wm_state"], out_keys=["logits"])
         actor_kwargs = {"in_keys": ["logits"], "distribution_class": OneHotCategorical,
                         "spec": action_spec, "return_log_prob": False}
-        qvalue = TensorDictSequential(features, TensorDictModule(
-            mlp(config.action_size), in_keys=["features"], out_keys=["action_value"]))
+        qvalue = TensorDictModule(Head(config, n), in_keys=["z", "wm_state"],
+                                  out_keys=["action_value"])
     else:
-        head = TensorDictSequential(features, TensorDictModule(
-            nn.Sequential(mlp(2 * config.action_size), NormalParamExtractor()),
-            in_keys=["features"], out_keys=["loc", "scale"]))
+        head = TensorDictModule(nn.Sequential(Head(config, 2 * n), NormalParamExtractor()),
+                                in_keys=["z", "wm_state"], out_keys=["loc", "scale"])
         actor_kwargs = {
             "in_keys": ["loc", "scale"], "distribution_class": TanhNormal, "spec": action_spec,
             "return_log_prob": False,
             "distribution_kwargs": {"low": action_spec.space.low, "high": action_spec.space.high},
         }
-        qvalue = TensorDictSequential(features, TensorDictModule(
-            _ActionCritic(mlp(1, config.action_size)), in_keys=["features", "action"],
-            out_keys=["state_action_value"]))
+        qvalue = TensorDictModule(Head(config, 1, extra=n), in_keys=["z", "wm_state", "action"],
+                                  out_keys=["state_action_value"])
     actor = ProbabilisticActor(head, **actor_kwargs)
     policy = ProbabilisticActor(TensorDictSequential(world_model.encoder, head), **actor_kwargs)
     return actor, qvalue, policy
-
-
-class _ActionCritic(nn.Module):
-    def __init__(self, net: nn.Module):
-        super().__init__()
-        self.net = net
-
-    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([features, action], -1))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,7 @@ from torchrl.envs import (
     FlattenObservation,
     InitTracker,
     LastAction,
+    Transform,
     TransformedEnv,
     UnsqueezeTransform,
 )
@@ -38,13 +39,13 @@ from torchrl.objectives import DiscreteSACLoss, SACLoss, SoftUpdate, WorldModelL
 from tqdm.auto import tqdm
 
 from torchrl_stitch.checkpoints import (
-    checkpoint_exists,
     load_checkpoint,
     load_state,
     save_checkpoint,
     save_state,
 )
 from torchrl_stitch.envs import EVAL_ROUTES, make_env
+from torchrl_stitch.envs.experts import ExpertPolicy
 from torchrl_stitch.evaluation import evaluate_routes
 from torchrl_stitch.metrics import driving_score
 from torchrl_stitch.models.downstream import (
@@ -52,43 +53,68 @@ from torchrl_stitch.models.downstream import (
     make_sac_networks,
     make_world_model,
 )
-from torchrl_stitch.transforms import EncoderTransform, StitchTransform
+from torchrl_stitch.transforms import (
+    ORACLES,
+    BEVLabelLatent,
+    EncoderTransform,
+    PrivilegedLatent,
+    StitchTransform,
+)
 
 KIND = "downstream"
 
 
 # ---------------------------------------------------------------------------- environment
-def make_pipeline(encoder: EncoderTransform, stitcher: StitchTransform | None,
-                  context: int, action: str) -> Compose:
-    """V and the context: sensors -> ``z`` -> (``z``, last action) x ``context`` steps."""
-    transforms = [encoder]
+def make_pipeline(perception: Transform, stitcher: StitchTransform | None,
+                  context: int, action: str, latent_dims: int = 3) -> Compose:
+    """V and the context: sensors -> ``z`` -> (``z``, last action) x ``context`` steps.
+    ``perception`` writes ``z`` (an :class:`EncoderTransform` or an oracle of the ladder), a
+    latent of ``latent_dims`` dimensions after the stitcher, if any."""
+    transforms = [perception]
     if stitcher is not None:
         transforms.append(stitcher)
-    transforms += [FlattenObservation(-3, -1, in_keys=["z"], out_keys=["z_flat"]), LastAction()]
+    flat = "z_flat" if latent_dims > 1 else "z"
+    if latent_dims > 1:
+        transforms.append(FlattenObservation(-latent_dims, -1, in_keys=["z"], out_keys=[flat]))
+    transforms.append(LastAction())
     if action == "discrete":  # one-hot actions are booleans
         transforms.append(DTypeCastTransform(torch.bool, torch.float32, in_keys=["last_action"]))
     transforms += [
-        CatTensors(in_keys=["z_flat", "last_action"], out_key="step", del_keys=True),
+        CatTensors(in_keys=[flat, "last_action"], out_key="step", del_keys=False),
         UnsqueezeTransform(-2, in_keys=["step"], out_keys=["context"]),
         CatFrames(N=context, dim=-2, in_keys=["context"]),
-        ExcludeTransform("step"),
+        ExcludeTransform("step", "last_action", *([flat] if flat != "z" else [])),
         InitTracker(),
     ]
     return Compose(*transforms)
 
 
-def make_driving_env(encoder_checkpoint: str | Path, stitcher_checkpoint: str | Path | None,
+def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None,
                      context: int, scenario: str = "merge", action: str = "discrete",
-                     routes: str = "train", seed: int = 0, device: str = "cpu"
-                     ) -> TransformedEnv:
-    """The sensor world the encoder was trained on, seen through encoder (+ stitcher)."""
-    encoder = EncoderTransform.from_checkpoint(encoder_checkpoint, out_key="z", del_keys=True)
+                     routes: str = "train", seed: int = 0, device: str = "cpu",
+                     privileged: bool = False) -> TransformedEnv:
+    """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
+
+    ``encoder`` is a perception checkpoint, or the name of an oracle of the perception ladder
+    (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent).
+    ``privileged`` adds the true state (for the expert's demonstrations)."""
     stitcher = (StitchTransform.from_checkpoint(stitcher_checkpoint, in_key="z")
                 if stitcher_checkpoint is not None else None)
-    cfg = encoder.config
-    env = make_env(scenario=scenario, suite=cfg.suite, modality=cfg.modality, domain="sim",
-                   action=action, routes=routes, seed=seed, labels=False, device=device)
-    return TransformedEnv(env, make_pipeline(encoder, stitcher, context, action))
+    sensors = {"suite": "suite1", "modality": "lidar", "labels": False}
+    if encoder == "privileged":
+        perception, privileged = PrivilegedLatent(), True
+    elif encoder == "bev_label":
+        perception, sensors["labels"] = BEVLabelLatent(), True
+    else:
+        perception = EncoderTransform.from_checkpoint(encoder, out_key="z", del_keys=True)
+        sensors.update(suite=perception.config.suite, modality=perception.config.modality)
+    env = make_env(scenario=scenario, domain="sim", action=action, routes=routes, seed=seed,
+                   device=device, privileged=privileged, **sensors)
+    latent = stitcher.stitcher.target_shape if stitcher is not None else perception.latent_shape
+    if encoder in ORACLES:  # nothing reads the sensors
+        perception = Compose(ExcludeTransform(("sensors", "lidar")), perception)
+    return TransformedEnv(env, make_pipeline(perception, stitcher, context, action,
+                                             len(latent)))
 
 
 # ---------------------------------------------------------------------------- the stack
@@ -125,15 +151,19 @@ class Downstream:
 
     @torch.no_grad()
     def summarize(self, batch: TensorDict) -> TensorDict:
-        """Write M's summary ``wm_state`` of ``context`` (and of the next context) into
-        ``batch``, without gradients: the SAC losses read it from there."""
-        encoder = self.world_model.encoder
-        encoder(batch)
-        encoder(batch["next"])
+        """Write M's summary ``wm_state`` of ``context`` and of the next context into
+        ``batch`` (one pass of the transformer over both), without gradients: the SAC losses
+        read it from there."""
+        transformer = self.world_model.encoder.module
+        context = torch.cat([batch["context"], batch["next", "context"]])
+        summary = transformer(context).split(batch.shape[0])
+        batch.set("wm_state", summary[0])
+        batch.set(("next", "wm_state"), summary[1])
         return batch
 
-    def update(self, batch: TensorDict) -> dict:
-        """One world-model step and one SAC step on ``batch``."""
+    def update(self, batch: TensorDict) -> dict[str, torch.Tensor]:
+        """One world-model step and one SAC step on ``batch``; returns the losses (detached
+        scalar tensors: reading them synchronises, so the trainer reads them only to log)."""
         wm = self.wm_loss(batch)
         loss_wm = sum(wm.values())
         self.optim_wm.zero_grad(set_to_none=True)
@@ -145,9 +175,9 @@ class Downstream:
         loss.backward()
         self.optim_sac.step()
         self.updater.step()
-        return {"loss_wm": loss_wm.item(), "loss_actor": out["loss_actor"].item(),
-                "loss_qvalue": out["loss_qvalue"].item(), "alpha": out["alpha"].item(),
-                **{k: v.item() for k, v in wm.items()}}
+        return {"loss_wm": loss_wm.detach(), "loss_actor": out["loss_actor"].detach(),
+                "loss_qvalue": out["loss_qvalue"].detach(), "alpha": out["alpha"],
+                **{k: v.detach() for k, v in wm.items()}}
 
     def policy(self, deterministic: bool):
         """The actor as a TorchRL policy (the mode of its distribution when deterministic)."""
@@ -255,6 +285,15 @@ def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) 
 
 
 # ---------------------------------------------------------------------------- training
+TRANSITION_KEYS = ("context", "z", "action", ("next", "context"), ("next", "z"),
+                   ("next", "reward"), ("next", "done"), ("next", "terminated"))
+"""What a replay buffer stores of a step: everything both losses read, nothing else."""
+RESUMABLE = ("total_frames", "eval_every_frames", "checkpoint_every_frames",
+             "collector_backend", "num_workers", "collector_sync")
+"""Settings a resumed run may change (a longer run, other bookkeeping); any other difference
+from the checkpoint's settings is a different run, and refused."""
+
+
 @dataclass
 class TrainSettings:
     total_frames: int
@@ -269,51 +308,174 @@ class TrainSettings:
     """World-model + SAC updates per collected step."""
     buffer_size: int = 100_000
     """Replay capacity (capped at ``total_frames``)."""
+    demo_frames: int = 0
+    """Steps the privileged expert drives through the same pipeline before training; they fill
+    a demonstration buffer of their own (RLPD). Expert interaction, not the policy's."""
+    demo_ratio: float = 0.5
+    """Share of every batch drawn from the demonstrations (RLPD's symmetric sampling is 0.5)."""
     eval_every_frames: int = 1000
     """Closed-loop evaluation period, in steps."""
     eval_routes: int = 10
-    """Evaluation routes per evaluation (the first of ``EVAL_ROUTES``)."""
+    """Routes of every evaluation during training: always the first ``eval_routes`` of
+    ``EVAL_ROUTES``, so the points of a learning curve are comparable."""
     checkpoint_every_frames: int = 1000
     """Checkpoint period: a killed run loses at most this many steps."""
     collector_backend: str = "direct"
     """``direct`` (one process), ``process`` (worker processes) or ``ray``."""
     num_workers: int = 1
     """Worker processes (or Ray actors) for the ``process`` and ``ray`` backends."""
+    collector_sync: bool = True
+    """``False``: the workers keep collecting (with the last weights sent) while the trainer
+    updates, so collection and updates overlap on two cores (``process`` / ``ray`` only)."""
     target_ds: float | None = None
-    """90 % of this native DS counts as recovered (the paper's interaction-step column)."""
+    """90 % of this native DS on the curve routes counts as recovered (the paper's
+    interaction-step column)."""
     seed: int = 0
     """Seeds torch for collection and updates."""
+
+    def __post_init__(self):
+        if not 0.0 <= self.demo_ratio < 1.0:
+            raise ValueError(f"demo_ratio must be in [0, 1), got {self.demo_ratio}")
+        if self.collector_backend == "direct" and not self.collector_sync:
+            raise ValueError("collector_sync=False needs worker processes: use "
+                             "collector_backend=process (or ray)")
+
+    @property
+    def curve_routes(self) -> tuple[int, ...]:
+        return EVAL_ROUTES[: self.eval_routes]
+
+
+def collect_demonstrations(env_factory, frames: int, seed: int) -> TensorDict:
+    """``frames`` steps of the privileged expert on training routes, through the env that
+    ``env_factory(privileged=True)`` builds (the same encoder and context transforms as the
+    policy's), as transitions (:data:`TRANSITION_KEYS`)."""
+    env = env_factory(privileged=True)
+    torch.manual_seed(seed)
+    env.set_seed(seed)
+    collector = Collector(env, ExpertPolicy.for_spec(env.action_spec),
+                          frames_per_batch=min(frames, 200), total_frames=frames)
+    parts = [data.reshape(-1).select(*TRANSITION_KEYS) for data in tqdm(
+        collector, desc="expert demonstrations", total=-(-frames // min(frames, 200)))]
+    collector.shutdown()
+    return torch.cat(parts)[:frames]
+
+
+class _Checkpoints:
+    """A run's checkpoints: each a folder ``step-<frames>`` (weights, optimiser state,
+    counters, RNG, replay buffer) whose ``COMPLETE`` file is written last. A kill at any
+    instant leaves the previous complete checkpoint (and maybe an incomplete one, ignored and
+    later removed); a new complete one replaces the older ones. The demonstrations, written
+    once, live in ``demos`` with their own ``COMPLETE`` file."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+
+    def _complete(self) -> list[Path]:
+        return sorted(p for p in self.run_dir.glob("step-*") if (p / "COMPLETE").exists())
+
+    def latest(self) -> Path | None:
+        found = self._complete()
+        return found[-1] if found else None
+
+    def save(self, downstream: Downstream, rb: ReplayBuffer, record: dict, settings: dict,
+             meta: dict) -> Path:
+        folder = self.run_dir / f"step-{record['frames']:09d}"
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        rb.dumps(folder / "buffer")
+        save_state(folder / "state.pt", {"optim": downstream.optim_state(), "record": record,
+                                          "rng": torch.get_rng_state(), "settings": settings})
+        save_downstream(folder / "downstream", downstream, meta)
+        (folder / "COMPLETE").write_text(f"{record['frames']}\n")
+        for old in self.run_dir.glob("step-*"):
+            if old != folder:
+                shutil.rmtree(old)
+        return folder
+
+    def demos(self) -> TensorDict | None:
+        folder = self.run_dir / "demos"
+        if not (folder / "COMPLETE").exists():
+            return None
+        return TensorDict.load_memmap(folder / "data").clone()
+
+    def save_demos(self, demos: TensorDict) -> None:
+        folder = self.run_dir / "demos"
+        if folder.exists():
+            shutil.rmtree(folder)
+        demos.memmap(folder / "data")
+        (folder / "COMPLETE").write_text(f"{demos.shape[0]}\n")
+
+
+def _check_resumable(saved: dict, now: dict, where: Path) -> None:
+    """Refuse to resume a checkpoint made with other settings, naming each difference."""
+    differ = sorted(k for k in now.keys() | saved.keys()
+                    if k not in RESUMABLE and now.get(k) != saved.get(k))
+    if differ:
+        detail = ", ".join(f"{k}: {saved.get(k)!r} in the checkpoint, {now.get(k)!r} now"
+                           for k in differ)
+        raise ValueError(f"{where} holds a run made with other settings ({detail}); resume it "
+                         "with its own settings, or train into another folder")
 
 
 def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str | Path,
                      settings: TrainSettings, meta: dict, logger=None) -> dict:
-    """Collect with the stochastic policy, update M and C, evaluate every
-    ``eval_every_frames``; checkpoints (weights, optimisers, replay buffer, counters) every
-    ``checkpoint_every_frames`` and resumes from them. Returns the training record."""
+    """Collect with the stochastic policy, update M and C, evaluate on the curve routes every
+    ``eval_every_frames``; checkpoint every ``checkpoint_every_frames`` (atomically, see
+    :class:`_Checkpoints`) and resume from the last checkpoint. Returns the training record.
+
+    ``env_factory()`` builds a training env; ``env_factory(privileged=True)`` the same env
+    with the privileged state, for the expert's demonstrations (``settings.demo_frames``).
+    """
     run_dir = Path(run_dir)
-    last = run_dir / "last"
+    checkpoints = _Checkpoints(run_dir)
+    fingerprint = {k: v for k, v in asdict(settings).items() if k != "target_ds"}
     capacity = min(settings.buffer_size, settings.total_frames)
     rb = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=settings.batch_size)
     record = {"frames": 0, "updates": 0, "curve": [], "frames_to_target": None,
-              "collect_s": 0.0, "train_s": 0.0, "eval_s": 0.0}
-    if checkpoint_exists(last) and (run_dir / "last_state.pt").exists():
-        state, _ = load_checkpoint(last, kind=KIND)
-        downstream.load_state_dict(state)
-        resume = load_state(run_dir / "last_state.pt")
-        downstream.load_optim_state(resume["optim"])
-        record = resume["record"]
-        torch.set_rng_state(resume["rng"])
-        saved = record.get("buffer_capacity", min(settings.buffer_size, record["frames"]))
-        if saved == capacity:
-            rb.loads(run_dir / "last_buffer")
-        else:  # the run was extended: move the transitions into the larger (or smaller) buffer
-            old = ReplayBuffer(storage=LazyTensorStorage(saved))
-            old.loads(run_dir / "last_buffer")
-            rb.extend(old[: len(old)][-capacity:])
+              "curve_routes": list(settings.curve_routes), "demo_frames": 0,
+              "collect_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "demo_s": 0.0}
+
+    # -- resume: the last complete checkpoint, if its settings are these ------------------
+    latest = checkpoints.latest()
+    if latest is not None:
+        state = load_state(latest / "state.pt")
+        weights, saved_meta = load_checkpoint(latest / "downstream", kind=KIND)
+        saved_meta = {k: v for k, v in saved_meta.items() if k != "kind"}
+        _check_resumable({**state["settings"], **saved_meta},
+                         {**fingerprint, **meta, "config": downstream.config.to_dict()}, latest)
+        downstream.load_state_dict(weights)
+        downstream.load_optim_state(state["optim"])
+        record = state["record"]
+        torch.set_rng_state(state["rng"])
+        saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
+        saved.loads(latest / "buffer")
+        rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
     record["buffer_capacity"] = capacity
     remaining = settings.total_frames - record["frames"]
     if remaining <= 0:
         return record
+
+    # -- demonstrations: the expert through the same pipeline, once ----------------------
+    demo_rb = None
+    if settings.demo_frames > 0:
+        demos = checkpoints.demos()
+        if demos is None:
+            t0 = time.perf_counter()
+            demos = collect_demonstrations(env_factory, settings.demo_frames, settings.seed)
+            checkpoints.save_demos(demos)
+            record["demo_s"] = time.perf_counter() - t0
+            record["demo_frames"] = int(demos.shape[0])
+        demo_rb = ReplayBuffer(storage=LazyTensorStorage(demos.shape[0]))
+        demo_rb.extend(demos)
+    n_demo = int(round(settings.demo_ratio * settings.batch_size)) if demo_rb else 0
+
+    def sample() -> TensorDict:
+        if n_demo == 0:
+            return rb.sample()
+        return torch.cat([demo_rb.sample(n_demo), rb.sample(settings.batch_size - n_demo)])
+
+    # -- the loop: collect, update, evaluate, checkpoint ---------------------------------
     torch.manual_seed(settings.seed + record["frames"])
     direct = settings.collector_backend == "direct"
     collector = Collector(
@@ -324,33 +486,40 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
         init_random_frames=max(0, settings.init_random_frames - record["frames"]),
         backend=settings.collector_backend,
         num_collectors=None if direct else settings.num_workers,
+        **({} if direct else {"sync": settings.collector_sync}),
     )
-    next_eval = (record["frames"] // settings.eval_every_frames + 1) * settings.eval_every_frames
+    period = settings.eval_every_frames
+    next_eval = (record["frames"] // period + 1) * period
     next_ckpt = (record["frames"] // settings.checkpoint_every_frames + 1) * \
         settings.checkpoint_every_frames
     bar = tqdm(total=settings.total_frames, initial=record["frames"], desc="sac", unit="frame")
     start = time.perf_counter()
     for data in collector:
+        # collect
         record["collect_s"] += time.perf_counter() - start
-        frames = data.numel()
-        rb.extend(data.reshape(-1))
+        frames = min(data.numel(), settings.total_frames - record["frames"])
+        rb.extend(data.reshape(-1)[:frames].select(*TRANSITION_KEYS))
         record["frames"] += frames
         bar.update(frames)
+        # update
         t0 = time.perf_counter()
         if record["frames"] >= settings.init_random_frames:
             losses = {}
             for _ in range(max(1, int(round(settings.updates_per_frame * frames)))):
-                losses = downstream.update(rb.sample())
+                losses = downstream.update(sample())
                 record["updates"] += 1
             if logger is not None:
                 for k, v in losses.items():
-                    logger.log_scalar(f"train/{k}", v, step=record["frames"])
-            bar.set_postfix(q=f"{losses['loss_qvalue']:.3f}", alpha=f"{losses['alpha']:.3f}")
+                    logger.log_scalar(f"train/{k}", float(v), step=record["frames"])
+            bar.set_postfix(q=f"{float(losses['loss_qvalue']):.3f}",
+                            alpha=f"{float(losses['alpha']):.3f}")
+        if not direct:
+            collector.update_policy_weights_()
         record["train_s"] += time.perf_counter() - t0
+        # evaluate, on the same curve routes every time
         if record["frames"] >= next_eval or record["frames"] >= settings.total_frames:
             t0 = time.perf_counter()
-            score = evaluate_downstream(downstream, eval_env,
-                                        EVAL_ROUTES[: settings.eval_routes], "eval")
+            score = evaluate_downstream(downstream, eval_env, settings.curve_routes, "eval")
             record["eval_s"] += time.perf_counter() - t0
             point = {"frames": record["frames"], "ds": score["ds"]["mean"],
                      "rc": score["rc"]["mean"]}
@@ -361,35 +530,17 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
             if (settings.target_ds is not None and record["frames_to_target"] is None
                     and point["ds"] >= 0.9 * settings.target_ds):
                 record["frames_to_target"] = record["frames"]
-            next_eval += settings.eval_every_frames
-        if not direct:
-            collector.update_policy_weights_()
+            next_eval += period
+        # checkpoint
         if record["frames"] >= next_ckpt or record["frames"] >= settings.total_frames:
-            checkpoint_training(run_dir, downstream, rb, record, meta)
+            checkpoints.save(downstream, rb, record, fingerprint, meta)
             next_ckpt += settings.checkpoint_every_frames
+        if record["frames"] >= settings.total_frames:
+            break
         start = time.perf_counter()
     bar.close()
     collector.shutdown()
     return record
-
-
-def checkpoint_training(run_dir: Path, downstream: Downstream, rb: ReplayBuffer, record: dict,
-                        meta: dict) -> None:
-    """Weights, then the buffer (into a fresh folder swapped in), then counters: a kill at any
-    point leaves the previous complete checkpoint or the new one."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = run_dir / "last_buffer.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    rb.dumps(tmp)
-    state = {"optim": downstream.optim_state(), "record": record, "rng": torch.get_rng_state()}
-    save_state(run_dir / "last_state.pt.next", state)
-    save_downstream(run_dir / "last", downstream, meta)
-    final = run_dir / "last_buffer"
-    if final.exists():
-        shutil.rmtree(final)
-    tmp.rename(final)
-    (run_dir / "last_state.pt.next").replace(run_dir / "last_state.pt")
 
 
 def parameter_hash(downstream: Downstream) -> str:

@@ -13,13 +13,15 @@ sac:                 # downstream (world model + SAC)
   init_random_frames: 1000
   frames_per_batch: 50
   batch_size: 128
+  demo_frames: 0     # expert demonstration steps (RLPD: a buffer of their own), before training
+  demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
   eval_every_frames: 2000
-  eval_routes: 10    # routes of each evaluation during training
-  final_eval_routes: 25  # routes of the final evaluation (all eval routes)
+  eval_routes: 20    # routes of each evaluation during training (the same ones each time)
+  final_eval_routes: 100  # routes of the final evaluation (all eval routes)
   checkpoint_every_frames: 2000
   context: 4         # steps of (latent, last action) the world model attends over
-  d_model: 128
+  d_model: 64         # world-model width (64: 30+ updates/s on 2 cores, see benchmarks/sac_speed.py)
   layers: 2
   lr: 3.0e-4
   alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)

@@ -13,10 +13,12 @@ sac:                 # downstream (world model + SAC)
   init_random_frames: 200
   frames_per_batch: 50
   batch_size: 64
+  demo_frames: 0     # expert demonstration steps (RLPD: a buffer of their own), before training
+  demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
   eval_every_frames: 500
-  eval_routes: 5     # routes of each evaluation during training
-  final_eval_routes: 10  # routes of the final evaluation (eval has 25)
+  eval_routes: 5     # routes of each evaluation during training (the same ones each time)
+  final_eval_routes: 10  # routes of the final evaluation (eval has 100)
   checkpoint_every_frames: 500
   context: 4         # steps of (latent, last action) the world model attends over
   d_model: 64
