@@ -118,20 +118,22 @@ def as_plain(batch) -> dict:
             "terminated": batch["next", "terminated"]}
 
 
-def per_second(fns: dict, n: int, rounds: int = 5) -> dict:
-    """Calls per second of each function: the median of ``rounds`` rounds of ``n`` calls, the
-    functions taking turns so that both see the same machine load."""
+def timings(fns: dict, n: int, rounds: int = 5) -> dict:
+    """Seconds per call of each function, wall clock and this process's CPU time: the median
+    of ``rounds`` rounds of ``n`` calls, the functions taking turns so that both see the same
+    machine load (CPU time is the steadier on a shared virtual machine)."""
     for fn in fns.values():
         for _ in range(3):
             fn()
-    times = {name: [] for name in fns}
+    out = {name: {"wall": [], "cpu": []} for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            wall, cpu = time.perf_counter(), time.process_time()
             for _ in range(n):
                 fn()
-            times[name].append((time.perf_counter() - start) / n)
-    return {name: 1.0 / statistics.median(t) for name, t in times.items()}
+            out[name]["wall"].append((time.perf_counter() - wall) / n)
+            out[name]["cpu"].append((time.process_time() - cpu) / n)
+    return {name: {k: statistics.median(v) for k, v in t.items()} for name, t in out.items()}
 
 
 def main() -> None:
@@ -159,16 +161,14 @@ def main() -> None:
     batch = batch.select(*TRANSITION_KEYS)
     plain = PlainUpdate(downstream, lr=FULL.lr)
     rows = []
-    rates = per_second({"torchrl": lambda: downstream.update(batch),
-                        "plain": lambda: plain(as_plain(batch))}, args.updates)
-    torchrl_rate, plain_rate = rates["torchrl"], rates["plain"]
-    rows += [
-        [f"update, TorchRL losses (batch {args.batch})", f"{torchrl_rate:.1f} updates/s",
-         f"{1000 / torchrl_rate:.1f} ms"],
-        [f"update, plain PyTorch (batch {args.batch})", f"{plain_rate:.1f} updates/s",
-         f"{1000 / plain_rate:.1f} ms"],
-        ["TorchRL / plain time", f"{plain_rate / torchrl_rate:.2f}x", ""],
-    ]
+    t = timings({"torchrl": lambda: downstream.update(batch),
+                 "plain": lambda: plain(as_plain(batch))}, args.updates)
+    for name, label in (("torchrl", "TorchRL losses"), ("plain", "plain PyTorch")):
+        rows.append([f"update, {label} (batch {args.batch})",
+                     f"{1 / t[name]['wall']:.1f} updates/s",
+                     f"{1000 * t[name]['wall']:.1f} ms wall, {1000 * t[name]['cpu']:.1f} ms CPU"])
+    rows.append(["TorchRL / plain", "", f"{t['torchrl']['wall'] / t['plain']['wall']:.2f}x wall, "
+                 f"{t['torchrl']['cpu'] / t['plain']['cpu']:.2f}x CPU"])
     if args.train_frames > 0:
         settings = TrainSettings(
             total_frames=args.train_frames, frames_per_batch=FULL.frames_per_batch,

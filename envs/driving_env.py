@@ -276,7 +276,8 @@ class DrivingEnv(EnvBase):
             return
         sim, old = self._sim, self._sim.vehicle
         if self.ego_driver == "idm":
-            new = IDMVehicle.create_from(old)
+            new = IDMVehicle(old.road, old.position, old.heading, old.speed,
+                             target_lane_index=old.lane_index, route=getattr(old, "route", None))
             for name, value in EXPERT_IDM.items():
                 setattr(new, name, value)
             if self.expert_noise > 0:

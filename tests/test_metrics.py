@@ -1,8 +1,17 @@
-"""Driving score on hand-computed cases."""
+"""Driving score on hand-computed cases; bootstrap and paired statistics."""
 
+import numpy as np
 import pytest
 
-from torchrl_stitch.metrics import RouteResult, driving_score, route_score, t_quantile_975
+from torchrl_stitch.metrics import (
+    RouteResult,
+    bootstrap_mean,
+    driving_score,
+    paired_difference,
+    route_score,
+    seed_route_scores,
+    t_quantile_975,
+)
 
 
 def result(**kw):
@@ -59,3 +68,36 @@ def test_bad_input():
         route_score(result(route_length_m=0.0))
     with pytest.raises(ValueError, match="negative"):
         route_score(result(collisions=-1))
+
+
+def test_paired_difference_on_the_same_seeds_and_routes():
+    reference = {(s, r): 50.0 + 10 * r for s in (0, 1) for r in range(6)}
+    shifted = {k: v + 7.0 for k, v in reference.items()}
+    out = paired_difference(shifted, reference)
+    assert out["mean"] == pytest.approx(7.0)  # a constant shift is known exactly
+    assert out["ci_low"] == pytest.approx(7.0) and out["ci_high"] == pytest.approx(7.0)
+    assert (out["seeds"], out["routes"]) == (2, 6)
+    # a difference on one route only: the paired interval spans it, the mean is its share
+    noisy = {**reference, (0, 3): reference[0, 3] + 60.0, (1, 3): reference[1, 3] + 60.0}
+    out = paired_difference(noisy, reference)
+    assert out["mean"] == pytest.approx(10.0)
+    assert out["ci_low"] < 10.0 < out["ci_high"] and out["ci_low"] >= 0.0
+
+
+def test_bootstrap_counts_seed_to_seed_variation():
+    by_route = np.tile(np.arange(10.0), (3, 1))
+    by_seed = by_route + np.array([[0.0], [20.0], [40.0]])  # seeds differ, routes as before
+    narrow, wide = bootstrap_mean(by_route), bootstrap_mean(by_seed)
+    assert wide["ci_high"] - wide["ci_low"] > 2 * (narrow["ci_high"] - narrow["ci_low"])
+    assert wide["mean"] == pytest.approx(by_seed.mean())
+
+
+def test_paired_difference_needs_every_unit():
+    reference = {(0, 1): 1.0, (0, 2): 2.0}
+    with pytest.raises(ValueError, match="missing"):
+        paired_difference({(0, 1): 1.0}, reference)
+
+
+def test_seed_route_scores_keys_by_seed_and_route():
+    runs = {0: [{"route_seed": 5, "ds": 1.0}], 2: [{"route_seed": 5, "ds": 3.0}]}
+    assert seed_route_scores(runs) == {(0, 5): 1.0, (2, 5): 3.0}

@@ -8,13 +8,16 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_stitch.checkpoints import save_checkpoint
-from torchrl_stitch.envs import EVAL_ROUTES
+from torchrl_stitch.envs import EVAL_ROUTES, DrivingEnv
+from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.registry import MODELS
 from torchrl_stitch.training.sac import (
+    TRANSITION_KEYS,
     Downstream,
     TrainSettings,
     action_discrepancy,
@@ -47,8 +50,8 @@ def encoder_checkpoints(tmp_path_factory):
     return out
 
 
-def make(encoder, routes="train"):
-    return make_driving_env(encoder, None, context=2, routes=routes)
+def make(encoder, routes="train", **kwargs):
+    return make_driving_env(encoder, None, context=2, routes=routes, **kwargs)
 
 
 def downstream(env, action="discrete"):
@@ -86,6 +89,58 @@ def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
     assert parameter_hash(loaded) == parameter_hash(ds) and meta["perception"] == str(enc)
 
 
+def test_resume_restores_the_checkpoint_exactly_and_skips_an_incomplete_one(
+        encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    ds = downstream(eval_env)
+    settings = TrainSettings(**{**SETTINGS, "total_frames": 20})
+    train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
+    trained, moments = parameter_hash(ds), ds.optim_state()
+    (tmp_path / "step-000000030").mkdir()  # a checkpoint killed while being written
+    (tmp_path / "step-000000030" / "state.pt").write_bytes(b"truncated")
+    resumed = downstream(eval_env)
+    assert parameter_hash(resumed) != trained
+    record = train_downstream(resumed, lambda: make(enc), eval_env, tmp_path, settings, {})
+    assert record["frames"] == 20 and parameter_hash(resumed) == trained  # weights, not counters
+    for a, b in zip(resumed.optim_state()["sac"]["state"].values(),
+                    moments["sac"]["state"].values(), strict=True):
+        assert torch.equal(a["exp_avg"], b["exp_avg"])
+
+
+def test_a_resume_with_other_settings_is_refused_naming_them(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
+                     TrainSettings(**{**SETTINGS, "total_frames": 20}), {"scenario": "merge"})
+    other = TrainSettings(**{**SETTINGS, "batch_size": 4})
+    with pytest.raises(ValueError, match="batch_size: 8 in the checkpoint, 4 now"):
+        train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path, other,
+                         {"scenario": "merge"})
+    with pytest.raises(ValueError, match="scenario: 'merge' in the checkpoint, 'highway' now"):
+        train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
+                         TrainSettings(**SETTINGS), {"scenario": "highway"})
+
+
+def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+
+    def factory(**kwargs):
+        return make(enc, **kwargs)
+
+    settings = TrainSettings(**{**SETTINGS, "total_frames": 20, "demo_frames": 15})
+    record = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings, {})
+    demos = TensorDict.load_memmap(tmp_path / "demos" / "data")
+    assert record["demo_frames"] == 15 and demos.shape == (15,)
+    assert set(demos.keys(True, True)) == set(TRANSITION_KEYS)
+    # the expert's meta-actions: it speeds up and changes lanes, unlike a constant driver
+    assert demos["action"].float().mean(0).max() < 1.0
+    longer = TrainSettings(**{**settings.__dict__, "total_frames": 40})
+    again = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, longer, {})
+    assert again["frames"] == 40 and again["demo_s"] == record["demo_s"]  # not collected twice
+
+
 def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
@@ -96,6 +151,30 @@ def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_
                               longer, {})
     assert record["frames"] == 60 and record["buffer_capacity"] == 60
     assert [p["frames"] for p in record["curve"]] == [20, 40, 60]
+
+
+def test_a_pipeline_drives_the_routes_it_names_in_any_order(encoder_checkpoints):
+    """Through the encoder and context transforms, the requested route is the one driven, and
+    the same weights score the same on a route whatever was driven before."""
+    env = make(encoder_checkpoints["m1"], "eval")
+    ds = downstream(env)
+    routes = [EVAL_ROUTES[3], EVAL_ROUTES[1]]
+    first = evaluate_downstream(ds, env, routes)["routes"]
+    second = evaluate_downstream(ds, env, routes[::-1])["routes"]
+    assert [r["route_seed"] for r in first] == routes
+    assert [r["route_seed"] for r in second] == routes[::-1]
+    by_route = {r["route_seed"]: r["ds"] for r in second}
+    assert all(r["ds"] == by_route[r["route_seed"]] for r in first)
+
+
+def test_drive_route_refuses_a_route_it_did_not_drive():
+    class Forgetful(DrivingEnv):  # ignores the requested route
+        def _reset(self, tensordict=None, set_state=False, **kwargs):
+            return super()._reset(tensordict, set_state=False)
+
+    env = Forgetful(routes="eval", labels=False, modality="lidar")
+    with pytest.raises(RouteMismatch, match=f"asked for route {EVAL_ROUTES[5]}"):
+        drive_route(env, None, EVAL_ROUTES[5])
 
 
 def test_updates_change_weights_and_eval_does_not(encoder_checkpoints):

@@ -48,6 +48,26 @@ class Stage:
                                                      for k, v in overrides.items())]
 
 
+def preset_overrides(cfg, *sections: str) -> dict:
+    """A runner's preset values for ``sections`` as overrides (``cfg`` a Hydra config with a
+    ``preset``): every stage runs with exactly the runner's preset and hashes only the
+    sections it uses."""
+    from omegaconf import OmegaConf
+
+    out = {"preset": cfg.preset.name}
+    for section in sections:
+        for key, value in OmegaConf.to_container(cfg.preset[section]).items():
+            out[f"preset.{section}.{key}"] = value
+    return out
+
+
+def make_roots(cfg) -> dict:
+    """Where a runner's stages write: ``<cfg.root>/{data,perception,stitch,sac}``."""
+    root = Path(cfg.root)
+    return {"data_root": root / "data", "perception_root": root / "perception",
+            "stitch_root": root / "stitch", "sac_root": root / "sac"}
+
+
 def _override(value) -> str:
     """A Hydra override value: ``null``, lists as ``[a,b]``, strings quoted when needed."""
     if value is None:

@@ -1,6 +1,7 @@
 """Driving score of the reference drivers (scripted expert and blind baselines).
 
     python trainers/drive.py env.scenario=merge env.action=discrete
+    python trainers/drive.py env.action=continuous drivers=[expert,cruise10,idle,random]
 
 Prints the RC / DS table and writes ``metrics.json`` and ``drivers.md`` to ``out_dir``.
 """

@@ -48,28 +48,18 @@ from torchrl_stitch.layout import (
 )
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stages import Stage, StageFailed, run_stages
+from torchrl_stitch.stages import (
+    Stage,
+    StageFailed,
+    make_roots,
+    preset_overrides,
+    run_stages,
+)
 from torchrl_stitch.stitching import not_applicable
 
 register_resolvers()
 TRAINERS = Path(__file__).resolve().parent
 VERSIONS = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "torchrl-stitch")
-
-
-def preset_overrides(cfg: DictConfig, *sections: str) -> dict:
-    """The preset's values for ``sections`` as overrides: every stage runs with exactly the
-    runner's preset (and hashes only the sections it uses)."""
-    out = {"preset": cfg.preset.name}
-    for section in sections:
-        for key, value in OmegaConf.to_container(cfg.preset[section]).items():
-            out[f"preset.{section}.{key}"] = value
-    return out
-
-
-def make_roots(cfg: DictConfig) -> dict:
-    root = Path(cfg.root)
-    return {"data_root": root / "data", "perception_root": root / "perception",
-            "stitch_root": root / "stitch", "sac_root": root / "sac"}
 
 
 def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str]]:
@@ -130,7 +120,8 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
             "stitcher": stitcher, "env.seed": cfg.seed, "env.action": cfg.action,
             **preset_overrides(cfg, "data", "perception", "sac")}, out,
             paths={**roots, "run_dir": out, "collector.backend": cfg.collector.backend,
-                   "collector.workers": cfg.collector.workers, **logger},
+                   "collector.workers": cfg.collector.workers,
+                   "collector.sync": cfg.collector.sync, **logger},
             needs=[f"collect/{CASE_DOMAIN}", *needs])
 
     targets = dict.fromkeys(get_case(c).target for c in driven)

@@ -160,7 +160,8 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     s = cfg.preset.sac
     if cfg.mode in ("train", "retrain"):
         config = DownstreamConfig(latent_shape=latent_shape, action=cfg.env.action,
-                                  context=s.context, d_model=s.d_model, layers=s.layers)
+                                  context=s.context, d_model=s.d_model, layers=s.layers,
+                                  layer_norm=s.layer_norm)
         return Downstream(config, env.action_spec, lr=s.lr, wm_lr=s.lr,
                           alpha_init=s.alpha_init), {}
     path = cfg.downstream or default_downstream(cfg)

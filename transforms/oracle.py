@@ -68,6 +68,11 @@ class PrivilegedLatent(Transform):
             shape=(*ego.shape[:-1], *self.latent_shape), dtype=torch.float32, device=ego.device)
         return observation_spec
 
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        if self.parent is not None:  # fail at construction, not at the first reset
+            self.transform_observation_spec(self.parent.observation_spec.clone())
+
 
 class BEVLabelLatent(Transform):
     """``("labels", "bev")`` (S, S) class ids -> ``out_key``: the fraction of each class in
@@ -108,3 +113,8 @@ class BEVLabelLatent(Transform):
         observation_spec[self.out_keys[0]] = Unbounded(
             shape=(*bev.shape[:-2], *self.latent_shape), dtype=torch.float32, device=bev.device)
         return observation_spec
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        if self.parent is not None:  # fail at construction, not at the first reset
+            self.transform_observation_spec(self.parent.observation_spec.clone())

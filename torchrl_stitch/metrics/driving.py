@@ -11,14 +11,18 @@ product of
   traffic's: x(1 - 0.3 * (1 - p/100)) when p < 100.
 
 Across routes: mean, std and 95 % confidence interval of RC and DS, and infractions per km.
+Across seeds and routes: a two-level bootstrap interval of the mean, and the paired difference
+of two pipelines on the same seeds and routes (:func:`paired_difference`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from statistics import NormalDist
+
+import numpy as np
 
 COLLISION_PENALTY = 0.60
 TIMEOUT_PENALTY = 0.70
@@ -114,3 +118,54 @@ def driving_score(results: Sequence[RouteResult]) -> dict:
         "km_driven": km,
         "routes": routes,
     }
+
+
+def _score_grid(scores: Mapping[tuple[int, int], float], units: Sequence[tuple[int, int]]
+                ) -> tuple[list[int], list[int], np.ndarray]:
+    """``scores`` keyed by ``(seed, route)`` as a seeds x routes matrix over ``units``, which
+    must cover every seed x route combination."""
+    seeds = sorted({s for s, _ in units})
+    routes = sorted({r for _, r in units})
+    missing = [(s, r) for s in seeds for r in routes if (s, r) not in scores]
+    if missing:
+        raise ValueError(f"scores are missing for (seed, route) pairs {missing[:5]}: every seed "
+                         "must drive every route")
+    return seeds, routes, np.array([[scores[s, r] for r in routes] for s in seeds])
+
+
+def bootstrap_mean(grid: np.ndarray, n_boot: int = 4000, seed: int = 0) -> dict:
+    """Mean of a seeds x routes matrix with a two-level bootstrap 95 % interval: each
+    resample draws seeds and routes with replacement together (all the drawn routes of all the
+    drawn seeds), so both seed-to-seed and route-to-route variation widen it."""
+    grid = np.asarray(grid, dtype=np.float64)
+    if grid.ndim != 2 or grid.size == 0:
+        raise ValueError(f"expected a non-empty seeds x routes matrix, got shape {grid.shape}")
+    rng = np.random.default_rng(seed)
+    n_seeds, n_routes = grid.shape
+    s = rng.integers(n_seeds, size=(n_boot, n_seeds))
+    r = rng.integers(n_routes, size=(n_boot, n_routes))
+    means = np.array([grid[np.ix_(si, ri)].mean() for si, ri in zip(s, r, strict=True)])
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(grid.mean()), "ci_low": float(low), "ci_high": float(high),
+            "seeds": n_seeds, "routes": n_routes}
+
+
+def paired_difference(tested: Mapping[tuple[int, int], float],
+                      reference: Mapping[tuple[int, int], float], n_boot: int = 4000,
+                      seed: int = 0) -> dict:
+    """``tested - reference`` on the same ``(seed, route)`` units: its mean and a paired
+    bootstrap 95 % interval (seeds and routes resampled together, see
+    :func:`bootstrap_mean`). The units are those of ``reference``; ``tested`` must have them
+    all. An interval that excludes 0 separates the two."""
+    units = list(reference)
+    seeds, routes, ref = _score_grid(reference, units)
+    _, _, test = _score_grid(tested, units)
+    return bootstrap_mean(test - ref, n_boot, seed)
+
+
+def seed_route_scores(runs: Mapping[int, Sequence[Mapping]], key: str = "ds"
+                      ) -> dict[tuple[int, int], float]:
+    """``{(seed, route_seed): score}`` from the per-route results of one run per seed
+    (``driving_score(...)["routes"]`` keyed by seed)."""
+    return {(int(seed), int(r["route_seed"])): float(r[key])
+            for seed, routes in runs.items() for r in routes}

@@ -39,6 +39,9 @@ class DownstreamConfig:
     """Attention heads per layer."""
     hidden: int = 256
     """Width of the SAC actor and critic MLPs and of the world-model heads."""
+    layer_norm: bool = True
+    """LayerNorm after every hidden layer of the critics: it keeps them from extrapolating
+    wildly off the demonstrations' actions (as in RLPD)."""
 
     def __post_init__(self):
         if self.action not in ACTION_SIZES:
@@ -119,16 +122,30 @@ def make_world_model(config: DownstreamConfig) -> WorldModel:
 class Head(nn.Module):
     """An MLP on ``(z, wm_state[, action])``: ``z`` flattened, everything concatenated."""
 
-    def __init__(self, config: DownstreamConfig, n_out: int, extra: int = 0):
+    def __init__(self, config: DownstreamConfig, n_out: int, extra: int = 0,
+                 layer_norm: bool = False):
         super().__init__()
         self.dims = len(config.latent_shape)
         self.net = MLP(in_features=config.latent_size + config.d_model + extra,
                        out_features=n_out, depth=2, num_cells=config.hidden,
-                       activation_class=nn.SiLU)
+                       activation_class=nn.SiLU,
+                       norm_class=nn.LayerNorm if layer_norm else None,
+                       norm_kwargs={"normalized_shape": config.hidden} if layer_norm else None)
 
     def forward(self, z: torch.Tensor, state: torch.Tensor, *extra: torch.Tensor
                 ) -> torch.Tensor:
         return self.net(torch.cat([z.flatten(-self.dims), state, *extra], -1))
+
+
+class _GaussianHead(nn.Module):
+    """A :class:`Head` whose outputs are the location and (positive) scale of ``n`` actions."""
+
+    def __init__(self, config: DownstreamConfig, n: int):
+        super().__init__()
+        self.head, self.split = Head(config, 2 * n), NormalParamExtractor()
+
+    def forward(self, z: torch.Tensor, state: torch.Tensor):
+        return self.split(self.head(z, state))
 
 
 def make_sac_networks(config: DownstreamConfig, world_model: WorldModel, action_spec):
@@ -141,17 +158,18 @@ def make_sac_networks(config: DownstreamConfig, world_model: WorldModel, action_
         head = TensorDictModule(Head(config, n), in_keys=["z", "wm_state"], out_keys=["logits"])
         actor_kwargs = {"in_keys": ["logits"], "distribution_class": OneHotCategorical,
                         "spec": action_spec, "return_log_prob": False}
-        qvalue = TensorDictModule(Head(config, n), in_keys=["z", "wm_state"],
-                                  out_keys=["action_value"])
+        qvalue = TensorDictModule(Head(config, n, layer_norm=config.layer_norm),
+                                  in_keys=["z", "wm_state"], out_keys=["action_value"])
     else:
-        head = TensorDictModule(nn.Sequential(Head(config, 2 * n), NormalParamExtractor()),
-                                in_keys=["z", "wm_state"], out_keys=["loc", "scale"])
+        head = TensorDictModule(_GaussianHead(config, n), in_keys=["z", "wm_state"],
+                                out_keys=["loc", "scale"])
         actor_kwargs = {
             "in_keys": ["loc", "scale"], "distribution_class": TanhNormal, "spec": action_spec,
             "return_log_prob": False,
             "distribution_kwargs": {"low": action_spec.space.low, "high": action_spec.space.high},
         }
-        qvalue = TensorDictModule(Head(config, 1, extra=n), in_keys=["z", "wm_state", "action"],
+        qvalue = TensorDictModule(Head(config, 1, extra=n, layer_norm=config.layer_norm),
+                                  in_keys=["z", "wm_state", "action"],
                                   out_keys=["state_action_value"])
     actor = ProbabilisticActor(head, **actor_kwargs)
     policy = ProbabilisticActor(TensorDictSequential(world_model.encoder, head), **actor_kwargs)

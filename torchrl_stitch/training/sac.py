@@ -326,7 +326,8 @@ class TrainSettings:
     """Worker processes (or Ray actors) for the ``process`` and ``ray`` backends."""
     collector_sync: bool = True
     """``False``: the workers keep collecting (with the last weights sent) while the trainer
-    updates, so collection and updates overlap on two cores (``process`` / ``ray`` only)."""
+    updates, so collection and updates overlap on two cores (``process`` / ``ray``; the
+    ``direct`` collector is always synchronous)."""
     target_ds: float | None = None
     """90 % of this native DS on the curve routes counts as recovered (the paper's
     interaction-step column)."""
@@ -336,9 +337,6 @@ class TrainSettings:
     def __post_init__(self):
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo_ratio must be in [0, 1), got {self.demo_ratio}")
-        if self.collector_backend == "direct" and not self.collector_sync:
-            raise ValueError("collector_sync=False needs worker processes: use "
-                             "collector_backend=process (or ray)")
 
     @property
     def curve_routes(self) -> tuple[int, ...]:
@@ -447,7 +445,6 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
         downstream.load_state_dict(weights)
         downstream.load_optim_state(state["optim"])
         record = state["record"]
-        torch.set_rng_state(state["rng"])
         saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
@@ -476,7 +473,10 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
         return torch.cat([demo_rb.sample(n_demo), rb.sample(settings.batch_size - n_demo)])
 
     # -- the loop: collect, update, evaluate, checkpoint ---------------------------------
-    torch.manual_seed(settings.seed + record["frames"])
+    if latest is None:  # a resumed run goes on with the checkpoint's random state
+        torch.manual_seed(settings.seed)
+    else:
+        torch.set_rng_state(state["rng"])
     direct = settings.collector_backend == "direct"
     collector = Collector(
         env_factory() if direct else env_factory,

@@ -3,9 +3,10 @@ defaults:
   - env: default
   - _self_
 
-drivers: [expert, cruise15, cruise20, cruise25, idle, random]  # reference drivers to score
+drivers: [expert, idm, cruise10, cruise15, cruise20, cruise25, idle, random, left_fast, right_fast]
+                     # reference drivers to score (idm, left_fast, right_fast: discrete only)
 routes: eval         # eval (the fixed evaluation routes) | train
-n_routes: 25         # how many routes of that list (eval has 25)
+n_routes: 100        # how many routes of that list (eval has 100)
 out_dir: runs/drive/${env.scenario}_${env.action}  # metrics.json and drivers.md go here
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none

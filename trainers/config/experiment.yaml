@@ -18,8 +18,9 @@ seed: 0              # env seed of every downstream run, and the stitchers' pair
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
 collector:
-  backend: direct    # direct | process | ray: the collector of every downstream training run
+  backend: process   # direct | process | ray: the collector of every downstream training run
   workers: 1         # worker processes for process / ray
+  sync: false        # false: the worker collects while the trainer updates
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none: every stage's logger
   project: torchrl-stitch  # wandb project / csv experiment group

@@ -23,5 +23,6 @@ sac:                 # downstream (world model + SAC)
   context: 4         # steps of (latent, last action) the world model attends over
   d_model: 64         # world-model width (64: 30+ updates/s on 2 cores, see benchmarks/sac_speed.py)
   layers: 2
+  layer_norm: true   # LayerNorm in the critic MLPs (keeps them sane off the demonstrations)
   lr: 3.0e-4
   alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)

@@ -1,0 +1,166 @@
+"""The perception ladder: is the native stack limited by what it sees, or by how it learns?
+
+    python trainers/ladder.py preset=full seeds=[0,1,2]
+
+Trains the same downstream (trainer, budget, routes, seeds) on inputs in place of the learned
+latent, truest first: ``privileged`` (the true kinematics of the nearest cars), ``bev_label``
+(the true BEV label pooled to 5x8x8) and ``native`` (m1's latent); drives each native stack on
+a constant latent (the perception-blind control). Every run is a stage of
+:mod:`torchrl_stitch.stages` (cached, resumable). Writes ``ladder.md`` and ``results.json``
+to ``out_dir``: DS / RC mean and std over seeds x routes, a two-level bootstrap 95 % interval,
+and each rung's paired difference to the native rung on the same seeds and routes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from torchrl_stitch.layout import dataset_dir, perception_dir, register_resolvers, sac_dir
+from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
+from torchrl_stitch.registry import CASE_DOMAIN
+from torchrl_stitch.reporting import markdown_table, write_json
+from torchrl_stitch.stages import Stage, make_roots, preset_overrides, run_stages
+from torchrl_stitch.transforms import ORACLES
+
+register_resolvers()
+TRAINERS = Path(__file__).resolve().parent
+RUNGS = (*ORACLES, "native")
+LABELS = {"privileged": "(a) privileged state (true kinematics, 10 nearest cars)",
+          "bev_label": "(b) true BEV label, pooled to 5x8x8",
+          "native": "(c) m1's latent (the native stack)",
+          "blind": "native stack, constant latent (perception-blind control)"}
+
+
+def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
+    """The data and perception the native rung needs, then one stage per rung and seed."""
+    roots = make_roots(cfg)
+    preset = cfg.preset.name
+    logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+    collect = Stage(f"collect/{CASE_DOMAIN}", TRAINERS / "collect.py",
+                    {"dataset": CASE_DOMAIN, "steps": cfg.preset.data.steps, "env.seed": 0},
+                    dataset_dir(roots["data_root"], CASE_DOMAIN, preset),
+                    paths={"out_dir": dataset_dir(roots["data_root"], CASE_DOMAIN, preset),
+                           **logger})
+    perception = Stage(
+        f"perception/{cfg.native}", TRAINERS / "perception.py",
+        {"model": cfg.native, **preset_overrides(cfg, "data", "perception")},
+        perception_dir(roots["perception_root"], cfg.native, preset),
+        paths={"data_root": roots["data_root"], **logger,
+               "run_dir": perception_dir(roots["perception_root"], cfg.native, preset)},
+        needs=[collect.name])
+    stages = {("collect", 0): collect, ("perception", 0): perception}
+    collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
+    for seed in cfg.seeds:
+        for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]:
+            mode = "eval" if rung == "blind" else "train"
+            out = sac_dir(roots["sac_root"], cfg.native, preset, mode, rung, action=cfg.action,
+                          seed=seed)
+            needs = [collect.name]
+            if rung in ("native", "blind"):
+                needs.append(perception.name)
+            if rung == "blind":
+                needs.append(f"native/s{seed}")
+            stages[rung, seed] = Stage(
+                f"{rung}/s{seed}", TRAINERS / "sac.py",
+                {"mode": mode, "env.transform": rung, "native": cfg.native, "env.seed": seed,
+                 "env.action": cfg.action, **preset_overrides(cfg, "data", "perception", "sac")},
+                out, paths={**roots, "run_dir": out, **collector, **logger}, needs=needs)
+    return stages
+
+
+def check_cfg(cfg: DictConfig) -> None:
+    unknown = set(cfg.rungs) - set(RUNGS)
+    if unknown:
+        raise ValueError(f"unknown rungs {sorted(unknown)}; valid rungs: {list(RUNGS)}")
+    if cfg.blind and "native" not in cfg.rungs:
+        raise ValueError("blind=true drives the native stacks blind: add native to rungs")
+    if not cfg.seeds:
+        raise ValueError("seeds must list at least one env seed, e.g. [0,1,2]")
+
+
+def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") -> tuple[str, dict]:
+    """The ladder's Markdown table and its figures: per rung, DS and RC over seeds x routes,
+    the bootstrap interval, each seed's DS, and the paired difference to ``reference``."""
+    scores = {rung: seed_route_scores({s: m["driving"]["routes"] for s, m in by_seed.items()})
+              for rung, by_seed in runs.items()}
+    rows, figures = [], {}
+    for rung, by_seed in runs.items():
+        ds = bootstrap_mean(_grid(scores[rung]))
+        rc = [r["rc"] for m in by_seed.values() for r in m["driving"]["routes"]]
+        dss = list(scores[rung].values())
+        diff = (paired_difference(scores[rung], scores[reference])
+                if reference in scores and rung != reference else None)
+        seeds = {s: m["driving"]["ds"]["mean"] for s, m in by_seed.items()}
+        minutes = [m["training_time_s"] / 60 for m in by_seed.values() if m["training_time_s"]]
+        figures[rung] = {"ds": ds, "ds_std": _std(dss), "rc_mean": sum(rc) / len(rc),
+                         "rc_std": _std(rc), "ds_by_seed": seeds, "paired_to_native": diff,
+                         "training_min": minutes}
+        rows.append([
+            LABELS[rung], f"{sum(rc) / len(rc):.1f} ± {_std(rc):.1f}",
+            f"{ds['mean']:.1f} ± {_std(dss):.1f}", f"[{ds['ci_low']:.1f}, {ds['ci_high']:.1f}]",
+            ", ".join(f"{v:.1f}" for v in seeds.values()),
+            "-" if diff is None else
+            f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]",
+            f"{max(minutes):.0f}" if minutes else "-",
+        ])
+    headers = ["input to the downstream", "RC", "DS", "DS 95% CI", "DS per seed",
+               f"DS - {reference} (paired, 95% CI)", "training min (max over seeds)"]
+    return markdown_table(headers, rows), figures
+
+
+def _grid(scores: dict) -> list[list[float]]:
+    seeds = sorted({s for s, _ in scores})
+    routes = sorted({r for _, r in scores})
+    return [[scores[s, r] for r in routes] for s in seeds]
+
+
+def _std(values) -> float:
+    m = sum(values) / len(values)
+    return (sum((v - m) ** 2 for v in values) / max(1, len(values) - 1)) ** 0.5
+
+
+@hydra.main(config_path="config", config_name="ladder", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    check_cfg(cfg)
+    start = time.perf_counter()
+    out = Path(cfg.out_dir)
+    stages = make_stages(cfg)
+    bar = tqdm(total=len(stages), desc="ladder", unit="stage")
+
+    def progress(stage, status):
+        bar.set_postfix_str(f"{stage.name}: {status}")
+        if status != "running":
+            bar.update(1)
+
+    outcomes = run_stages(list(stages.values()), out / "logs", progress)
+    bar.close()
+    runs = {rung: {seed: json.loads((Path(stages[rung, seed].output) / "metrics.json")
+                                    .read_text()) for seed in cfg.seeds}
+            for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]}
+    table, figures = ladder_table(runs)
+    routes = len(runs[cfg.rungs[0]][cfg.seeds[0]]["driving"]["routes"])
+    header = (f"Perception ladder, preset `{cfg.preset.name}`, {cfg.action} actions: "
+              f"{len(cfg.seeds)} seeds ({', '.join(map(str, cfg.seeds))}) x {routes} eval "
+              f"routes, the same trainer and budget on every rung. DS and RC: mean ± std over "
+              f"seeds x routes; the 95 % intervals are two-level bootstraps (seeds and routes "
+              f"resampled together), the difference paired on the same seeds and routes.")
+    command = "python trainers/ladder.py " + " ".join(
+        f"{k}={v}" for k, v in [("preset", cfg.preset.name),
+                                ("seeds", "[" + ",".join(map(str, cfg.seeds)) + "]")])
+    (out / "ladder.md").write_text(f"{header}\n\n{table}\n\nMade by `{command}`.\n")
+    write_json(out / "results.json", {
+        "rungs": figures, "seeds": list(cfg.seeds), "routes": routes,
+        "wall_time_s": time.perf_counter() - start,
+        "stages": [vars(o) for o in outcomes],
+        "config": OmegaConf.to_container(cfg, resolve=True)})
+    print(f"\n{header}\n\n{table}\n\n-> {out}")
+
+
+if __name__ == "__main__":
+    main()
