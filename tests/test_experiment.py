@@ -40,7 +40,7 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
         assert row["d_A"] is not None and row["d_A"] >= 0.0, method
     assert case["driving"]["no shift"]["d_A"] == 0.0
     # the rows are the stages' own measurements
-    evals = json.loads((root / "sac" / "m1_tiny_eval_stitched_m2_conv" / "metrics.json")
+    evals = json.loads((root / "sac" / "m1_tiny_eval_stitched_m2_conv_s0" / "metrics.json")
                        .read_text())
     assert case["driving"]["conv"]["ds"] == evals["driving"]["ds"]
 

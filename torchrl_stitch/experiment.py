@@ -8,12 +8,27 @@ Stage names say what each stage is (``native/m1``, ``eval/case5/conv``, ``retrai
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
+from torchrl_stitch.layout import dataset_dir
+from torchrl_stitch.metrics import paired_difference
 from torchrl_stitch.registry import CASES
 from torchrl_stitch.reporting import markdown_table, mean_std
+from torchrl_stitch.stages import Stage
 
 NO_ACTION = "no action"
 """The method that plugs the updated encoder in as it is (``env.transform=direct``)."""
+
+
+def collect_stage(trainers: Path, data_root: Path, dataset: str, preset: str, steps: int,
+                  logger: Mapping, action: str = "discrete") -> Stage:
+    """The stage that collects a registry dataset (the expert acting in ``action``'s space:
+    perception trains on the discrete one, a continuous stack's ``d_A`` reads its own)."""
+    out = dataset_dir(data_root, dataset, preset, action)
+    name = f"collect/{dataset}" + ("" if action == "discrete" else f"_{action}")
+    return Stage(name, trainers / "collect.py",
+                 {"dataset": dataset, "steps": steps, "env.seed": 0, "env.action": action},
+                 out, paths={"out_dir": out, **logger})
 
 
 def native_stage(target: str) -> str:
@@ -40,9 +55,25 @@ def stage_names(case: str, stitchers: Sequence[str], baselines: Sequence[str]) -
 
 def _driving(metrics: Mapping) -> dict:
     d_a = metrics.get("d_A") or {}
+    seed = metrics["config"]["env"]["seed"]
     return {"rc": metrics["driving"]["rc"], "ds": metrics["driving"]["ds"],
             "infractions_per_km": metrics["driving"]["infractions_per_km"],
-            "d_A": d_a.get("total_variation", d_a.get("l2"))}
+            "d_A": d_a.get("total_variation", d_a.get("l2")),
+            "ds_by_route": {f"{seed}/{r['route_seed']}": r["ds"]
+                            for r in metrics["driving"]["routes"]}}
+
+
+def _units(by_route: Mapping[str, float]) -> dict[tuple[int, int], float]:
+    return {tuple(int(x) for x in k.split("/")): v for k, v in by_route.items()}
+
+
+def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]:
+    """Each method's DS minus the no-shift DS on the same seeds and routes, with its paired
+    bootstrap 95 % interval (``None`` for no shift itself)."""
+    reference = _units(driving["no shift"]["ds_by_route"])
+    return {m: None if m == "no shift" else paired_difference(_units(d["ds_by_route"]),
+                                                                reference)
+            for m, d in driving.items()}
 
 
 def build_results(metrics: Mapping[str, Mapping], driven: Sequence[str],
@@ -61,6 +92,8 @@ def build_results(metrics: Mapping[str, Mapping], driven: Sequence[str],
         if name in driven:
             methods = stage_names(name, kinds, baselines)
             entry["driving"] = {m: _driving(metrics[s]) for m, s in methods.items()}
+            for method, diff in paired_to_no_shift(entry["driving"]).items():
+                entry["driving"][method]["ds_minus_no_shift"] = diff
             entry["efficiency"] = _efficiency(metrics, name, methods, kinds)
             native_ds = entry["driving"]["no shift"]["ds"]["mean"]
             for method in (NO_ACTION, *kinds):  # no interaction: recovered or not at all
@@ -133,18 +166,29 @@ def _fmt(value, digits: int = 1, suffix: str = "") -> str:
     return f"{value:.{digits}f}{suffix}"
 
 
+def _paired(diff: Mapping | None) -> str:
+    if diff is None:
+        return "-"
+    return f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]"
+
+
 def driving_table(results: Mapping) -> str:
-    """Table 1: RC and DS (mean ± std over routes, 95 % CI of DS) and ``d_A`` per method."""
+    """Table 1: RC and DS (mean ± std over routes, 95 % CI of DS), the paired difference to no
+    shift on the same routes (bootstrap 95 % interval) and ``d_A`` per method."""
     rows = []
     for name, case in results["cases"].items():
         for method, d in case.get("driving", {}).items():
             rows.append([name, method, mean_std(d["rc"]), mean_std(d["ds"]),
-                         _fmt(d["ds"]["ci95"]), d["ds"]["n"], _fmt(d["d_A"], 3)])
+                         _fmt(d["ds"]["ci95"]), _paired(d.get("ds_minus_no_shift")),
+                         d["ds"]["n"], _fmt(d["d_A"], 3)])
     for target, d in results["blind"].items():
+        native = results["native"][target]
+        diff = paired_difference(_units(d["ds_by_route"]), _units(native["ds_by_route"]))
         rows.append([f"blind ({target})", "constant latent", mean_std(d["rc"]),
-                     mean_std(d["ds"]), _fmt(d["ds"]["ci95"]), d["ds"]["n"], _fmt(d["d_A"], 3)])
-    return markdown_table(["case", "method", "RC", "DS", "DS 95% CI ±", "routes",
-                           "d_A (action TV)"], rows)
+                     mean_std(d["ds"]), _fmt(d["ds"]["ci95"]), _paired(diff), d["ds"]["n"],
+                     _fmt(d["d_A"], 3)])
+    return markdown_table(["case", "method", "RC", "DS", "DS 95% CI ±",
+                           "DS - no shift (paired, 95% CI)", "routes", "d_A (action TV)"], rows)
 
 
 def efficiency_table(results: Mapping) -> str:

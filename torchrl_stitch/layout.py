@@ -7,9 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def dataset_dir(root: str | Path, dataset: str, preset: str) -> Path:
-    """A registry dataset collected at ``preset``'s size."""
-    return Path(root) / f"{dataset}_{preset}"
+def dataset_dir(root: str | Path, dataset: str, preset: str, action: str = "discrete") -> Path:
+    """A registry dataset collected at ``preset``'s size, the expert driving through the
+    ``action`` interface (``_continuous`` appended for continuous control)."""
+    return Path(root) / (f"{dataset}_{preset}" + ("" if action == "discrete" else f"_{action}"))
 
 
 def perception_dir(root: str | Path, model: str, preset: str) -> Path:

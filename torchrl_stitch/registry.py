@@ -49,14 +49,16 @@ class DatasetSpec:
         return {"scenario": self.scenario, "suite": self.suite_a, "domain": self.world,
                 "pair_suite": self.suite_b, "pair_domain": self.rendering_b}
 
-    def path(self, root: str | Path, preset: str) -> Path:
-        return dataset_dir(root, self.name, preset)
+    def path(self, root: str | Path, preset: str, action: str = "discrete") -> Path:
+        return dataset_dir(root, self.name, preset, action)
 
-    def ensure(self, root: str | Path, preset: str, steps: int, seed: int = 0) -> Path:
-        """The dataset's folder, collected first (or resumed) if it is not complete."""
-        path = self.path(root, preset)
-        collect_paired(path, {**self.env_kwargs(), "action": "discrete"}, steps=steps,
-                       seed=seed)
+    def ensure(self, root: str | Path, preset: str, steps: int, seed: int = 0,
+               action: str = "discrete") -> Path:
+        """The dataset's folder, collected first (or resumed) if it is not complete. Its rows
+        record the expert's actions in the ``action`` space: perception trains on the
+        discrete one; ``d_A`` of a continuous stack reads a continuous one."""
+        path = self.path(root, preset, action)
+        collect_paired(path, {**self.env_kwargs(), "action": action}, steps=steps, seed=seed)
         return path
 
 

@@ -30,6 +30,7 @@ from torchrl_stitch.experiment import (
     NO_ACTION,
     blind_stage,
     build_results,
+    collect_stage,
     driving_table,
     efficiency_table,
     native_stage,
@@ -39,7 +40,6 @@ from torchrl_stitch.experiment import (
 )
 from torchrl_stitch.figures import adaptation_curves
 from torchrl_stitch.layout import (
-    dataset_dir,
     native_downstream_dir,
     perception_dir,
     register_resolvers,
@@ -84,11 +84,12 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
     models = dict.fromkeys(m for c in cases for m in (c.source, c.target))
     datasets = dict.fromkeys([CASE_DOMAIN, *(MODELS[m].dataset.name for m in models)])
-    stages = [Stage(f"collect/{d}", TRAINERS / "collect.py",
-                    {"dataset": d, "steps": cfg.preset.data.steps, "env.seed": 0},
-                    dataset_dir(roots["data_root"], d, preset),
-                    paths={"out_dir": dataset_dir(roots["data_root"], d, preset), **logger})
-              for d in datasets]
+    stages = [collect_stage(TRAINERS, roots["data_root"], d, preset, cfg.preset.data.steps,
+                            logger) for d in datasets]
+    actions = [] if cfg.action == "discrete" else [
+        collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset, cfg.preset.data.steps,
+                      logger, cfg.action)]  # the expert's continuous actions, for d_A
+    stages += actions
     for m in models:
         stages.append(Stage(
             f"perception/{m}", TRAINERS / "perception.py",
@@ -122,7 +123,7 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
             paths={**roots, "run_dir": out, "collector.backend": cfg.collector.backend,
                    "collector.workers": cfg.collector.workers,
                    "collector.sync": cfg.collector.sync, **logger},
-            needs=[f"collect/{CASE_DOMAIN}", *needs])
+            needs=[f"collect/{CASE_DOMAIN}", *(a.name for a in actions), *needs])
 
     targets = dict.fromkeys(get_case(c).target for c in driven)
     for t in targets:

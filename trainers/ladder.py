@@ -21,7 +21,8 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from torchrl_stitch.layout import dataset_dir, perception_dir, register_resolvers, sac_dir
+from torchrl_stitch.experiment import collect_stage
+from torchrl_stitch.layout import perception_dir, register_resolvers, sac_dir
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
 from torchrl_stitch.registry import CASE_DOMAIN
 from torchrl_stitch.reporting import markdown_table, write_json
@@ -42,11 +43,8 @@ def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
     roots = make_roots(cfg)
     preset = cfg.preset.name
     logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
-    collect = Stage(f"collect/{CASE_DOMAIN}", TRAINERS / "collect.py",
-                    {"dataset": CASE_DOMAIN, "steps": cfg.preset.data.steps, "env.seed": 0},
-                    dataset_dir(roots["data_root"], CASE_DOMAIN, preset),
-                    paths={"out_dir": dataset_dir(roots["data_root"], CASE_DOMAIN, preset),
-                           **logger})
+    collect = collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset,
+                            cfg.preset.data.steps, logger)
     perception = Stage(
         f"perception/{cfg.native}", TRAINERS / "perception.py",
         {"model": cfg.native, **preset_overrides(cfg, "data", "perception")},
@@ -55,13 +53,19 @@ def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
                "run_dir": perception_dir(roots["perception_root"], cfg.native, preset)},
         needs=[collect.name])
     stages = {("collect", 0): collect, ("perception", 0): perception}
+    if cfg.action != "discrete":  # the expert's continuous actions, for d_A
+        stages["collect", 1] = collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset,
+                                             cfg.preset.data.steps, logger, cfg.action)
+    datasets = [collect.name, *([stages["collect", 1].name] if ("collect", 1) in stages else [])]
     collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
-    for seed in cfg.seeds:
-        for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]:
+    order = [r for r in ("native", "blind", *ORACLES)  # the native stacks first
+             if r in cfg.rungs or (r == "blind" and cfg.blind)]
+    for rung in order:
+        for seed in cfg.seeds:
             mode = "eval" if rung == "blind" else "train"
             out = sac_dir(roots["sac_root"], cfg.native, preset, mode, rung, action=cfg.action,
                           seed=seed)
-            needs = [collect.name]
+            needs = list(datasets)
             if rung in ("native", "blind"):
                 needs.append(perception.name)
             if rung == "blind":

@@ -174,15 +174,17 @@ def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict,
         native_downstream: Downstream | None) -> dict | None:
     """The action discrepancy of the tested pipeline (its perception, ``downstream``) against
     the native one (the native encoder, ``native_downstream``) on paired test states of the
-    downstream's world (each encoder on its own suite's side). ``None`` without a native
-    stack to compare with."""
+    downstream's world (each encoder on its own suite's side), the contexts rebuilt from the
+    expert's real last actions. ``None`` without a native stack to compare with."""
     if native_downstream is None or cfg.env.transform in ORACLES:
         return None
     tested = cfg.native if cfg.env.transform in ("native", "blind") else cfg.updated
     dataset_spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
     native_side = dataset_spec.side(MODELS[cfg.native].suite, CASE_DOMAIN)
     tested_side = dataset_spec.side(MODELS[tested].suite, CASE_DOMAIN)
-    dataset = dataset_spec.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
+    # states the expert drove through, with its own actions in this stack's action space
+    dataset = dataset_spec.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps,
+                                  action=cfg.env.action)
     rows = load_dataset(dataset, "test")
     starts, offset = [], 0
     for ep in load_manifest(dataset)["episodes"]:

@@ -253,11 +253,15 @@ def policy_outputs(downstream: Downstream, z: torch.Tensor, actions: torch.Tenso
     row of each episode. Contexts are rebuilt as ``CatFrames`` builds them (first step
     repeated at an episode start; the last action is zeros there)."""
     cfg = downstream.config
+    if actions.shape[-1] != cfg.action_size:
+        raise ValueError(f"the recorded actions have {actions.shape[-1]} dimensions, the "
+                         f"{cfg.action} stack takes {cfg.action_size}: use a dataset collected "
+                         f"with action={cfg.action}")
     t = z.shape[0]
     last = torch.zeros(t, cfg.action_size)
     starts = set(episode_starts)
     for i in range(1, t):
-        if i not in starts and actions.shape[-1] == cfg.action_size:
+        if i not in starts:
             last[i] = actions[i - 1].float()
     steps = torch.cat([z.reshape(t, -1), last], -1)
     first = torch.zeros(t, dtype=torch.long)

@@ -7,13 +7,13 @@ perception:
   batch_size: 64
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 12000  # environment steps of the native train run
-  retrain_frames: 12000  # environment steps of a retrain run (from scratch, updated encoder)
-  finetune_frames: 6000  # environment steps of a finetune run (from the native stack)
+  total_frames: 24000  # environment steps of the native train run (about 21 min on 2 cores)
+  retrain_frames: 24000  # environment steps of a retrain run (from scratch, updated encoder)
+  finetune_frames: 24000  # environment steps of a finetune run (from the native stack)
   init_random_frames: 1000
   frames_per_batch: 50
   batch_size: 128
-  demo_frames: 0     # expert demonstration steps (RLPD: a buffer of their own), before training
+  demo_frames: 3000  # expert demonstration steps (RLPD: a buffer of their own), before training
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
   eval_every_frames: 2000

@@ -13,7 +13,7 @@ sac:                 # downstream (world model + SAC)
   init_random_frames: 200
   frames_per_batch: 50
   batch_size: 64
-  demo_frames: 0     # expert demonstration steps (RLPD: a buffer of their own), before training
+  demo_frames: 500   # expert demonstration steps (RLPD: a buffer of their own), before training
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
   eval_every_frames: 500
