@@ -1,59 +1,33 @@
 """Multi-sensor driving worlds on highway-env, as TorchRL environments.
 
-Installed as ``torchrl_stitch.envs``. Nothing here knows about perception models.
+Installed as ``torchrl_stitch.envs``. Nothing here knows about perception models. Names load
+on first use, so importing a light part (the suites, the BEV classes, the privileged state)
+does not import highway-env or pygame.
 """
 
-from .domains import DOMAINS, Domain, Palette, Rendering, World, get_domain
-from .driving_env import (
-    ACTIONS,
-    EGO_DRIVERS,
-    INFO_DTYPES,
-    ROUTE_KEY,
-    DrivingEnv,
-    make_env,
-    route_state,
-)
-from .raster import BEV_CLASSES
-from .scenarios import (
-    EVAL_ROUTES,
-    ROUTES,
-    SCENARIOS,
-    TRAIN_ROUTE_LIMIT,
-    Scenario,
-    get_scenario,
-    train_routes,
-)
-from .sensors import BOX_FIELDS, LabelConfig
-from .suites import MODALITIES, SUITES, Camera, Lidar, Suite, get_suite
+from importlib import import_module
 
-__all__ = [
-    "ACTIONS",
-    "BEV_CLASSES",
-    "BOX_FIELDS",
-    "DOMAINS",
-    "EGO_DRIVERS",
-    "EVAL_ROUTES",
-    "INFO_DTYPES",
-    "MODALITIES",
-    "ROUTES",
-    "ROUTE_KEY",
-    "SCENARIOS",
-    "SUITES",
-    "TRAIN_ROUTE_LIMIT",
-    "Camera",
-    "Domain",
-    "DrivingEnv",
-    "LabelConfig",
-    "Lidar",
-    "Palette",
-    "Rendering",
-    "Scenario",
-    "Suite",
-    "World",
-    "get_domain",
-    "get_scenario",
-    "get_suite",
-    "make_env",
-    "route_state",
-    "train_routes",
-]
+_NAMES = {
+    ".domains": ("DOMAINS", "Domain", "Palette", "Rendering", "World", "get_domain"),
+    ".driving_env": ("ACTIONS", "EGO_DRIVERS", "INFO_DTYPES", "ROUTE_KEY", "DrivingEnv",
+                     "make_env", "route_state"),
+    ".raster": ("BEV_CLASSES",),
+    ".scenarios": ("EVAL_ROUTES", "ROUTES", "SCENARIOS", "TRAIN_ROUTE_LIMIT", "Scenario",
+                   "get_scenario", "train_routes"),
+    ".sensors": ("BOX_FIELDS", "LabelConfig"),
+    ".suites": ("MODALITIES", "SUITES", "Camera", "Lidar", "Suite", "get_suite"),
+}
+_WHERE = {name: module for module, names in _NAMES.items() for name in names}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(_WHERE[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -2,14 +2,18 @@
 
 Nothing here knows about suites or domains: it rasterises a highway-env road network into a
 static class map once, then answers "what class is at these world points" for any number of
-points, paints oriented boxes, and casts rays against boxes.
+points, paints oriented boxes, and casts rays against boxes. Only the road raster touches
+highway-env (imported when a road is rasterised), so perception models import this for free.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from highway_env.road.lane import LineType, SineLane, StraightLane
-from highway_env.road.road import RoadNetwork
+
+if TYPE_CHECKING:
+    from highway_env.road.road import RoadNetwork
 
 BACKGROUND, DRIVABLE, MARKING, VEHICLE, EGO = 0, 1, 2, 3, 4
 BEV_CLASSES = ("background", "drivable", "lane_marking", "vehicle", "ego")
@@ -21,6 +25,8 @@ STRIPE_LENGTH_M = 3.0  # highway-env's LaneGraphics.STRIPE_LENGTH
 
 def _lane_local(lane, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Longitudinal and lateral coordinates of ``points`` (N, 2) in ``lane``'s frame."""
+    from highway_env.road.lane import SineLane, StraightLane
+
     if not isinstance(lane, StraightLane):
         raise NotImplementedError(f"lane type {type(lane).__name__} is not rasterised")
     delta = points - lane.start
@@ -46,6 +52,8 @@ class RoadRaster:
         marking_width_m: float = 0.9,
         margin_m: float = 40.0,
     ):
+        from highway_env.road.lane import LineType
+
         lanes = network.lanes_list()
         ys = np.concatenate([[lane.start[1], lane.end[1]] for lane in lanes])
         self.x0, x1 = x_range[0] - margin_m, x_range[1] + margin_m

@@ -25,7 +25,7 @@ def encoder():
 
 
 def test_single_env_specs_and_values():
-    env = TransformedEnv(ENV(), EncoderTransform(encoder()))
+    env = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder()))
     check_env_specs(env)
     td = env.rollout(4, break_when_any_done=False)
     assert td["latent"].shape == (4, *CONFIG.latent_shape)
@@ -37,7 +37,7 @@ def test_single_env_specs_and_values():
 
 
 def test_del_keys_and_out_key():
-    env = TransformedEnv(ENV(), EncoderTransform(encoder(), out_key="z", del_keys=True))
+    env = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder(), out_keys=["z"], del_keys=True))
     check_env_specs(env)
     td = env.reset()
     assert "z" in td.keys() and "sensors" not in td.keys()
@@ -45,7 +45,7 @@ def test_del_keys_and_out_key():
 
 
 def test_serial_env_inside():
-    env = SerialEnv(2, lambda: TransformedEnv(ENV(), EncoderTransform(encoder())))
+    env = SerialEnv(2, lambda: TransformedEnv(ENV(), EncoderTransform.for_perception(encoder())))
     try:
         check_env_specs(env)
         assert env.rollout(2)["latent"].shape == (2, 2, *CONFIG.latent_shape)
@@ -54,7 +54,7 @@ def test_serial_env_inside():
 
 
 def test_parallel_env_outside():
-    env = TransformedEnv(ParallelEnv(2, ENV), EncoderTransform(encoder()))
+    env = TransformedEnv(ParallelEnv(2, ENV), EncoderTransform.for_perception(encoder()))
     try:
         check_env_specs(env)
         td = env.rollout(2)
@@ -64,7 +64,7 @@ def test_parallel_env_outside():
 
 
 def test_compose():
-    t = Compose(EncoderTransform(encoder()), UnsqueezeTransform(-4, in_keys=["latent"]))
+    t = Compose(EncoderTransform.for_perception(encoder()), UnsqueezeTransform(-4, in_keys=["latent"]))
     env = TransformedEnv(ENV(), t)
     check_env_specs(env)
     assert env.reset()["latent"].shape == (1, *CONFIG.latent_shape)
@@ -73,13 +73,13 @@ def test_compose():
 def test_replay_buffer_samples_are_encoded():
     data = ENV().rollout(6, break_when_any_done=False).exclude("next")
     rb = ReplayBuffer(storage=LazyTensorStorage(10), batch_size=4)
-    rb.append_transform(EncoderTransform(encoder()))
+    rb.append_transform(EncoderTransform.for_perception(encoder()))
     rb.extend(data)
     assert rb.sample()["latent"].shape == (4, *CONFIG.latent_shape)
 
 
 def test_no_env_any_batch_shape():
-    t = EncoderTransform(encoder())
+    t = EncoderTransform.for_perception(encoder())
     td = ENV().rollout(6, break_when_any_done=False).exclude("next").reshape(2, 3)
     assert t(td.clone())["latent"].shape == (2, 3, *CONFIG.latent_shape)
     single = t(td[0, 0].clone())["latent"]
@@ -88,7 +88,7 @@ def test_no_env_any_batch_shape():
 
 def test_paired_sensors_key():
     env = TransformedEnv(make_env(pair_suite="suite2", labels=False),
-                         EncoderTransform(encoder(), sensors_key=("pair", "a", "sensors")))
+                         EncoderTransform.for_perception(encoder(), sensors_key=("pair", "a", "sensors")))
     check_env_specs(env)
 
 
@@ -108,11 +108,11 @@ def test_from_checkpoint(tmp_path):
 ])
 def test_mismatched_env_fails_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        TransformedEnv(make_env(labels=False, **kwargs), EncoderTransform(encoder()))
+        TransformedEnv(make_env(labels=False, **kwargs), EncoderTransform.for_perception(encoder()))
 
 
 def test_no_grad_and_device_move():
-    t = EncoderTransform(encoder()).to("cpu")
+    t = EncoderTransform.for_perception(encoder()).to("cpu")
     td = t(ENV().reset())
     assert not td["latent"].requires_grad and td["latent"].device.type == "cpu"
     assert isinstance(td, TensorDict)

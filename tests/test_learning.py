@@ -55,6 +55,6 @@ def test_a_tiny_run_learns_its_world_model_and_drives_with_its_perception(tmp_pa
     states = factory(routes="train").rollout(50, break_when_any_done=False)["z"]
     blind_env = factory(routes="eval")  # the same stack, its latent replaced by a constant
     blind_env.transform.insert(2, StitchTransform(
-        ConstantStitcher((58,), (58,)).fit(states, states), in_key="z"))
+        ConstantStitcher((58,), (58,)).fit(states, states), in_keys=["z"]))
     blind = evaluate_downstream(downstream, blind_env, ROUTES)["ds"]["mean"]
     assert sees > blind + 20.0, (sees, blind)

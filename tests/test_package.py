@@ -28,3 +28,12 @@ def test_wheel_has_no_top_level_envs_or_transforms(tmp_path):
     assert top_level == {"torchrl_stitch"}
     assert "torchrl_stitch/envs/driving_env.py" in names
     assert "torchrl_stitch/transforms/__init__.py" in names
+
+
+def test_the_transforms_and_stitchers_import_no_simulator_pygame_or_hydra():
+    code = ("import sys, torchrl_stitch.transforms, torchrl_stitch.stitching; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'highway_env', 'pygame', 'hydra', 'omegaconf'}))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, cwd=ROOT)
+    assert out.stdout.strip() == "[]"

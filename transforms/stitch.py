@@ -10,6 +10,7 @@ The repair of a perception update is inserting this transform after the updated 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -22,15 +23,21 @@ from torchrl_stitch.stitching import Stitcher, load_stitcher
 
 
 class StitchTransform(Transform):
-    """Maps ``in_key`` (default ``"latent"``) through a fitted, frozen stitcher into
-    ``out_key`` (default: the same key, replaced). Fails at construction when the incoming
+    """Maps ``in_keys`` (default ``["latent"]``) through a fitted, frozen stitcher into
+    ``out_keys`` (default: the same keys, replaced). Fails at construction when an incoming
     latent does not have the stitcher's source shape."""
 
-    def __init__(self, stitcher: Stitcher, in_key: NestedKey = "latent",
-                 out_key: NestedKey | None = None):
+    def __init__(self, stitcher: Stitcher, in_keys: Sequence[NestedKey] = ("latent",),
+                 out_keys: Sequence[NestedKey] | None = None):
         if not stitcher.fitted:
             raise ValueError("StitchTransform needs a fitted stitcher")
-        super().__init__(in_keys=[in_key], out_keys=[in_key if out_key is None else out_key])
+        in_keys = [in_keys] if isinstance(in_keys, str) else list(in_keys)
+        out_keys = (in_keys if out_keys is None else
+                    [out_keys] if isinstance(out_keys, str) else list(out_keys))
+        if len(out_keys) != len(in_keys):
+            raise ValueError(f"StitchTransform: {len(in_keys)} in_keys but {len(out_keys)} "
+                             "out_keys")
+        super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.stitcher = stitcher.eval().requires_grad_(False)
 
     @classmethod
@@ -53,17 +60,19 @@ class StitchTransform(Transform):
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        key, source = self.in_keys[0], self.stitcher.source_shape
-        if key not in observation_spec.keys(True, True):
-            raise ValueError(f"StitchTransform reads {key!r}, which the env does not provide: "
-                             "put it after an EncoderTransform")
-        spec = observation_spec[key]
-        if tuple(spec.shape[len(spec.shape) - len(source):]) != source:
-            raise ValueError(f"StitchTransform: the stitcher maps {source} latents, but "
-                             f"{key!r} has shape {tuple(spec.shape)}")
-        batch = spec.shape[: len(spec.shape) - len(source)]
-        observation_spec[self.out_keys[0]] = Unbounded(
-            shape=(*batch, *self.stitcher.target_shape), dtype=torch.float32, device=spec.device)
+        source = self.stitcher.source_shape
+        for key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            if key not in observation_spec.keys(True, True):
+                raise ValueError(f"StitchTransform reads {key!r}, which the env does not "
+                                 "provide: put it after an EncoderTransform")
+            spec = observation_spec[key]
+            if tuple(spec.shape[len(spec.shape) - len(source):]) != source:
+                raise ValueError(f"StitchTransform: the stitcher maps {source} latents, but "
+                                 f"{key!r} has shape {tuple(spec.shape)}")
+            batch = spec.shape[: len(spec.shape) - len(source)]
+            observation_spec[out_key] = Unbounded(
+                shape=(*batch, *self.stitcher.target_shape), dtype=torch.float32,
+                device=spec.device)
         return observation_spec
 
     def set_container(self, container) -> None:
@@ -75,4 +84,4 @@ class StitchTransform(Transform):
     def __repr__(self) -> str:
         s = self.stitcher
         return (f"{type(self).__name__}({s.kind}, {s.source_shape} -> {s.target_shape}, "
-                f"in_key={self.in_keys[0]}, out_key={self.out_keys[0]})")
+                f"in_keys={self.in_keys}, out_keys={self.out_keys})")

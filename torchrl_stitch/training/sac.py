@@ -98,7 +98,7 @@ def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None
     ``encoder`` is a perception checkpoint, or the name of an oracle of the perception ladder
     (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent).
     ``privileged`` adds the true state (for the expert's demonstrations)."""
-    stitcher = (StitchTransform.from_checkpoint(stitcher_checkpoint, in_key="z")
+    stitcher = (StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
                 if stitcher_checkpoint is not None else None)
     sensors = {"suite": "suite1", "modality": "lidar", "labels": False}
     if encoder == "privileged":
@@ -106,7 +106,7 @@ def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None
     elif encoder == "bev_label":
         perception, sensors["labels"] = BEVLabelLatent(), True
     else:
-        perception = EncoderTransform.from_checkpoint(encoder, out_key="z", del_keys=True)
+        perception = EncoderTransform.from_checkpoint(encoder, out_keys=["z"], del_keys=True)
         sensors.update(suite=perception.config.suite, modality=perception.config.modality)
     env = make_env(scenario=scenario, domain="sim", action=action, routes=routes, seed=seed,
                    device=device, privileged=privileged, **sensors)
