@@ -37,7 +37,8 @@ def test_single_env_specs_and_values():
 
 
 def test_del_keys_and_out_key():
-    env = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder(), out_keys=["z"], del_keys=True))
+    env = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder(), out_keys=["z"],
+                                                                del_keys=True))
     check_env_specs(env)
     td = env.reset()
     assert "z" in td.keys() and "sensors" not in td.keys()
@@ -64,7 +65,8 @@ def test_parallel_env_outside():
 
 
 def test_compose():
-    t = Compose(EncoderTransform.for_perception(encoder()), UnsqueezeTransform(-4, in_keys=["latent"]))
+    t = Compose(EncoderTransform.for_perception(encoder()),
+                UnsqueezeTransform(-4, in_keys=["latent"]))
     env = TransformedEnv(ENV(), t)
     check_env_specs(env)
     assert env.reset()["latent"].shape == (1, *CONFIG.latent_shape)
@@ -88,7 +90,8 @@ def test_no_env_any_batch_shape():
 
 def test_paired_sensors_key():
     env = TransformedEnv(make_env(pair_suite="suite2", labels=False),
-                         EncoderTransform.for_perception(encoder(), sensors_key=("pair", "a", "sensors")))
+                         EncoderTransform.for_perception(encoder(),
+                                                         sensors_key=("pair", "a", "sensors")))
     check_env_specs(env)
 
 
@@ -116,3 +119,30 @@ def test_no_grad_and_device_move():
     td = t(ENV().reset())
     assert not td["latent"].requires_grad and td["latent"].device.type == "cpu"
     assert isinstance(td, TensorDict)
+
+
+class TwoInputs(torch.nn.Module):
+    """A user's encoder: LiDAR then cameras (the order of ``in_keys``), two outputs."""
+
+    def forward(self, lidar, cameras):
+        a, b = lidar.float().mean((-1, -2, -3)), cameras.float().mean((-1, -2, -3, -4))
+        return torch.stack([a, b], -1), (a - b).unsqueeze(-1)
+
+    def parameters(self, recurse=True):
+        return iter(())
+
+
+@pytest.mark.parametrize("batched", [None, SerialEnv, ParallelEnv])
+def test_any_module_in_keys_order_and_inferred_specs(batched):
+    t = EncoderTransform(TwoInputs(), in_keys=[("sensors", "lidar"), ("sensors", "cameras")],
+                         out_keys=["pooled", "diff"])
+    env = TransformedEnv(ENV() if batched is None else batched(2, ENV), t)
+    try:
+        check_env_specs(env)
+        td = env.rollout(2)
+        assert env.observation_spec["pooled"].shape[-1] == 2
+        lidar = td["sensors", "lidar"].float().mean((-1, -2, -3))
+        torch.testing.assert_close(td["pooled"][..., 0], lidar)
+        torch.testing.assert_close(td["diff"][..., 0], lidar - td["pooled"][..., 1])
+    finally:
+        env.close()

@@ -89,7 +89,8 @@ def test_mismatched_latent_fails_at_construction():
     bad = LinearStitcher((16, 4, 4), SHAPE).fit(torch.randn(300, 16, 4, 4),
                                                 torch.randn(300, *SHAPE))
     with pytest.raises(ValueError, match=r"maps \(16, 4, 4\) latents, but 'latent' has shape"):
-        TransformedEnv(ENV(), Compose(EncoderTransform.for_perception(encoder()), StitchTransform(bad)))
+        TransformedEnv(ENV(), Compose(EncoderTransform.for_perception(encoder()),
+                                      StitchTransform(bad)))
     with pytest.raises(ValueError, match="put it after an EncoderTransform"):
         TransformedEnv(ENV(), StitchTransform(stitcher()))
     with pytest.raises(ValueError, match="fitted"):
