@@ -48,10 +48,20 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> tuple[dict, di
         raise FileNotFoundError(
             f"no checkpoint at {path}: expected {path.name}.safetensors and {path.name}.json"
         )
-    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    description = path.with_name(path.name + ".json")
+    try:
+        meta = json.loads(description.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{description} is not valid JSON ({err}): a checkpoint description "
+                         f"was expected; delete the checkpoint and rebuild it") from err
     if kind is not None and meta.get("kind") != kind:
         raise ValueError(f"{path} holds a {meta.get('kind')!r} checkpoint, expected {kind!r}")
-    return load_file(str(path.with_name(path.name + ".safetensors"))), meta
+    weights = path.with_name(path.name + ".safetensors")
+    try:
+        return load_file(str(weights)), meta
+    except Exception as err:  # safetensors raises its own error types
+        raise ValueError(f"{weights} is not a readable safetensors file ({err}); it may have "
+                         f"been cut short: delete the checkpoint and rebuild it") from err
 
 
 def save_state(path: str | Path, state: dict) -> None:
@@ -63,4 +73,11 @@ def save_state(path: str | Path, state: dict) -> None:
 
 
 def load_state(path: str | Path) -> dict:
-    return torch.load(path, weights_only=True)
+    """Training state saved by :func:`save_state` (``weights_only``: no pickled code runs)."""
+    try:
+        return torch.load(path, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"{path} is not a readable training state ({err}): expected a "
+                         "torch.save'd dict of tensors and counters") from err

@@ -72,7 +72,11 @@ def load_manifest(path: str | Path) -> dict:
     path = Path(path)
     if not (path / MANIFEST).exists():
         raise FileNotFoundError(f"no dataset at {path}: {MANIFEST} is missing")
-    return json.loads((path / MANIFEST).read_text())
+    try:
+        return json.loads((path / MANIFEST).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path / MANIFEST} is not valid JSON ({err}): expected a dataset "
+                         "manifest; rerun the collection") from err
 
 
 def load_dataset(path: str | Path, split: str | None = None) -> TensorDict:
@@ -84,7 +88,12 @@ def load_dataset(path: str | Path, split: str | None = None) -> TensorDict:
             f"dataset {path} is incomplete ({manifest['written']}/{manifest['steps']} steps): "
             "rerun the collection to resume it"
         )
-    data = TensorDict.load_memmap(path / DATA)
+    try:
+        data = TensorDict.load_memmap(path / DATA)
+    except Exception as err:
+        raise ValueError(f"{path / DATA} is not a readable memory-mapped TensorDict ({err}): "
+                         f"expected the rows of the dataset described in {path / MANIFEST}") \
+            from err
     if split is None:
         return data
     if split not in ("train", "test"):
