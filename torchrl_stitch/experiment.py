@@ -8,27 +8,13 @@ Stage names say what each stage is (``native/m1``, ``eval/case5/conv``, ``retrai
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
-from torchrl_stitch.layout import dataset_dir
 from torchrl_stitch.metrics import paired_difference
 from torchrl_stitch.registry import CASES
 from torchrl_stitch.reporting import markdown_table, mean_std
-from torchrl_stitch.stages import Stage
 
 NO_ACTION = "no action"
 """The method that plugs the updated encoder in as it is (``env.transform=direct``)."""
-
-
-def collect_stage(trainers: Path, data_root: Path, dataset: str, preset: str, steps: int,
-                  logger: Mapping, action: str = "discrete") -> Stage:
-    """The stage that collects a registry dataset (the expert acting in ``action``'s space:
-    perception trains on the discrete one, a continuous stack's ``d_A`` reads its own)."""
-    out = dataset_dir(data_root, dataset, preset, action)
-    name = f"collect/{dataset}" + ("" if action == "discrete" else f"_{action}")
-    return Stage(name, trainers / "collect.py",
-                 {"dataset": dataset, "steps": steps, "env.seed": 0, "env.action": action},
-                 out, paths={"out_dir": out, **logger})
 
 
 def native_stage(target: str) -> str:

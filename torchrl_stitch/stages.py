@@ -61,13 +61,6 @@ def preset_overrides(cfg, *sections: str) -> dict:
     return out
 
 
-def make_roots(cfg) -> dict:
-    """Where a runner's stages write: ``<cfg.root>/{data,perception,stitch,sac}``."""
-    root = Path(cfg.root)
-    return {"data_root": root / "data", "perception_root": root / "perception",
-            "stitch_root": root / "stitch", "sac_root": root / "sac"}
-
-
 def _override(value) -> str:
     """A Hydra override value: ``null``, lists as ``[a,b]``, strings quoted when needed."""
     if value is None:

@@ -30,7 +30,6 @@ from torchrl_stitch.experiment import (
     NO_ACTION,
     blind_stage,
     build_results,
-    collect_stage,
     driving_table,
     efficiency_table,
     native_stage,
@@ -41,24 +40,16 @@ from torchrl_stitch.experiment import (
 from torchrl_stitch.figures import adaptation_curves
 from torchrl_stitch.layout import (
     native_downstream_dir,
-    perception_dir,
     register_resolvers,
-    sac_dir,
-    stitch_dir,
 )
-from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
+from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stages import (
-    Stage,
-    StageFailed,
-    make_roots,
-    preset_overrides,
-    run_stages,
-)
+from torchrl_stitch.stages import Stage, StageFailed, run_stages
 from torchrl_stitch.stitching import not_applicable
 
+import prerequisites  # trainers/prerequisites.py: the one build path
+
 register_resolvers()
-TRAINERS = Path(__file__).resolve().parent
 VERSIONS = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "torchrl-stitch")
 
 
@@ -77,58 +68,18 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
 
 
 def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
-    """Every stage the cases need, each naming the stages it reads."""
-    roots = make_roots(cfg)
-    preset = cfg.preset.name
-    logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+    """Every stage the cases need (:mod:`prerequisites`), each naming the stages it reads."""
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
-    models = dict.fromkeys(m for c in cases for m in (c.source, c.target))
-    datasets = dict.fromkeys([CASE_DOMAIN, *(MODELS[m].dataset.name for m in models)])
-    stages = [collect_stage(TRAINERS, roots["data_root"], d, preset, cfg.preset.data.steps,
-                            logger) for d in datasets]
-    actions = [] if cfg.action == "discrete" else [
-        collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset, cfg.preset.data.steps,
-                      logger, cfg.action)]  # the expert's continuous actions, for d_A
-    stages += actions
-    for m in models:
-        stages.append(Stage(
-            f"perception/{m}", TRAINERS / "perception.py",
-            {"model": m, **preset_overrides(cfg, "data", "perception")},
-            perception_dir(roots["perception_root"], m, preset),
-            paths={"data_root": roots["data_root"], **logger,
-                   "run_dir": perception_dir(roots["perception_root"], m, preset)},
-            needs=[f"collect/{MODELS[m].dataset.name}"]))
-    for case in cases:
-        for kind in case_stitchers(cfg, case.name)[0]:
-            options = {"ridge": cfg.ridge} if kind in ("linear", "spatial_linear") else {}
-            if kind == "conv":
-                options = {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
-            out = stitch_dir(roots["stitch_root"], case.name, kind, preset)
-            stages.append(Stage(
-                stitch_stage(case.name, kind), TRAINERS / "stitch.py",
-                {"case": case.name, "stitcher": kind, "seed": cfg.seed, **options,
-                 **preset_overrides(cfg, "data", "perception")}, out,
-                paths={"data_root": roots["data_root"],
-                       "perception_root": roots["perception_root"], "run_dir": out, **logger},
-                needs=[f"perception/{case.source}", f"perception/{case.target}",
-                       f"collect/{CASE_DOMAIN}"]))
+    stages = [prerequisites.stitch_stage(cfg, case.name, kind, seed=cfg.seed)
+              for case in cases for kind in case_stitchers(cfg, case.name)[0]]
 
     def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=()):
-        out = sac_dir(roots["sac_root"], native, preset, mode, transform, updated, stitcher,
-                      cfg.action, cfg.seed)
-        return Stage(name, TRAINERS / "sac.py", {
-            "mode": mode, "env.transform": transform, "native": native, "updated": updated,
-            "stitcher": stitcher, "env.seed": cfg.seed, "env.action": cfg.action,
-            **preset_overrides(cfg, "data", "perception", "sac")}, out,
-            paths={**roots, "run_dir": out, "collector.backend": cfg.collector.backend,
-                   "collector.workers": cfg.collector.workers,
-                   "collector.sync": cfg.collector.sync, **logger},
-            needs=[f"collect/{CASE_DOMAIN}", *(a.name for a in actions), *needs])
+        return prerequisites.downstream_stage(cfg, name, mode, transform, native, updated,
+                                              stitcher, cfg.seed, cfg.action, needs)
 
     targets = dict.fromkeys(get_case(c).target for c in driven)
     for t in targets:
-        stages.append(downstream(native_stage(t), "train", "native", t,
-                                 needs=[f"perception/{t}"]))
+        stages.append(downstream(native_stage(t), "train", "native", t))
         if cfg.blind:
             stages.append(downstream(blind_stage(t), "eval", "blind", t,
                                      needs=[native_stage(t)]))
@@ -137,14 +88,14 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
         s, t = case.source, case.target
         kinds = case_stitchers(cfg, name)[0]
         names = stage_names(name, kinds, cfg.baselines)
-        native = [native_stage(t), f"perception/{s}"]
+        native = [native_stage(t)]
         stages.append(downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native))
         for kind in kinds:
             stages.append(downstream(names[kind], "eval", "stitched", t, s, kind,
                                      needs=[*native, stitch_stage(name, kind)]))
         for mode in cfg.baselines:
             stages.append(downstream(names[mode], mode, "direct", t, s, needs=native))
-    return stages
+    return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
 
 def check_cfg(cfg: DictConfig) -> None:
@@ -238,7 +189,7 @@ def main(cfg: DictConfig) -> None:
         "stages_cached": sum(o.status == "cached" for o in outcomes),
         "stages": [vars(o) for o in outcomes],
         "action": cfg.action,
-        "native_runs": {t: str(native_downstream_dir(make_roots(cfg)["sac_root"], t,
+        "native_runs": {t: str(native_downstream_dir(prerequisites.roots_of(cfg)["sac_root"], t,
                                                      cfg.preset.name, cfg.action, cfg.seed))
                         for t in results["native"]},
         "config": OmegaConf.to_container(cfg, resolve=True),

@@ -21,16 +21,15 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from torchrl_stitch.experiment import collect_stage
-from torchrl_stitch.layout import perception_dir, register_resolvers, sac_dir
+from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
-from torchrl_stitch.registry import CASE_DOMAIN
 from torchrl_stitch.reporting import markdown_table, write_json
-from torchrl_stitch.stages import Stage, make_roots, preset_overrides, run_stages
+from torchrl_stitch.stages import Stage, run_stages
 from torchrl_stitch.transforms import ORACLES
 
+import prerequisites  # trainers/prerequisites.py: the one build path
+
 register_resolvers()
-TRAINERS = Path(__file__).resolve().parent
 RUNGS = (*ORACLES, "native")
 LABELS = {"privileged": "(a) privileged state (true kinematics, 10 nearest cars)",
           "bev_label": "(b) true BEV label, pooled to 5x8x8",
@@ -39,42 +38,17 @@ LABELS = {"privileged": "(a) privileged state (true kinematics, 10 nearest cars)
 
 
 def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
-    """The data and perception the native rung needs, then one stage per rung and seed."""
-    roots = make_roots(cfg)
-    preset = cfg.preset.name
-    logger = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
-    collect = collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset,
-                            cfg.preset.data.steps, logger)
-    perception = Stage(
-        f"perception/{cfg.native}", TRAINERS / "perception.py",
-        {"model": cfg.native, **preset_overrides(cfg, "data", "perception")},
-        perception_dir(roots["perception_root"], cfg.native, preset),
-        paths={"data_root": roots["data_root"], **logger,
-               "run_dir": perception_dir(roots["perception_root"], cfg.native, preset)},
-        needs=[collect.name])
-    stages = {("collect", 0): collect, ("perception", 0): perception}
-    if cfg.action != "discrete":  # the expert's continuous actions, for d_A
-        stages["collect", 1] = collect_stage(TRAINERS, roots["data_root"], CASE_DOMAIN, preset,
-                                             cfg.preset.data.steps, logger, cfg.action)
-    datasets = [collect.name, *([stages["collect", 1].name] if ("collect", 1) in stages else [])]
-    collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
-    order = [r for r in ("native", "blind", *ORACLES)  # the native stacks first
+    """One stage per rung and seed (the native stacks first), with the data and perception
+    they need (:mod:`prerequisites`)."""
+    stages = {}
+    order = [r for r in ("native", "blind", *ORACLES)
              if r in cfg.rungs or (r == "blind" and cfg.blind)]
     for rung in order:
         for seed in cfg.seeds:
-            mode = "eval" if rung == "blind" else "train"
-            out = sac_dir(roots["sac_root"], cfg.native, preset, mode, rung, action=cfg.action,
-                          seed=seed)
-            needs = list(datasets)
-            if rung in ("native", "blind"):
-                needs.append(perception.name)
-            if rung == "blind":
-                needs.append(f"native/s{seed}")
-            stages[rung, seed] = Stage(
-                f"{rung}/s{seed}", TRAINERS / "sac.py",
-                {"mode": mode, "env.transform": rung, "native": cfg.native, "env.seed": seed,
-                 "env.action": cfg.action, **preset_overrides(cfg, "data", "perception", "sac")},
-                out, paths={**roots, "run_dir": out, **collector, **logger}, needs=needs)
+            needs = [f"native/s{seed}"] if rung == "blind" else []
+            stages[rung, seed] = prerequisites.downstream_stage(
+                cfg, f"{rung}/s{seed}", "eval" if rung == "blind" else "train", rung,
+                cfg.native, seed=seed, action=cfg.action, needs=needs)
     return stages
 
 
@@ -142,7 +116,8 @@ def main(cfg: DictConfig) -> None:
         if status != "running":
             bar.update(1)
 
-    outcomes = run_stages(list(stages.values()), out / "logs", progress)
+    outcomes = run_stages(prerequisites.with_prerequisites(cfg, stages.values(), cfg.action),
+                          out / "logs", progress)
     bar.close()
     runs = {rung: {seed: json.loads((Path(stages[rung, seed].output) / "metrics.json")
                                     .read_text()) for seed in cfg.seeds}

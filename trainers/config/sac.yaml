@@ -2,6 +2,7 @@
 defaults:
   - env: default
   - preset: quick
+  - conv: default    # the conv stitcher's options, for env.transform=stitched stitcher=conv
   - _self_
 
 mode: train          # train (native, from scratch) | retrain (updated, from scratch) |

@@ -1,0 +1,180 @@
+"""What each trainer's output needs, as stages of one graph: the only way prerequisites get built.
+
+A dataset, a perception model, a stitcher and a downstream run are each a
+:class:`~torchrl_stitch.stages.Stage` (a trainer command and the folder it writes) whose key
+hashes its trainer, the config it reads and the keys of the stages it reads. The experiment
+runner, the perception ladder and every trainer run alone build from these same constructors,
+through :func:`build`: a prerequisite whose folder holds its key is reused, a missing or
+unfinished one is built (or resumed) by its trainer, a stale one (made with another config or
+other inputs) is moved aside and rebuilt; nothing stale is reused silently.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_stitch.layout import (
+    dataset_dir,
+    native_downstream_dir,
+    perception_dir,
+    sac_dir,
+    stitch_dir,
+)
+from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
+from torchrl_stitch.stages import Stage, preset_overrides, run_stages
+
+TRAINERS = Path(__file__).resolve().parent
+
+
+def roots_of(cfg: DictConfig) -> dict[str, Path]:
+    """Where the stages write: a runner's ``<root>/{data,perception,stitch,sac}``, or a
+    trainer's own ``data_root``, ``perception_root``, ``stitch_root`` and ``sac_root``."""
+    if "root" in cfg:
+        root = Path(cfg.root)
+        return {"data_root": root / "data", "perception_root": root / "perception",
+                "stitch_root": root / "stitch", "sac_root": root / "sac"}
+    return {k: Path(cfg[k]) for k in ("data_root", "perception_root", "stitch_root",
+                                      "sac_root") if k in cfg}
+
+
+def _logger(cfg: DictConfig) -> dict:
+    return {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+
+
+def dataset_name(dataset: str, action: str = "discrete") -> str:
+    return f"collect/{dataset}" + ("" if action == "discrete" else f"_{action}")
+
+
+def dataset_stage(cfg: DictConfig, dataset: str, action: str = "discrete") -> Stage:
+    """A registry dataset at the preset's size, the expert acting in ``action``'s space
+    (perception trains on the discrete one; a continuous stack's ``d_A`` reads its own)."""
+    out = dataset_dir(roots_of(cfg)["data_root"], dataset, cfg.preset.name, action)
+    return Stage(dataset_name(dataset, action), TRAINERS / "collect.py",
+                 {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0,
+                  "env.action": action},
+                 out, paths={"out_dir": out, **_logger(cfg)})
+
+
+def perception_name(model: str) -> str:
+    return f"perception/{model}"
+
+
+def perception_stage(cfg: DictConfig, model: str) -> Stage:
+    """A registry perception model trained with the preset, on its own dataset."""
+    roots = roots_of(cfg)
+    out = perception_dir(roots["perception_root"], model, cfg.preset.name)
+    return Stage(perception_name(model), TRAINERS / "perception.py",
+                 {"model": model, **preset_overrides(cfg, "data", "perception")}, out,
+                 paths={"data_root": roots["data_root"], "run_dir": out, **_logger(cfg)},
+                 needs=[dataset_name(MODELS[model].dataset.name)])
+
+
+def stitcher_options(cfg: DictConfig, kind: str) -> dict:
+    """The overrides that define a ``kind`` stitcher: the conv group's options (one place:
+    ``trainers/config/conv/``) or the closed forms' ridge."""
+    if kind == "conv":
+        return {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
+    if kind in ("linear", "spatial_linear"):
+        return {"ridge": cfg.ridge}
+    return {}
+
+
+def stitch_name(case: str, kind: str) -> str:
+    return f"stitch/{case}/{kind}"
+
+
+def stitch_stage(cfg: DictConfig, case: str, kind: str, seed: int = 0) -> Stage:
+    """A ``kind`` stitcher fitted for ``case`` on the case's paired dataset."""
+    roots, spec = roots_of(cfg), get_case(case)
+    out = stitch_dir(roots["stitch_root"], case, kind, cfg.preset.name)
+    return Stage(stitch_name(case, kind), TRAINERS / "stitch.py",
+                 {"case": case, "stitcher": kind, "seed": seed, **stitcher_options(cfg, kind),
+                  **preset_overrides(cfg, "data", "perception")}, out,
+                 paths={"data_root": roots["data_root"],
+                        "perception_root": roots["perception_root"], "run_dir": out,
+                        **_logger(cfg)},
+                 needs=[perception_name(spec.source), perception_name(spec.target),
+                        dataset_name(CASE_DOMAIN)])
+
+
+def downstream_stage(cfg: DictConfig, name: str, mode: str, transform: str, native: str,
+                     updated: str | None = None, stitcher: str | None = None, seed: int = 0,
+                     action: str = "discrete", needs: Sequence[str] = ()) -> Stage:
+    """A run of ``trainers/sac.py``: train / retrain / finetune / eval of a downstream stack.
+    Its datasets and, for a learned perception, its perception models are needed; ``needs``
+    adds the stages it reads besides (the native stack, a stitcher)."""
+    roots = roots_of(cfg)
+    out = sac_dir(roots["sac_root"], native, cfg.preset.name, mode, transform, updated,
+                  stitcher, action, seed)
+    datasets = [dataset_name(CASE_DOMAIN), *([] if action == "discrete"
+                                             else [dataset_name(CASE_DOMAIN, action)])]
+    models = [] if transform in ("privileged", "bev_label") else [
+        perception_name(native), *([perception_name(updated)] if updated else [])]
+    collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
+    config = {"mode": mode, "env.transform": transform, "native": native, "updated": updated,
+              "stitcher": stitcher, "env.seed": seed, "env.action": action,
+              **preset_overrides(cfg, "data", "perception", "sac")}
+    if stitcher is not None:
+        config.update(stitcher_options(cfg, stitcher))
+    return Stage(name, TRAINERS / "sac.py", config, out,
+                 paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector,
+                        **_logger(cfg)},
+                 needs=[*datasets, *dict.fromkeys(models), *needs])
+
+
+def native_name(native: str, seed: int = 0) -> str:
+    return f"native/{native}" + ("" if seed == 0 else f"/s{seed}")
+
+
+def native_stage(cfg: DictConfig, native: str, seed: int = 0, action: str = "discrete"
+                 ) -> Stage:
+    """The native stack: world model + SAC trained on ``native``'s latent."""
+    return downstream_stage(cfg, native_name(native, seed), "train", "native", native,
+                            seed=seed, action=action)
+
+
+def native_checkpoint(cfg: DictConfig, native: str, seed: int, action: str) -> Path:
+    return native_downstream_dir(roots_of(cfg)["sac_root"], native, cfg.preset.name, action,
+                                 seed) / "downstream"
+
+
+def with_prerequisites(cfg: DictConfig, stages: Iterable[Stage], action: str = "discrete"
+                       ) -> list[Stage]:
+    """``stages`` and every dataset and perception stage they need, in dependency order."""
+    stages = list(stages)
+    wanted = {n for s in stages for n in s.needs}
+    models = {n.split("/", 1)[1] for n in wanted if n.startswith("perception/")}
+    models |= {get_case(s.config["case"]).source for s in stages if "case" in s.config}
+    models |= {get_case(s.config["case"]).target for s in stages if "case" in s.config}
+    datasets = {MODELS[m].dataset.name for m in models} | {CASE_DOMAIN}
+    base = [dataset_stage(cfg, d) for d in sorted(datasets)]
+    if action != "discrete":
+        base.append(dataset_stage(cfg, CASE_DOMAIN, action))
+    base += [perception_stage(cfg, m) for m in sorted(models)]
+    have = {s.name for s in stages}
+    return [*(s for s in base if s.name not in have), *stages]
+
+
+def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[str, Path]:
+    """Build what is missing or stale among ``stages`` (skipping what is current), each by its
+    trainer with its log in ``log_dir``; return every stage's output folder by name."""
+    started: dict[str, float] = {}
+
+    def progress(stage: Stage, status: str) -> None:
+        if status == "running":
+            started[stage.name] = time.perf_counter()
+            printer(f"building {stage.name} -> {stage.output} (log: {log_dir}/"
+                    f"{stage.name.replace('/', '__')}.log)")
+        elif status == "ran":
+            printer(f"built {stage.name} in {time.perf_counter() - started[stage.name]:.0f} s")
+
+    outcomes = run_stages(stages, log_dir, progress)
+    return {o.name: Path(o.output) for o in outcomes}
+
+
+def needs_of(stage_names: Mapping[str, Stage], *names: str) -> list[str]:
+    return [n for n in names if n in stage_names]
