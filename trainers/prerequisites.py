@@ -12,7 +12,7 @@ other inputs) is moved aside and rebuilt; nothing stale is reused silently.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -115,11 +115,12 @@ def downstream_stage(cfg: DictConfig, name: str, mode: str, transform: str, nati
     models = [] if transform in ("privileged", "bev_label") else [
         perception_name(native), *([perception_name(updated)] if updated else [])]
     collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
-    config = {"mode": mode, "env.transform": transform, "native": native, "updated": updated,
-              "stitcher": stitcher, "env.seed": seed, "env.action": action,
-              **preset_overrides(cfg, "data", "perception", "sac")}
+    config = {"mode": mode, "env.transform": transform, "native": native, "env.seed": seed,
+              "env.action": action, **preset_overrides(cfg, "data", "perception", "sac")}
+    if updated is not None:
+        config["updated"] = updated
     if stitcher is not None:
-        config.update(stitcher_options(cfg, stitcher))
+        config.update({"stitcher": stitcher, **stitcher_options(cfg, stitcher)})
     return Stage(name, TRAINERS / "sac.py", config, out,
                  paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector,
                         **_logger(cfg)},
@@ -176,5 +177,3 @@ def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[s
     return {o.name: Path(o.output) for o in outcomes}
 
 
-def needs_of(stage_names: Mapping[str, Stage], *names: str) -> list[str]:
-    return [n for n in names if n in stage_names]
