@@ -13,7 +13,7 @@ from torchrl_stitch.training.perception import train_perception
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
     root = tmp_path_factory.mktemp("data")
-    return {name: DATASETS[name].ensure(root, "tiny", steps=90) for name in ("sim", "real")}
+    return {name: DATASETS[name].collect(root, "tiny", steps=90) for name in ("sim", "real")}
 
 
 def train(name, datasets, run_dir, epochs=1, logger=None):
@@ -51,10 +51,13 @@ def test_resume_after_a_kill_equals_an_uninterrupted_run(datasets, tmp_path):
         torch.testing.assert_close(x, y, msg=k)
 
 
-def test_run_folder_of_another_model_is_refused(datasets, tmp_path):
+def test_a_run_folder_of_other_settings_is_refused_naming_them(datasets, tmp_path):
     train("m1", datasets, tmp_path, epochs=1)
-    with pytest.raises(ValueError, match="another model or dataset"):
+    with pytest.raises(ValueError, match="other settings \\(config: "):
         train("m3", datasets, tmp_path, epochs=1)
+    with pytest.raises(ValueError, match="training: .*'epochs': 1.* in the checkpoint, "
+                                         ".*'epochs': 2.* now"):
+        train("m1", datasets, tmp_path, epochs=2)
 
 
 def test_bad_sizes(datasets, tmp_path):

@@ -238,6 +238,26 @@ def run_sac(tmp_path, *overrides):
          *roots, *overrides], check=True, capture_output=True, text=True, cwd=ROOT)
 
 
+def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
+    # the defaults: case 5 (m6 -> m1), linear (a ridge: the tiny preset has 73 pairs)
+    out = run_sac(tmp_path, "env.transform=stitched", "ridge=1.0")
+    for stage in ("collect/sim", "perception/m1", "perception/m6", "stitch/case5/linear",
+                  "native/m1"):
+        assert f"building {stage}" in out.stdout
+    assert "eval env.transform=stitched" in out.stdout
+    sac = tmp_path / "sac"
+    native = json.loads(next(sac.glob("m1_tiny_train_native_s0/metrics.json")).read_text())
+    stitched = json.loads(next(sac.glob("m1_tiny_eval_stitched_m6_linear_s0/metrics.json"))
+                          .read_text())
+    assert stitched["parameter_hash"] == native["parameter_hash"]
+    assert stitched["parameters_updated"] == 0 and stitched["d_A"]["states"] > 0
+    again = run_sac(tmp_path, "env.transform=direct")
+    assert "building" not in again.stdout  # every prerequisite is current: nothing rebuilt
+    stale = run_sac(tmp_path, "env.transform=direct", "preset.perception.epochs=2")
+    assert "building perception/m1" in stale.stdout and "building native/m1" in stale.stdout
+    assert list(tmp_path.glob("perception/m1_tiny.stale-*"))  # the old one kept, aside
+
+
 def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
     run_sac(tmp_path, "mode=train", "env.transform=native")
     train = json.loads(next((tmp_path / "sac").glob("*train_native*/metrics.json")).read_text())
@@ -254,7 +274,10 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
         assert metrics["driving"]["ds"]["n"] == 2
 
 
-def test_trainer_refuses_bad_modes(tmp_path):
+def test_trainer_refuses_runs_that_do_not_exist(tmp_path):
     with pytest.raises(subprocess.CalledProcessError) as err:
-        run_sac(tmp_path, "mode=eval", "env.transform=stitched")
-    assert "needs updated=<model>" in err.value.stderr
+        run_sac(tmp_path, "mode=train", "env.transform=stitched")
+    assert "env.transform=stitched runs in mode eval, not mode=train" in err.value.stderr
+    with pytest.raises(subprocess.CalledProcessError) as err:
+        run_sac(tmp_path, "env.transform=telepathy")
+    assert "unknown env.transform 'telepathy'; valid: ['native'" in err.value.stderr

@@ -5,8 +5,9 @@ import json
 import pytest
 import torch
 
+from torchrl_stitch.layout import perception_dir
 from torchrl_stitch.registry import CASES, MODELS
-from torchrl_stitch.training.perception import ensure_perception
+from torchrl_stitch.training.perception import train_perception
 from torchrl_stitch.training.stitch import stitch_case
 from torchrl_stitch.transforms import StitchTransform
 
@@ -19,7 +20,13 @@ def root(tmp_path_factory):
 
 
 def checkpoint(root, name):
-    return ensure_perception(MODELS[name], root / "data", root / "perception", "tiny", **TINY)
+    """A tiny perception model, trained once per module."""
+    spec, run_dir = MODELS[name], perception_dir(root / "perception", name, "tiny")
+    if not (run_dir / "model.safetensors").exists():
+        dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
+        train_perception(spec.config, name, spec.seed, dataset, spec.side, run_dir,
+                         epochs=TINY["epochs"], batch_size=TINY["batch_size"], lr=TINY["lr"])
+    return run_dir / "model"
 
 
 @pytest.mark.parametrize("case, kind", [("case1", "linear"), ("case1", "conv"),
@@ -29,7 +36,7 @@ def checkpoint(root, name):
 def test_stitch_case_fills_the_alignment_table(root, case, kind):
     spec = CASES[case]
     src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
-    dataset = spec.dataset.ensure(root / "data", "tiny", TINY["steps"])
+    dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
     run_dir = root / f"{case}_{kind}"
     options = {"conv": {"epochs": 1, "batch_size": 8}, "linear": {"ridge": 1.0}}.get(kind, {})
     metrics = stitch_case(spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64,
@@ -54,6 +61,6 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
 
 def test_wrong_checkpoint_for_the_case_is_refused(root):
     src = checkpoint(root, "m2")
-    dataset = CASES["case1"].dataset.ensure(root / "data", "tiny", TINY["steps"])
+    dataset = CASES["case1"].dataset.collect(root / "data", "tiny", TINY["steps"])
     with pytest.raises(ValueError, match="case1 needs m1, but the checkpoint holds m2"):
         stitch_case(CASES["case1"], "linear", {}, src, src, dataset, root / "bad")

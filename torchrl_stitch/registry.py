@@ -52,11 +52,12 @@ class DatasetSpec:
     def path(self, root: str | Path, preset: str, action: str = "discrete") -> Path:
         return dataset_dir(root, self.name, preset, action)
 
-    def ensure(self, root: str | Path, preset: str, steps: int, seed: int = 0,
-               action: str = "discrete") -> Path:
-        """The dataset's folder, collected first (or resumed) if it is not complete. Its rows
-        record the expert's actions in the ``action`` space: perception trains on the
-        discrete one; ``d_A`` of a continuous stack reads a continuous one."""
+    def collect(self, root: str | Path, preset: str, steps: int, seed: int = 0,
+                action: str = "discrete") -> Path:
+        """Collect (or resume) the dataset into its folder; a folder holding another dataset
+        is refused. Its rows record the expert's actions in the ``action`` space: perception
+        trains on the discrete one; ``d_A`` of a continuous stack reads a continuous one.
+        Trainers build datasets through the stage graph (``trainers/prerequisites.py``)."""
         path = self.path(root, preset, action)
         collect_paired(path, {**self.env_kwargs(), "action": action}, steps=steps, seed=seed)
         return path

@@ -2,8 +2,10 @@
 
     python trainers/perception.py model=m1 preset=full
 
-Collects the model's dataset first if it is missing, resumes an interrupted run, and writes
-``model.safetensors`` + ``model.json``, ``metrics.json`` and ``samples.png`` to ``run_dir``.
+Builds the model's dataset first (when missing or stale, through the stage graph of
+:mod:`prerequisites`), resumes an interrupted run (refusing one made with other settings), and
+writes ``model.safetensors`` + ``model.json``, ``metrics.json`` and ``samples.png`` to
+``run_dir``.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from torchrl_stitch.registry import get_model
 from torchrl_stitch.reporting import make_logger
 from torchrl_stitch.training.perception import train_perception
 
+import prerequisites  # trainers/prerequisites.py: the one build path
+
 register_resolvers()
 
 
@@ -26,7 +30,8 @@ def main(cfg: DictConfig) -> None:
         raise ValueError("perception training runs on the CPU here (device=cpu)")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     spec = get_model(cfg.model)
-    dataset = spec.dataset.ensure(cfg.data_root, cfg.preset.name, cfg.preset.data.steps)
+    prerequisites.build([prerequisites.dataset_stage(cfg, spec.dataset.name)], cfg.build_logs)
+    dataset = spec.dataset.path(cfg.data_root, cfg.preset.name)
     logger = make_logger(cfg.logger.backend, cfg.run_dir, f"perception_{spec.name}",
                          cfg.logger.project)
     metrics = train_perception(

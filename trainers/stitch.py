@@ -2,8 +2,9 @@
 
     python trainers/stitch.py case=case5 stitcher=conv preset=full
 
-Trains the case's perception models and collects its paired dataset first when missing.
-Writes ``stitcher.safetensors`` + ``stitcher.json``, ``metrics.json`` and ``comparison.png``.
+Builds the case's paired dataset and perception models first, when missing or stale, through
+the stage graph of :mod:`prerequisites`. Writes ``stitcher.safetensors`` + ``stitcher.json``,
+``metrics.json`` and ``comparison.png``.
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_stitch.layout import register_resolvers
-from torchrl_stitch.registry import MODELS, get_case
+from torchrl_stitch.layout import perception_dir, register_resolvers
+from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import make_logger, markdown_table
-from torchrl_stitch.training.perception import ensure_perception
 from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
+
+import prerequisites  # trainers/prerequisites.py: the one build path
 
 
 def make_options(cfg: DictConfig) -> dict:
@@ -33,13 +35,13 @@ register_resolvers()
 def main(cfg: DictConfig) -> None:
     case = get_case(cfg.case)
     p = cfg.preset
-    checkpoints = {
-        role: ensure_perception(MODELS[name], cfg.data_root, cfg.perception_root, p.name,
-                                p.data.steps, p.perception.epochs, p.perception.batch_size,
-                                p.perception.lr)
-        for role, name in (("source", case.source), ("target", case.target))
-    }
-    dataset = case.dataset.ensure(cfg.data_root, p.name, p.data.steps)
+    prerequisites.build(prerequisites.with_prerequisites(cfg, [
+        prerequisites.perception_stage(cfg, m) for m in dict.fromkeys((case.source,
+                                                                      case.target))]),
+        cfg.build_logs)
+    checkpoints = {role: perception_dir(cfg.perception_root, name, p.name) / "model"
+                   for role, name in (("source", case.source), ("target", case.target))}
+    dataset = case.dataset.path(cfg.data_root, p.name)
     n_pairs = cfg.n_pairs or (None if cfg.stitcher == "conv" else CLOSED_FORM_PAIRS)
     metrics = stitch_case(case, cfg.stitcher, make_options(cfg), checkpoints["source"],
                           checkpoints["target"], dataset, cfg.run_dir, n_pairs=n_pairs,

@@ -27,7 +27,6 @@ from torchrl_stitch.checkpoints import (
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import BEV_CLASSES
 from torchrl_stitch.figures import bev_comparison, detection_comparison
-from torchrl_stitch.layout import perception_dir
 from torchrl_stitch.metrics import mean_average_precision, miou_from_confusion
 from torchrl_stitch.metrics.perception import confusion_matrix
 from torchrl_stitch.models import (
@@ -158,14 +157,19 @@ def train_perception(
         "latent_shape": list(config.latent_shape), "sensor_keys": list(keys),
         "dataset": {"path": str(dataset_path), "side": side,
                     "manifest_hash": manifest_hash(dataset_path)},
+        "training": {"epochs": epochs, "batch_size": batch_size, "lr": lr},
     }
     history, epoch, train_time = [], 0, 0.0
     last = run_dir / "last"
     if checkpoint_exists(last) and (run_dir / "last_state.pt").exists():
         state, saved_meta = load_checkpoint(last, kind=KIND)
-        if saved_meta["config"] != meta["config"] or saved_meta["dataset"] != meta["dataset"]:
-            raise ValueError(f"{run_dir} holds a run of another model or dataset; "
-                             "choose another run folder")
+        differ = [k for k in ("config", "dataset", "training")
+                  if saved_meta.get(k) != meta[k]]
+        if differ:
+            detail = "; ".join(f"{k}: {saved_meta.get(k)} in the checkpoint, {meta[k]} now"
+                               for k in differ)
+            raise ValueError(f"{run_dir} holds a run made with other settings ({detail}): "
+                             "resume it with its own settings, or train into another folder")
         model.load_state_dict(state)
         resume = load_state(run_dir / "last_state.pt")
         optimizer.load_state_dict(resume["optimizer"])
@@ -241,14 +245,3 @@ def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch
     predictions = [boxes for boxes, _ in decode_detections(out, extent)]
     return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
                                 {name: predictions}, extent, title=f"{name} (test)")
-
-
-def ensure_perception(spec, data_root: str | Path, run_root: str | Path, preset: str,
-                      steps: int, epochs: int, batch_size: int, lr: float, logger=None) -> Path:
-    """The checkpoint of registry model ``spec`` for ``preset``, trained first if missing."""
-    run_dir = perception_dir(run_root, spec.name, preset)
-    if not checkpoint_exists(run_dir / "model"):
-        dataset = spec.dataset.ensure(data_root, preset, steps)
-        train_perception(spec.config, spec.name, spec.seed, dataset, spec.side, run_dir,
-                         epochs=epochs, batch_size=batch_size, lr=lr, logger=logger)
-    return run_dir / "model"

@@ -44,6 +44,7 @@ from torchrl_stitch.checkpoints import (
     save_checkpoint,
     save_state,
 )
+from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import EVAL_ROUTES, make_env
 from torchrl_stitch.envs.experts import ExpertPolicy
 from torchrl_stitch.evaluation import evaluate_routes
@@ -53,6 +54,9 @@ from torchrl_stitch.models.downstream import (
     make_sac_networks,
     make_world_model,
 )
+from torchrl_stitch.models.perception import load_perception
+from torchrl_stitch.stitching import load_stitcher
+from torchrl_stitch.training.perception import encode, side_data
 from torchrl_stitch.transforms import (
     ORACLES,
     BEVLabelLatent,
@@ -119,11 +123,23 @@ def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None
 
 # ---------------------------------------------------------------------------- the stack
 class Downstream:
-    """M and C with their losses and optimisers."""
+    """M and C with their losses and optimisers.
+
+    Args:
+        config: the architecture (and the latent shape it reads).
+        action_spec: the env's action spec.
+        lr: Adam learning rate of the SAC actor, critics and temperature.
+        wm_lr: Adam learning rate of the world model.
+        gamma: discount of the SAC value targets.
+        target_eps: Polyak factor of the target critics (``SoftUpdate``'s ``eps``).
+        alpha_init: initial entropy temperature (tuned automatically after).
+        target_entropy_weight: discrete SAC's target entropy, as a share of the uniform
+            policy's (``DiscreteSACLoss``'s ``target_entropy_weight``).
+    """
 
     def __init__(self, config: DownstreamConfig, action_spec, lr: float = 3e-4,
                  wm_lr: float = 3e-4, gamma: float = 0.95, target_eps: float = 0.995,
-                 alpha_init: float = 1.0):
+                 alpha_init: float = 1.0, target_entropy_weight: float = 0.3):
         self.config = config
         self.world_model = make_world_model(config)
         self.actor, self.qvalue, self.acting_policy = make_sac_networks(
@@ -131,7 +147,8 @@ class Downstream:
         if config.action == "discrete":
             self.sac_loss = DiscreteSACLoss(self.actor, self.qvalue, action_space=action_spec,
                                             num_actions=config.action_size,
-                                            target_entropy_weight=0.3, alpha_init=alpha_init)
+                                            target_entropy_weight=target_entropy_weight,
+                                            alpha_init=alpha_init)
         else:
             self.sac_loss = SACLoss(self.actor, self.qvalue, num_qvalue_nets=2,
                                     alpha_init=alpha_init)
@@ -286,6 +303,37 @@ def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) 
         return {"total_variation": float(tv.mean()), "greedy_disagreement": float(
             disagree.mean())}
     return {"l2": float((native - tested).norm(dim=-1).mean())}
+
+
+def pipeline_discrepancy(dataset: str | Path, native_encoder: str | Path, native_side: str,
+                         tested_encoder: str | Path, tested_side: str,
+                         stitcher: str | Path | None, native: Downstream,
+                         tested: Downstream) -> dict:
+    """``d_A`` of a tested pipeline against the native one on the test split of a paired
+    dataset: the native encoder reads its suite's side into the ``native`` downstream, the
+    tested encoder its own side (through ``stitcher``, if any) into ``tested``; the contexts
+    are rebuilt from the expert's recorded actions (the dataset must be of the stacks' action
+    space)."""
+    rows = load_dataset(dataset, "test")
+    starts, offset = [], 0
+    for episode in load_manifest(dataset)["episodes"]:
+        if episode["split"] == "test":
+            starts.append(offset)
+            offset += episode["length"]
+    latents = {}
+    for role, checkpoint, side in (("native", native_encoder, native_side),
+                                   ("tested", tested_encoder, tested_side)):
+        model, _ = load_perception(checkpoint)
+        data = side_data(dataset, side, "test", model.config.sensor_keys)
+        latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
+    if stitcher is not None:
+        with torch.no_grad():
+            latents["tested"] = load_stitcher(stitcher)[0](latents["tested"])
+    actions = rows["action"].float()
+    native_out = policy_outputs(native, latents["native"], actions, starts)
+    tested_out = policy_outputs(tested, latents["tested"], actions, starts)
+    return {**action_discrepancy(native_out, tested_out, tested.config.action),
+            "states": int(latents["native"].shape[0])}
 
 
 # ---------------------------------------------------------------------------- training

@@ -23,7 +23,6 @@ from torchrl_stitch.analysis import (
     tsne_figure,
     tsne_pair,
 )
-from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.figures import bev_comparison, detection_comparison
 from torchrl_stitch.models import decode_detections
 from torchrl_stitch.models.perception import load_perception
@@ -207,14 +206,3 @@ def comparison_figure(path, case: CaseSpec, kind: str, source, target, test: dic
               for name, out in outputs.items()}
     return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
                                 panels, extent, title=title)
-
-
-def ensure_stitcher(case: CaseSpec, kind: str, options: dict, source_checkpoint,
-                    target_checkpoint, dataset_path, run_dir, n_pairs=CLOSED_FORM_PAIRS,
-                    seed: int = 0) -> Path:
-    """The stitcher checkpoint in ``run_dir``, fitted first if missing."""
-    path = Path(run_dir) / "stitcher"
-    if not checkpoint_exists(path):
-        stitch_case(case, kind, options, source_checkpoint, target_checkpoint, dataset_path,
-                    run_dir, n_pairs=n_pairs, seed=seed)
-    return path

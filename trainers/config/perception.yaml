@@ -5,6 +5,7 @@ defaults:
 
 model: m1            # a registry model: m1 ... m9 (the paper's Table 3)
 data_root: runs/data # where the paired datasets live (collected here when missing)
+build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)
 run_dir: ${perception_dir:runs/perception,${model},${preset.name}}  # checkpoint, metrics.json, samples.png
 device: cpu          # training device
 logger:

@@ -5,10 +5,11 @@ defaults:
   - conv: default    # the conv stitcher's options, for env.transform=stitched stitcher=conv
   - _self_
 
-mode: train          # train (native, from scratch) | retrain (updated, from scratch) |
-                     # finetune (updated, from the downstream checkpoint) | eval (frozen)
+mode: null           # null: env.transform's own (native, privileged, bev_label: train; direct,
+                     # stitched, blind: eval); env.transform=direct also takes retrain (from
+                     # scratch on the updated encoder) or finetune (from the native stack)
 native: m1           # the perception model the downstream is trained with (registry id)
-updated: null        # the updated perception model (direct / stitched / retrain / finetune)
+updated: m6          # the updated perception model of direct / stitched (default: case 5)
 stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
 ridge: 0.0           # ridge of a linear / spatial_linear stitcher fitted here
 downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
@@ -22,7 +23,8 @@ data_root: runs/data
 perception_root: runs/perception
 stitch_root: runs/stitch
 sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>_s<seed>
-run_dir: ${sac_dir:${sac_root},${native},${preset.name},${mode},${env.transform},${updated},${stitcher},${env.action},${env.seed}}
+build_logs: ${sac_root}/../logs  # logs of the prerequisites this run builds (one per stage)
+run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${updated},${stitcher},${env.action},${env.seed}}
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group

@@ -11,6 +11,7 @@ ridge: 0.0           # ridge term of linear / spatial_linear (needed when pairs 
 seed: 0              # pair sampling and conv training
 data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
+build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)
 run_dir: ${stitch_dir:runs/stitch,${case},${stitcher},${preset.name}}  # stitcher checkpoint and metrics.json
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
