@@ -114,6 +114,7 @@ class DrivingEnv(EnvBase):
         pair_suite / pair_domain / pair_modality: render a second side ``b`` of every state.
         labels: a :class:`LabelConfig`, ``True`` for the default one, ``False`` for none.
         privileged: also emit the true state (``("privileged", "ego" | "vehicles")``).
+        render: make :meth:`render` return highway-env's top view (for videos).
         ego: who drives (see :data:`EGO_DRIVERS`); ``cruise_speed`` for ``ego="cruise"``.
         expert_noise: in [0, 1], for ``ego="idm"``: each route draws a less ideal expert (lower
             desired speed, other time gap, some politeness), a behaviour policy for datasets.
@@ -137,6 +138,7 @@ class DrivingEnv(EnvBase):
         pair_modality: str | None = None,
         labels: LabelConfig | bool = True,
         privileged: bool = False,
+        render: bool = False,
         ego: str = "agent",
         cruise_speed: float = 20.0,
         expert_noise: float = 0.0,
@@ -157,7 +159,7 @@ class DrivingEnv(EnvBase):
         self.action_kind, self.routes, self.ego_driver = action, routes, ego
         self.privileged = bool(privileged)
         self.cruise_speed, self.expert_noise = float(cruise_speed), float(expert_noise)
-        self._sim = make_simulator(self.scenario, self.domain.world, action)
+        self._sim = make_simulator(self.scenario, self.domain.world, action, render=render)
         self._road_raster: RoadRaster | None = None
         self._view_rng = np.random.default_rng(0)
         views = {"a": View(get_suite(suite), modality, self.domain.rendering, label_cfg,
@@ -270,6 +272,12 @@ class DrivingEnv(EnvBase):
         out["done"] = torch.tensor([terminated or truncated])
         return out.to(self.device) if self.device != torch.device("cpu") else out
 
+    def render(self) -> np.ndarray:
+        """highway-env's top view of the current state, (H, W, 3) uint8 (``render=True``)."""
+        if self._sim.render_mode is None:
+            raise RuntimeError("make the env with render=True to render it")
+        return self._sim.render()
+
     # -------------------------------------------------------------- internals
     def _take_over_ego(self) -> None:
         if self.ego_driver == "agent":
@@ -359,8 +367,8 @@ def make_env(
     """A TorchRL environment of ``scenario`` observed by ``suite`` / ``modality`` in ``domain``.
 
     Extra keyword arguments go to :class:`DrivingEnv` (``action``, ``routes``, ``pair_suite``,
-    ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``ego``, ``cruise_speed``,
-    ``expert_noise``).
+    ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``render``, ``ego``,
+    ``cruise_speed``, ``expert_noise``).
     """
     return DrivingEnv(scenario=scenario, suite=suite, modality=modality, domain=domain, seed=seed,
                       device=device, **kwargs)

@@ -285,9 +285,14 @@ class RouteHighwayEnv(_RouteTraffic, HighwayEnvFast):
         self.controlled_vehicles = [self.vehicle]
 
 
-def make_simulator(scenario: Scenario, world: World, action: str):
-    """The highway-env simulator of ``scenario`` in ``world`` for ``action`` control."""
+def make_simulator(scenario: Scenario, world: World, action: str, render: bool = False):
+    """The highway-env simulator of ``scenario`` in ``world`` for ``action`` control
+    (``render``: highway-env's own top view, offscreen, for videos)."""
     config = _route_config(scenario, world, action)
+    mode = "rgb_array" if render else None
+    if render:  # a view wide enough to see the merge ahead, the ego a third from the left
+        config.update(screen_width=900, screen_height=220, scaling=4.0,
+                      centering_position=[0.3, 0.5])
     if scenario.name == "merge":
         before, converge, parallel, after = world.merge_lengths
         config.update(
@@ -296,8 +301,8 @@ def make_simulator(scenario: Scenario, world: World, action: str):
             parallel_merge_length=parallel,
             after_merge_length=after,
         )
-        sim = RouteMergeEnv(config=config)
+        sim = RouteMergeEnv(config=config, render_mode=mode)
     else:
-        sim = RouteHighwayEnv(config=config)
+        sim = RouteHighwayEnv(config=config, render_mode=mode)
     utils.update_config(sim.config, config)
     return sim

@@ -28,3 +28,21 @@ def test_unknown_driver():
     with pytest.raises(ValueError, match="valid drivers"):
         get_driver("ghost")
     assert set(DRIVERS) >= {"expert", "idle", "random"}
+
+
+def test_a_recorded_route_is_an_animated_gif_of_every_step(tmp_path):
+    from PIL import Image
+
+    from torchrl_stitch.evaluation import record_routes, route_frames, write_gif
+
+    env = make_env(labels=False, modality="lidar", render=True)
+    idle = driver_policy(get_driver("idle"), env.action_spec)
+    frames, result = route_frames(env, idle, EVAL_ROUTES[0], "idle")
+    steps = 1 + int(round(result.completed_m > 0))  # at least the reset and one step
+    assert len(frames) >= steps and frames[0].ndim == 3 and frames[0].dtype.name == "uint8"
+    gif = record_routes(tmp_path / "idle.gif", env, idle, [EVAL_ROUTES[0]], "idle")
+    assert Image.open(gif).n_frames == len(frames)
+    both = Image.open(write_gif(tmp_path / "two.gif", [frames, frames[:2]]))
+    assert both.size == (frames[0].shape[1], 2 * frames[0].shape[0])
+    with pytest.raises(RuntimeError, match="render=True"):
+        make_env(labels=False, modality="lidar").render()

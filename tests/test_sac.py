@@ -265,13 +265,14 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
     assert train["d_A"]["total_variation"] == 0.0
     for transform in ("direct", "stitched"):
         out = run_sac(tmp_path, "mode=eval", f"env.transform={transform}", "updated=m2",
-                      "stitcher=spatial_linear")
+                      "stitcher=spatial_linear", "record=true", "record_routes=[1000001]")
         assert f"eval env.transform={transform}" in out.stdout
         run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2*/metrics.json"))
         metrics = json.loads(run.read_text())
         assert metrics["parameters_updated"] == 0 and metrics["interaction_steps"] == 0
         assert metrics["parameter_hash"] == train["parameter_hash"]
         assert metrics["driving"]["ds"]["n"] == 2
+        assert Path(metrics["video"]).name == "drive.gif" and Path(metrics["video"]).exists()
 
 
 def test_trainer_refuses_runs_that_do_not_exist(tmp_path):

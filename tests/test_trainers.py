@@ -25,9 +25,11 @@ def test_collect_then_drive(tmp_path):
     assert (env["scenario"], env["pair_suite"], env["pair_domain"]) == ("highway", "suite2", "real")
 
     drive = tmp_path / "drive"
-    out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}")
+    out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}",
+              "record=true")
     assert "| expert | no |" in out.stdout and "| idle | yes |" in out.stdout
     metrics = json.loads((drive / "metrics.json").read_text())
     assert len(metrics["drivers"]["expert"]["routes"]) == 2
     assert (drive / "drivers.md").read_text().startswith("Reference drivers on 2 eval routes")
     assert list((drive / "logs").rglob("*.csv"))
+    assert (drive / "drivers.gif").stat().st_size > 0  # both drivers, one above the other

@@ -1,24 +1,29 @@
-"""Closed-loop evaluation: drive routes with a policy and score them."""
+"""Closed-loop evaluation: drive routes with a policy, score them, and record them."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
+import numpy as np
 import torch
-from torchrl.envs import EnvBase
+from PIL import Image, ImageDraw
+from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
 from torchrl_stitch.envs import EVAL_ROUTES, ROUTE_KEY, make_env, route_state
 from torchrl_stitch.envs.drivers import driver_policy, get_driver
-from torchrl_stitch.metrics import RouteResult, driving_score
+from torchrl_stitch.metrics import RouteResult, driving_score, route_score
 
 
 class RouteMismatch(RuntimeError):
     """The env drove another route than the one requested."""
 
 
-def drive_route(env: EnvBase, policy: Callable | None, route_seed: int) -> RouteResult:
-    """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``).
+def drive_route(env: EnvBase, policy: Callable | None, route_seed: int,
+                on_step: Callable | None = None) -> RouteResult:
+    """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``);
+    ``on_step(env, tensordict)`` is called after the reset and after every step.
 
     Raises :class:`RouteMismatch` if the route the env reports driving is not ``route_seed``:
     a result is only ever labelled with the route that produced it."""
@@ -28,9 +33,12 @@ def drive_route(env: EnvBase, policy: Callable | None, route_seed: int) -> Route
     if driven != route_seed:
         raise RouteMismatch(f"asked for route {route_seed}, the env drove route {driven}: the "
                             f"reset's {ROUTE_KEY} did not reach the simulator through {env}")
+    if on_step is not None:
+        on_step(env, start)
     with torch.no_grad():
         rollout = env.rollout(
-            max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=True
+            max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=True,
+            callback=on_step,
         )
     info = rollout["next", "info"]
     progress = torch.cat([start["info", "progress_m"].reshape(1), info["progress_m"]])
@@ -82,3 +90,61 @@ def evaluate_drivers(
         scores[driver.name] = driving_score(results)
         env.close()
     return scores
+
+
+def _base(env: EnvBase):
+    return env.base_env if isinstance(env, TransformedEnv) else env
+
+
+def route_frames(env: EnvBase, policy: Callable | None, route_seed: int, title: str
+                 ) -> tuple[list[np.ndarray], RouteResult]:
+    """highway-env's top view after the reset and every step of one route, each captioned
+    with ``title``, the route, the time and the ego's speed (``env`` made with
+    ``render=True``), and the route's result."""
+    frames = []
+
+    def capture(env, td):
+        info = td["next", "info"] if ("next", "info") in td.keys(True) else td["info"]
+        caption = (f"{title}   route {route_seed}   t {float(info['time_s']):4.1f} s   "
+                   f"{float(info['ego_speed']):4.1f} m/s   "
+                   f"{100 * float(info['progress']):3.0f} % of the route")
+        if bool(info["collision"]):
+            caption += "   COLLISION"
+        frames.append(_caption(_base(env).render(), caption))
+
+    result = drive_route(env, policy, route_seed, on_step=capture)
+    end = ("completed" if result.completed_m >= result.route_length_m else
+           "collision" if result.collisions else "timed out" if result.timed_out else "ended")
+    frames.append(_caption(frames[-1][24:], f"{title}   route {route_seed}: {end}, DS "
+                                            f"{route_score(result)['ds']:.0f}"))
+    return frames, result
+
+
+def _caption(frame: np.ndarray, text: str) -> np.ndarray:
+    image = Image.new("RGB", (frame.shape[1], frame.shape[0] + 24), (20, 20, 20))
+    image.paste(Image.fromarray(frame), (0, 24))
+    ImageDraw.Draw(image).text((8, 6), text, fill=(240, 240, 240))
+    return np.asarray(image)
+
+
+def write_gif(path: str | Path, clips: Sequence[Sequence[np.ndarray]], fps: float = 2.0
+              ) -> Path:
+    """An animated GIF of ``clips`` played one above the other (the shorter ones hold their
+    last frame), or one after the other for a single clip."""
+    length = max(len(c) for c in clips)
+    frames = [np.concatenate([c[min(i, len(c) - 1)] for c in clips], axis=0)
+              for i in range(length)]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], loop=0,
+                   duration=int(1000 / fps), optimize=True)
+    return path
+
+
+def record_routes(path: str | Path, env: EnvBase, policy: Callable | None,
+                  route_seeds: Sequence[int], title: str) -> Path:
+    """Drive ``route_seeds`` with ``policy`` and write them, one after the other, as an
+    animated GIF of highway-env's top view (``env`` made with ``render=True``)."""
+    frames = [f for seed in route_seeds for f in route_frames(env, policy, seed, title)[0]]
+    return write_gif(path, [frames])

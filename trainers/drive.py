@@ -3,7 +3,9 @@
     python trainers/drive.py env.scenario=merge env.action=discrete
     python trainers/drive.py env.action=continuous drivers=[expert,cruise10,idle,random]
 
-Prints the RC / DS table and writes ``metrics.json`` and ``drivers.md`` to ``out_dir``.
+Prints the RC / DS table and writes ``metrics.json`` and ``drivers.md`` to ``out_dir``;
+``record=true`` also writes ``drivers.gif``: every driver on ``record_routes``, one above the
+other.
 """
 
 from __future__ import annotations
@@ -13,9 +15,9 @@ import time
 import hydra
 from omegaconf import DictConfig
 
-from torchrl_stitch.envs import EVAL_ROUTES, train_routes
-from torchrl_stitch.envs.drivers import get_driver
-from torchrl_stitch.evaluation import evaluate_drivers
+from torchrl_stitch.envs import EVAL_ROUTES, make_env, train_routes
+from torchrl_stitch.envs.drivers import driver_policy, get_driver
+from torchrl_stitch.evaluation import evaluate_drivers, route_frames, write_gif
 from torchrl_stitch.reporting import make_logger, markdown_table, mean_std, write_json
 
 
@@ -66,6 +68,18 @@ def main(cfg: DictConfig) -> None:
     })
     with open(f"{cfg.out_dir}/drivers.md", "w") as f:
         f.write(f"{header}\n\n{table}\n")
+    if cfg.record:  # every driver on the same routes, one above the other
+        clips = []
+        for name in cfg.drivers:
+            driver = get_driver(name)
+            env = make_env(scenario=cfg.env.scenario, action=cfg.env.action,
+                           domain=cfg.env.domain, labels=False, modality="lidar",
+                           ego=driver.ego, cruise_speed=driver.cruise_speed,
+                           privileged=driver.privileged, render=True)
+            policy = driver_policy(driver, env.action_spec)
+            clips.append([f for seed in cfg.record_routes
+                          for f in route_frames(env, policy, seed, name)[0]])
+        print(f"video: {write_gif(f'{cfg.out_dir}/drivers.gif', clips)}")
     logger = make_logger(cfg.logger.backend, cfg.out_dir, "drive", cfg.logger.project)
     if logger is not None:
         for name, score in scores.items():

@@ -33,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.envs import EVAL_ROUTES
+from torchrl_stitch.evaluation import record_routes
 from torchrl_stitch.figures import learning_curve
 from torchrl_stitch.layout import perception_dir, register_resolvers, stitch_dir
 from torchrl_stitch.models.downstream import DownstreamConfig
@@ -304,6 +305,11 @@ def main(cfg: DictConfig) -> None:
         "parameter_hash": after, "loaded": loaded_meta.get("perception"),
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
+    if cfg.record:  # watch it drive
+        video = record_routes(run_dir / "drive.gif", make_env_factory(cfg, "eval")[0](
+            render=True), downstream.policy(deterministic=True), list(cfg.record_routes),
+            f"{cfg.mode} {cfg.env.transform}")
+        metrics["video"] = str(video)
     write_json(run_dir / "metrics.json", metrics)
     if record["curve"]:
         learning_curve(run_dir / "learning_curve.png", record["curve"],

@@ -96,12 +96,13 @@ def make_pipeline(perception: Transform, stitcher: StitchTransform | None,
 def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None,
                      context: int, scenario: str = "merge", action: str = "discrete",
                      routes: str = "train", seed: int = 0, device: str = "cpu",
-                     privileged: bool = False) -> TransformedEnv:
+                     privileged: bool = False, render: bool = False) -> TransformedEnv:
     """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
 
     ``encoder`` is a perception checkpoint, or the name of an oracle of the perception ladder
     (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent).
-    ``privileged`` adds the true state (for the expert's demonstrations)."""
+    ``privileged`` adds the true state (for the expert's demonstrations); ``render`` makes the
+    base env render highway-env's top view (for videos)."""
     stitcher = (StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
                 if stitcher_checkpoint is not None else None)
     sensors = {"suite": "suite1", "modality": "lidar", "labels": False}
@@ -113,7 +114,7 @@ def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None
         perception = EncoderTransform.from_checkpoint(encoder, out_keys=["z"], del_keys=True)
         sensors.update(suite=perception.config.suite, modality=perception.config.modality)
     env = make_env(scenario=scenario, domain="sim", action=action, routes=routes, seed=seed,
-                   device=device, privileged=privileged, **sensors)
+                   device=device, privileged=privileged, render=render, **sensors)
     latent = stitcher.stitcher.target_shape if stitcher is not None else perception.latent_shape
     if encoder in ORACLES:  # nothing reads the sensors
         perception = Compose(ExcludeTransform(("sensors", "lidar")), perception)

@@ -7,6 +7,8 @@ drivers: [expert, idm, cruise10, cruise15, cruise20, cruise25, idle, random, lef
                      # reference drivers to score (idm, left_fast, right_fast: discrete only)
 routes: eval         # eval (the fixed evaluation routes) | train
 n_routes: 100        # how many routes of that list (eval has 100)
+record: false        # true: write out_dir/drivers.gif, every driver on record_routes
+record_routes: [1000000]  # the routes (eval route seeds) a recording drives
 out_dir: runs/drive/${env.scenario}_${env.action}  # metrics.json and drivers.md go here
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none

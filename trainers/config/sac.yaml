@@ -17,6 +17,8 @@ collector:
   backend: process   # direct (one process) | process (worker processes) | ray (needs [ray])
   workers: 1         # worker processes for process / ray
   sync: false        # false: the worker collects while the trainer updates (two cores busy)
+record: false        # true: drive record_routes again and write run_dir/drive.gif (top view)
+record_routes: [1000000, 1000001]  # the routes (eval route seeds) a recording drives
 threads: 1           # torch threads of the trainer and of each collector worker (these small
                      # networks run fastest on one thread; the other core collects)
 data_root: runs/data
