@@ -14,6 +14,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from torchrl_stitch.devices import resolve_device
 from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.registry import get_model
 from torchrl_stitch.reporting import make_logger
@@ -26,8 +27,7 @@ register_resolvers()
 
 @hydra.main(config_path="config", config_name="perception", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    if cfg.device != "cpu":
-        raise ValueError("perception training runs on the CPU here (device=cpu)")
+    device = resolve_device(cfg.device)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     spec = get_model(cfg.model)
     prerequisites.build([prerequisites.dataset_stage(cfg, spec.dataset.name)], cfg.build_logs)
@@ -37,7 +37,7 @@ def main(cfg: DictConfig) -> None:
     metrics = train_perception(
         spec.config, spec.name, spec.seed, dataset, spec.side, cfg.run_dir,
         epochs=cfg.preset.perception.epochs, batch_size=cfg.preset.perception.batch_size,
-        lr=cfg.preset.perception.lr, logger=logger,
+        lr=cfg.preset.perception.lr, logger=logger, device=device,
     )
     test = metrics["test"]
     score = (f"mIoU {test['miou']:.3f}" if "miou" in test else f"mAP@50 {test['map50']:.3f}")

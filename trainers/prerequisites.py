@@ -42,7 +42,12 @@ def roots_of(cfg: DictConfig) -> dict[str, Path]:
 
 
 def _logger(cfg: DictConfig) -> dict:
-    return {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+    """Where a stage logs, and the device its trainer uses: passed, not hashed (a model
+    trained on a GPU is the same stage as one trained on the CPU)."""
+    out = {"logger.backend": cfg.logger.backend, "logger.project": cfg.logger.project}
+    if "device" in cfg:
+        out["device"] = cfg.device
+    return out
 
 
 def dataset_name(dataset: str, action: str = "discrete") -> str:
@@ -53,10 +58,11 @@ def dataset_stage(cfg: DictConfig, dataset: str, action: str = "discrete") -> St
     """A registry dataset at the preset's size, the expert acting in ``action``'s space
     (perception trains on the discrete one; a continuous stack's ``d_A`` reads its own)."""
     out = dataset_dir(roots_of(cfg)["data_root"], dataset, cfg.preset.name, action)
+    logger = {k: v for k, v in _logger(cfg).items() if k != "device"}  # collection: the CPU
     return Stage(dataset_name(dataset, action), TRAINERS / "collect.py",
                  {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0,
                   "env.action": action},
-                 out, paths={"out_dir": out, **_logger(cfg)})
+                 out, paths={"out_dir": out, **logger})
 
 
 def perception_name(model: str) -> str:

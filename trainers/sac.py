@@ -32,6 +32,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_stitch.checkpoints import checkpoint_exists
+from torchrl_stitch.devices import peak_cuda_memory_gb, resolve_device
 from torchrl_stitch.envs import EVAL_ROUTES
 from torchrl_stitch.evaluation import record_routes
 from torchrl_stitch.figures import learning_curve
@@ -98,7 +99,7 @@ def split_preset(sac: DictConfig) -> tuple[dict, dict, dict]:
     values = OmegaConf.to_container(sac)
     groups = ({f.name for f in fields(TrainSettings)},
               {f.name for f in fields(DownstreamConfig)},
-              set(inspect.signature(Downstream).parameters) - {"config", "action_spec"})
+              set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"})
     unknown = sorted(set(values) - OWN_KEYS - set().union(*groups))
     if unknown:
         raise ValueError(f"preset.sac has keys no setting reads: {unknown}")
@@ -190,12 +191,13 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     """A fresh stack (train, retrain) or the native checkpoint (finetune, eval), whose latent
     shape must be the one the env's perception writes."""
     _, architecture, learning = split_preset(cfg.preset.sac)
+    device = resolve_device(cfg.device)
     if cfg.mode in ("train", "retrain"):
         config = DownstreamConfig(latent_shape=tuple(env.observation_spec["z"].shape),
                                   action=cfg.env.action, **architecture)
-        return Downstream(config, env.action_spec, **learning), {}
+        return Downstream(config, env.action_spec, device=device, **learning), {}
     path = native_path(cfg)
-    downstream, meta = load_downstream(path, env.action_spec, **learning)
+    downstream, meta = load_downstream(path, env.action_spec, device=device, **learning)
     check_latent_shape(downstream, env, f"the downstream at {path}")
     return downstream, meta
 
@@ -252,7 +254,8 @@ def main(cfg: DictConfig) -> None:
     downstream, loaded_meta = make_downstream(cfg, eval_env)
     native_downstream = downstream  # what d_A compares against: the stack before any update
     if cfg.mode in ("retrain", "finetune"):
-        native_downstream = load_downstream(native_path(cfg), eval_env.action_spec)[0]
+        native_downstream = load_downstream(native_path(cfg), eval_env.action_spec,
+                                            device=downstream.device)[0]
     logger = make_logger(cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}",
                          cfg.logger.project)
     before = parameter_hash(downstream)
@@ -295,8 +298,7 @@ def main(cfg: DictConfig) -> None:
         "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),
         "expert_demo_steps": record.get("demo_frames", 0),
         "peak_host_memory_gb": peak_host_memory_gb(),
-        "peak_cuda_memory_gb": (torch.cuda.max_memory_allocated() / 2**30
-                                if torch.cuda.is_available() else None),
+        "peak_cuda_memory_gb": peak_cuda_memory_gb(),
         "downstream_parameters": n_params, "parameters_updated": updated,
         "parameters_updated_pct": 100.0 * updated / n_params,
         "interaction_steps": record["frames"], "frames_to_90pct_native": record[

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_stitch.devices import resolve_device
 from torchrl_stitch.layout import perception_dir, register_resolvers
 from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import make_logger, markdown_table
@@ -45,7 +46,7 @@ def main(cfg: DictConfig) -> None:
     n_pairs = cfg.n_pairs or (None if cfg.stitcher == "conv" else CLOSED_FORM_PAIRS)
     metrics = stitch_case(case, cfg.stitcher, make_options(cfg), checkpoints["source"],
                           checkpoints["target"], dataset, cfg.run_dir, n_pairs=n_pairs,
-                          seed=cfg.seed)
+                          seed=cfg.seed, device=resolve_device(cfg.device))
     logger = make_logger(cfg.logger.backend, cfg.run_dir, f"stitch_{case.name}",
                          cfg.logger.project)
     table = metrics["alignment_table"]

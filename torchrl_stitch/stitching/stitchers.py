@@ -278,6 +278,9 @@ class ConvStitcher(Stitcher):
             decoder.eval().requires_grad_(False)
         if self.init == "closed_form":
             self._init_closed_form(z_src, z_tgt)
+        # trained where the decoder is (a GPU, say); the fitted map comes back to the pairs'
+        device = next(decoder.parameters()).device if decoder is not None else z_src.device
+        self.to(device)
         generator = torch.Generator().manual_seed(self.seed)
         optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
         self.train()
@@ -290,17 +293,17 @@ class ConvStitcher(Stitcher):
                 idx = order[i : i + self.batch_size]
                 if len(idx) < 2:  # BatchNorm needs two samples
                     continue
-                out = self.net(z_src[idx])
-                loss = self.align_weight * (out - z_tgt[idx]).pow(2).mean()
+                out = self.net(z_src[idx].to(device))
+                loss = self.align_weight * (out - z_tgt[idx].to(device)).pow(2).mean()
                 if decoder is not None:
-                    loss = loss + task_loss(decoder, out, labels[idx])
+                    loss = loss + task_loss(decoder, out, labels[idx].to(device))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
                 self.loss_curve.append(loss.item())
                 bar.update(1)
         bar.close()
-        self.eval()
+        self.to(z_src.device).eval()
         self.fitted = True
         return self
 

@@ -80,10 +80,12 @@ def task_loss(model_decoder, z: torch.Tensor, labels: TensorDict, supervision: s
 
 @torch.no_grad()
 def encode(encoder, sensors: TensorDict, keys, batch_size: int = 256) -> torch.Tensor:
-    """Latents of every row of ``sensors`` (eval mode: a VAE gives its mean)."""
+    """Latents of every row of ``sensors`` (eval mode: a VAE gives its mean), computed on the
+    encoder's device, returned on the CPU."""
     was_training = encoder.training
     encoder.eval()
-    out = [encoder(*[sensors[k][i : i + batch_size] for k in keys])
+    device = next(encoder.parameters()).device
+    out = [encoder(*[sensors[k][i : i + batch_size].to(device) for k in keys]).cpu()
            for i in range(0, sensors.shape[0], batch_size)]
     encoder.train(was_training)
     return torch.cat(out)
@@ -94,10 +96,15 @@ def evaluate_latents(decoder, latents: torch.Tensor, labels: TensorDict, supervi
                      extent_m: float, batch_size: int = 256) -> dict:
     """The decoder's metric on ``latents``: mIoU (per class and mean) or mAP."""
     decoder.eval()
+    device = next(decoder.parameters()).device
+
+    def decode(i):
+        return decoder(latents[i : i + batch_size].to(device)).cpu()
+
     if supervision == "bev":
         cm = torch.zeros(len(BEV_CLASSES), len(BEV_CLASSES), dtype=torch.int64)
         for i in range(0, latents.shape[0], batch_size):
-            pred = decoder(latents[i : i + batch_size]).argmax(1)
+            pred = decode(i).argmax(1)
             cm += confusion_matrix(pred, labels["bev"][i : i + batch_size].long(),
                                    len(BEV_CLASSES))
         result = miou_from_confusion(cm)
@@ -105,7 +112,7 @@ def evaluate_latents(decoder, latents: torch.Tensor, labels: TensorDict, supervi
                 "miou_per_class": dict(zip(BEV_CLASSES, result["per_class"], strict=True))}
     predictions = []
     for i in range(0, latents.shape[0], batch_size):
-        predictions += decode_detections(decoder(latents[i : i + batch_size]), extent_m)
+        predictions += decode_detections(decode(i), extent_m)
     truth = ground_truth_boxes(labels, extent_m)
     return mean_average_precision(predictions, truth)
 
@@ -128,8 +135,10 @@ def train_perception(
     batch_size: int,
     lr: float,
     logger=None,
+    device: str | torch.device = "cpu",
 ) -> dict:
-    """Train ``config`` on ``side`` of the dataset, resuming from ``run_dir/last`` if present.
+    """Train ``config`` on ``side`` of the dataset (on ``device``), resuming from
+    ``run_dir/last`` if present.
 
     Writes ``model.safetensors`` / ``model.json``, ``metrics.json`` and ``samples.png`` to
     ``run_dir`` and returns the metrics.
@@ -146,12 +155,13 @@ def train_perception(
         raise ValueError(f"dataset {dataset_path} is too small: {train.shape[0]} train rows "
                          f"(batch {batch_size}), {test.shape[0]} test rows")
     torch.manual_seed(seed)
-    model = PerceptionModel(config)
+    model = PerceptionModel(config).to(device)
     steps_per_epoch = train.shape[0] // batch_size
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, lr, total_steps=epochs *
                                                    steps_per_epoch, pct_start=0.15)
-    weights = bev_class_weights(train["labels", "bev"]) if config.supervision == "bev" else None
+    weights = (bev_class_weights(train["labels", "bev"]).to(device)
+               if config.supervision == "bev" else None)
     meta = {
         "kind": KIND, "name": name, "seed": seed, "config": config.to_dict(),
         "latent_shape": list(config.latent_shape), "sensor_keys": list(keys),
@@ -170,7 +180,7 @@ def train_perception(
                                for k in differ)
             raise ValueError(f"{run_dir} holds a run made with other settings ({detail}): "
                              "resume it with its own settings, or train into another folder")
-        model.load_state_dict(state)
+        model.load_state_dict({k: v.to(device) for k, v in state.items()})
         resume = load_state(run_dir / "last_state.pt")
         optimizer.load_state_dict(resume["optimizer"])
         schedule.load_state_dict(resume["schedule"])
@@ -185,7 +195,7 @@ def train_perception(
             seed * 1000 + epoch))
         losses = []
         for b in range(steps_per_epoch):
-            batch = train[order[b * batch_size : (b + 1) * batch_size]]
+            batch = train[order[b * batch_size : (b + 1) * batch_size]].to(device)
             z, kl = model.encoder.encode(*[batch["sensors", k] for k in keys])
             loss = task_loss(model.decoder, z, batch["labels"], config.supervision, weights,
                              config.bev_extent_m)
@@ -237,7 +247,7 @@ def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch
     idx = torch.linspace(0, test.shape[0] - 1, n).long()
     labels = test["labels"][idx]
     with torch.no_grad():
-        out = model.decoder(latents[idx])
+        out = model.decoder(latents[idx].to(next(model.parameters()).device)).cpu()
     extent = model.config.bev_extent_m
     if model.config.supervision == "bev":
         return bev_comparison(path, {"ground truth": labels["bev"].numpy(),

@@ -136,15 +136,22 @@ class Downstream:
         alpha_init: initial entropy temperature (tuned automatically after).
         target_entropy_weight: discrete SAC's target entropy, as a share of the uniform
             policy's (``DiscreteSACLoss``'s ``target_entropy_weight``).
+        device: where the networks, the losses and the batches live (the env's tensors stay
+            where the env puts them; the acting policy moves them).
     """
 
     def __init__(self, config: DownstreamConfig, action_spec, lr: float = 3e-4,
                  wm_lr: float = 3e-4, gamma: float = 0.95, target_eps: float = 0.995,
-                 alpha_init: float = 1.0, target_entropy_weight: float = 0.3):
+                 alpha_init: float = 1.0, target_entropy_weight: float = 0.3,
+                 device: str | torch.device = "cpu"):
         self.config = config
-        self.world_model = make_world_model(config)
+        self.device = torch.device(device)
+        action_spec = action_spec.to(self.device)
+        self.world_model = make_world_model(config).to(self.device)
         self.actor, self.qvalue, self.acting_policy = make_sac_networks(
             config, self.world_model, action_spec)
+        self.actor.to(self.device)
+        self.qvalue.to(self.device)
         if config.action == "discrete":
             self.sac_loss = DiscreteSACLoss(self.actor, self.qvalue, action_space=action_spec,
                                             num_actions=config.action_size,
@@ -153,6 +160,7 @@ class Downstream:
         else:
             self.sac_loss = SACLoss(self.actor, self.qvalue, num_qvalue_nets=2,
                                     alpha_init=alpha_init)
+        self.sac_loss.to(self.device)
         self.sac_loss.make_value_estimator(gamma=gamma)
         self.updater = SoftUpdate(self.sac_loss, eps=target_eps)
         self.wm_loss = WorldModelLoss(self.world_model, losses=["reward", "done", "latent"])
@@ -203,7 +211,10 @@ class Downstream:
 
         def act(td):
             with torch.no_grad(), set_interaction_type(interaction):
-                return self.acting_policy(td)
+                if td.device == self.device:
+                    return self.acting_policy(td)
+                action = self.acting_policy(td.to(self.device))["action"]
+                return td.set("action", action.to(td.device))
 
         return act
 
@@ -242,7 +253,7 @@ def load_downstream(path, action_spec, **kwargs) -> tuple[Downstream, dict]:
     cfg = dict(meta["config"])
     cfg["latent_shape"] = tuple(cfg["latent_shape"])
     downstream = Downstream(DownstreamConfig(**cfg), action_spec, **kwargs)
-    downstream.load_state_dict(state)
+    downstream.load_state_dict({k: v.to(downstream.device) for k, v in state.items()})
     return downstream, meta
 
 
@@ -287,11 +298,11 @@ def policy_outputs(downstream: Downstream, z: torch.Tensor, actions: torch.Tenso
         first[i] = i if i in starts else first[i - 1]
     offsets = torch.arange(-cfg.context + 1, 1)
     index = torch.maximum(torch.arange(t)[:, None] + offsets, first[:, None])
-    td = TensorDict({"context": steps[index], "z": z}, [t])
+    td = TensorDict({"context": steps[index], "z": z}, [t]).to(downstream.device)
     out = downstream.acting_policy.get_dist_params(td)  # distribution parameters only
     if cfg.action == "discrete":
-        return out["logits"].softmax(-1)
-    return torch.tanh(out["loc"])
+        return out["logits"].softmax(-1).cpu()
+    return torch.tanh(out["loc"]).cpu()
 
 
 def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) -> dict:
@@ -482,7 +493,9 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
     checkpoints = _Checkpoints(run_dir)
     fingerprint = {k: v for k, v in asdict(settings).items() if k != "target_ds"}
     capacity = min(settings.buffer_size, settings.total_frames)
-    rb = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=settings.batch_size)
+    device = downstream.device
+    rb = ReplayBuffer(storage=LazyTensorStorage(capacity, device=device),
+                      batch_size=settings.batch_size)
     record = {"frames": 0, "updates": 0, "curve": [], "frames_to_target": None,
               "curve_routes": list(settings.curve_routes), "demo_frames": 0,
               "collect_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "demo_s": 0.0}
@@ -516,7 +529,7 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
             checkpoints.save_demos(demos)
             record["demo_s"] = time.perf_counter() - t0
             record["demo_frames"] = int(demos.shape[0])
-        demo_rb = ReplayBuffer(storage=LazyTensorStorage(demos.shape[0]))
+        demo_rb = ReplayBuffer(storage=LazyTensorStorage(demos.shape[0], device=device))
         demo_rb.extend(demos)
     n_demo = int(round(settings.demo_ratio * settings.batch_size)) if demo_rb else 0
 
@@ -534,6 +547,7 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
     collector = Collector(
         env_factory() if direct else env_factory,
         downstream.acting_policy,
+        policy_device=device,
         frames_per_batch=settings.frames_per_batch,
         total_frames=remaining,
         init_random_frames=max(0, settings.init_random_frames - record["frames"]),

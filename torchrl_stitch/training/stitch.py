@@ -58,6 +58,7 @@ def stitch_case(
     n_pairs: int | None = CLOSED_FORM_PAIRS,
     seed: int = 0,
     downstream_parameters: int | None = None,
+    device: str | torch.device = "cpu",
 ) -> dict:
     """Fit a ``kind`` stitcher for ``case`` on ``n_pairs`` training pairs (``None``: all);
     write ``stitcher.*``, ``metrics.json`` and ``comparison.png`` to ``run_dir``; return the
@@ -67,6 +68,8 @@ def stitch_case(
     run_dir = Path(run_dir)
     source, src_meta = load_perception(source_checkpoint)
     target, tgt_meta = load_perception(target_checkpoint)
+    source.to(device)  # encoding on the device; the closed forms fit in float64 on the CPU
+    target.to(device)
     for meta, name in ((src_meta, case.source), (tgt_meta, case.target)):
         if meta["name"] != name:
             raise ValueError(f"{case.name} needs {name}, but the checkpoint holds "

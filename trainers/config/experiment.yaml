@@ -17,6 +17,7 @@ ridge: 0.0           # ridge term of linear / spatial_linear stitchers
 seed: 0              # env seed of every downstream run, and the stitchers' pair sampling
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
+device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)
 collector:
   backend: process   # direct | process | ray: the collector of every downstream training run
   workers: 1         # worker processes for process / ray

@@ -11,6 +11,7 @@ blind: true          # also drive each native stack on a constant latent (the pe
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 root: runs           # stages write <root>/{data,perception,sac}, shared with the trainers
 out_dir: ${root}/ladder/${preset.name}_${action}  # ladder.md, results.json and stage logs
+device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)
 collector:
   backend: process   # direct | process | ray: the collector of every downstream training run
   workers: 1         # worker processes for process / ray

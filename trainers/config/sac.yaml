@@ -19,6 +19,8 @@ collector:
   sync: false        # false: the worker collects while the trainer updates (two cores busy)
 record: false        # true: drive record_routes again and write run_dir/drive.gif (top view)
 record_routes: [1000000, 1000001]  # the routes (eval route seeds) a recording drives
+device: cpu          # the networks, losses and replay buffers: cpu | cuda | cuda:N (the envs
+                     # and their tensors stay on the CPU, env.device)
 threads: 1           # torch threads of the trainer and of each collector worker (these small
                      # networks run fastest on one thread; the other core collects)
 data_root: runs/data
