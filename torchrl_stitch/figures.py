@@ -116,3 +116,24 @@ def adaptation_curves(path: str | Path, curves: Mapping[str, Sequence[Mapping]],
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     return save_figure(fig, path, dpi=100)
+
+
+def seed_curves(path: str | Path, curves: Mapping[str, Mapping[int, Sequence[Mapping]]],
+                title: str = "") -> Path:
+    """DS against environment steps of several inputs (one line each: the mean over seeds,
+    shaded between the lowest and highest seed), e.g. the rungs of the perception ladder."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for label, by_seed in curves.items():
+        runs = [c for c in by_seed.values() if c]
+        if not runs:
+            continue
+        frames = [p["frames"] for p in runs[0]]
+        ds = np.array([[p["ds"] for p in c[: len(frames)]] for c in runs])
+        line, = ax.plot(frames, ds.mean(0), "o-", ms=3, label=f"{label} ({len(runs)} seeds)")
+        ax.fill_between(frames, ds.min(0), ds.max(0), color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("DS (curve routes)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path, dpi=100)

@@ -6,9 +6,10 @@ Trains the same downstream (trainer, budget, routes, seeds) on inputs in place o
 latent, truest first: ``privileged`` (the true kinematics of the nearest cars), ``bev_label``
 (the true BEV label pooled to 5x8x8) and ``native`` (m1's latent); drives each native stack on
 a constant latent (the perception-blind control). Every run is a stage of
-:mod:`torchrl_stitch.stages` (cached, resumable). Writes ``ladder.md`` and ``results.json``
-to ``out_dir``: DS / RC mean and std over seeds x routes, a two-level bootstrap 95 % interval,
-and each rung's paired difference to the native rung on the same seeds and routes.
+:mod:`torchrl_stitch.stages` (cached, resumable). Writes ``ladder.md``, ``ladder.png`` (the
+learning curves) and ``results.json`` to ``out_dir``: DS / RC mean and std over seeds x
+routes, a two-level bootstrap 95 % interval, and each rung's paired difference to the native
+rung on the same seeds and routes.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from torchrl_stitch.figures import seed_curves
 from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
 from torchrl_stitch.reporting import markdown_table, write_json
@@ -92,6 +94,19 @@ def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") ->
     return markdown_table(headers, rows), figures
 
 
+def ladder_curves(path: Path, runs: dict[str, dict[int, dict]]) -> Path:
+    """The trained rungs' learning curves (DS on the curve routes, mean and range over seeds)."""
+    return seed_curves(path, {rung: {s: m["learning_curve"] for s, m in by_seed.items()}
+                              for rung, by_seed in runs.items() if rung != "blind"},
+                       f"learning curves, {routes_curve(runs)} routes per evaluation")
+
+
+def routes_curve(runs: dict[str, dict[int, dict]]) -> int:
+    """Routes of each evaluation during training (the same for every rung and seed)."""
+    return next(len(m["curve_routes"]) for by_seed in runs.values() for m in by_seed.values()
+                if m.get("curve_routes"))
+
+
 def _grid(scores: dict) -> list[list[float]]:
     seeds = sorted({s for s, _ in scores})
     routes = sorted({r for _, r in scores})
@@ -132,7 +147,9 @@ def main(cfg: DictConfig) -> None:
     command = "python trainers/ladder.py " + " ".join(
         f"{k}={v}" for k, v in [("preset", cfg.preset.name),
                                 ("seeds", "[" + ",".join(map(str, cfg.seeds)) + "]")])
-    (out / "ladder.md").write_text(f"{header}\n\n{table}\n\nMade by `{command}`.\n")
+    (out / "ladder.md").write_text(f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\n"
+                                   f"Made by `{command}`.\n")
+    ladder_curves(out / "ladder.png", runs)
     write_json(out / "results.json", {
         "rungs": figures, "seeds": list(cfg.seeds), "routes": routes,
         "wall_time_s": time.perf_counter() - start,

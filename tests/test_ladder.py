@@ -1,0 +1,48 @@
+"""The perception ladder's table and figure, from fixed per-route scores."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "trainers"))
+import ladder  # noqa: E402  (trainers/ladder.py)
+
+
+def run(ds: list[float], rc: list[float], minutes: float = 0.0) -> dict:
+    """A downstream run's metrics.json, as much as the ladder reads."""
+    routes = [{"route_seed": 1_000_000 + i, "ds": d, "rc": r}
+              for i, (d, r) in enumerate(zip(ds, rc, strict=True))]
+    curve = [{"frames": 1000 * (i + 1), "ds": d, "rc": d} for i, d in enumerate(ds)]
+    return {"driving": {"routes": routes, "ds": {"mean": sum(ds) / len(ds)}},
+            "training_time_s": 60 * minutes, "learning_curve": curve,
+            "curve_routes": [1_000_000, 1_000_001]}
+
+
+@pytest.fixture()
+def runs():
+    return {"native": {0: run([80, 90, 100], [90, 95, 100], 20),
+                       1: run([70, 90, 80], [80, 90, 85], 22)},
+            "privileged": {0: run([90, 100, 100], [95, 100, 100], 21),
+                           1: run([100, 100, 90], [100, 100, 95], 19)}}
+
+
+def test_table_gives_means_per_seed_and_the_paired_difference_on_the_same_units(runs):
+    table, figures = ladder.ladder_table(runs)
+    native, privileged = figures["native"], figures["privileged"]
+    assert native["ds"]["mean"] == pytest.approx(85.0)  # (80+90+100+70+90+80) / 6
+    assert privileged["ds"]["mean"] == pytest.approx(580 / 6)
+    assert native["ds_by_seed"] == {0: 90.0, 1: 80.0}
+    assert native["rc_mean"] == pytest.approx(540 / 6)
+    # per (seed, route): +10, +10, 0, +30, +10, +10 -> mean 70 / 6
+    assert privileged["paired_to_native"]["mean"] == pytest.approx(70 / 6)
+    diff = privileged["paired_to_native"]
+    assert diff["ci_low"] <= 70 / 6 <= diff["ci_high"]
+    assert native["paired_to_native"] is None
+    assert privileged["training_min"] == [21.0, 19.0]
+    assert "| (a) privileged state" in table and "+11.7 [" in table and "| 22 |" in table
+
+
+def test_learning_curves_figure_is_written(runs, tmp_path):
+    assert ladder.routes_curve(runs) == 2
+    assert ladder.ladder_curves(tmp_path / "ladder.png", runs).stat().st_size > 1000
