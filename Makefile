@@ -24,6 +24,7 @@ setup: $(VENV)/.installed
 
 lint: setup
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 test: lint
 	$(BIN)/pytest

@@ -74,19 +74,38 @@ def main() -> None:
         raw = raw_steps_per_s(raw_id, args.steps)
         bare, _ = ours_steps_per_s(args.steps, render=False, scenario=scenario)
         full, render = ours_steps_per_s(args.steps, render=True, scenario=scenario)
-        pair, pair_render = ours_steps_per_s(args.steps, render=True, scenario=scenario,
-                                             pair_suite="suite2", pair_domain="real")
-        rows.append([
-            scenario, f"{raw:.1f}", f"{bare:.1f}", f"{full:.1f}", f"{100 * (bare / full - 1):.1f}",
-            f"{1000 * render:.2f}", f"{pair:.1f}", f"{100 * (bare / pair - 1):.1f}",
-            f"{1000 * pair_render:.2f}",
-        ])
-    print(markdown_table(
-        ["scenario", f"raw highway-env ({'/'.join(['merge-v0', 'highway-fast-v0'])}) steps/s",
-         "our simulator, no sensors", "suite1 + labels", "overhead %", "render ms",
-         "paired suite1 + suite2/real", "overhead %", "render ms"],
-        rows,
-    ))
+        pair, pair_render = ours_steps_per_s(
+            args.steps, render=True, scenario=scenario, pair_suite="suite2", pair_domain="real"
+        )
+        rows.append(
+            [
+                scenario,
+                f"{raw:.1f}",
+                f"{bare:.1f}",
+                f"{full:.1f}",
+                f"{100 * (bare / full - 1):.1f}",
+                f"{1000 * render:.2f}",
+                f"{pair:.1f}",
+                f"{100 * (bare / pair - 1):.1f}",
+                f"{1000 * pair_render:.2f}",
+            ]
+        )
+    print(
+        markdown_table(
+            [
+                "scenario",
+                f"raw highway-env ({'/'.join(['merge-v0', 'highway-fast-v0'])}) steps/s",
+                "our simulator, no sensors",
+                "suite1 + labels",
+                "overhead %",
+                "render ms",
+                "paired suite1 + suite2/real",
+                "overhead %",
+                "render ms",
+            ],
+            rows,
+        )
+    )
     print("\n(discrete actions: one env step is 1 s of driving; single process, 1 torch thread)")
 
 

@@ -41,24 +41,44 @@ def measure(name: str, td) -> list:
 
     def step():
         z, kl = model.encoder.encode(*inputs)
-        loss = task_loss(model.decoder, z, td["labels"], spec.supervision, None,
-                         spec.config.bev_extent_m) + kl.mean()
+        loss = (
+            task_loss(
+                model.decoder, z, td["labels"], spec.supervision, None, spec.config.bev_extent_m
+            )
+            + kl.mean()
+        )
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
 
     train = timed(step, 5)
-    return [name, f"{spec.representation}/{spec.modality}/{spec.suite}", f"{1000 * one:.2f}",
-            f"{1000 * batch / 64:.3f}", f"{64 / train:.0f}"]
+    return [
+        name,
+        f"{spec.representation}/{spec.modality}/{spec.suite}",
+        f"{1000 * one:.2f}",
+        f"{1000 * batch / 64:.3f}",
+        f"{64 / train:.0f}",
+    ]
 
 
 def main() -> None:
-    readings = {s: make_env(suite=s, seed=0).rollout(64, break_when_any_done=False)
-                for s in ("suite1", "suite2")}
-    rows = [measure(name, readings[MODELS[name].suite]) for name in ("m1", "m4", "m5", "m6",
-                                                                       "m7")]
-    print(markdown_table(["model", "architecture", "encoder ms/frame (batch 1)",
-                          "encoder ms/frame (batch 64)", "train samples/s (batch 64)"], rows))
+    readings = {
+        s: make_env(suite=s, seed=0).rollout(64, break_when_any_done=False)
+        for s in ("suite1", "suite2")
+    }
+    rows = [measure(name, readings[MODELS[name].suite]) for name in ("m1", "m4", "m5", "m6", "m7")]
+    print(
+        markdown_table(
+            [
+                "model",
+                "architecture",
+                "encoder ms/frame (batch 1)",
+                "encoder ms/frame (batch 64)",
+                "train samples/s (batch 64)",
+            ],
+            rows,
+        )
+    )
     print(f"\n(torch {torch.__version__}, {torch.get_num_threads()} threads)")
 
 

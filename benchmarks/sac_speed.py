@@ -41,16 +41,23 @@ from torchrl_stitch.training.sac import (
     train_downstream,
 )
 
-FULL = OmegaConf.load(os.path.join(os.path.dirname(__file__), "..", "trainers", "config",
-                                   "preset", "full.yaml")).sac
+FULL = OmegaConf.load(
+    os.path.join(os.path.dirname(__file__), "..", "trainers", "config", "preset", "full.yaml")
+).sac
 
 
 class PlainUpdate:
     """One world-model step and one discrete-SAC step, as :meth:`Downstream.update`, on plain
     tensors. It holds its own copies of ``downstream``'s modules and weights."""
 
-    def __init__(self, downstream: Downstream, lr: float, gamma: float = 0.95,
-                 tau: float = 0.005, target_entropy_weight: float = 0.3):
+    def __init__(
+        self,
+        downstream: Downstream,
+        lr: float,
+        gamma: float = 0.95,
+        tau: float = 0.005,
+        target_entropy_weight: float = 0.3,
+    ):
         wm = downstream.world_model
         self.transformer = copy.deepcopy(wm.encoder.module)
         self.dynamics = copy.deepcopy(wm.dynamics.module)
@@ -65,10 +72,16 @@ class PlainUpdate:
         self.gamma, self.tau = gamma, tau
         n = downstream.config.action_size
         self.target_entropy = -math.log(1.0 / n) * target_entropy_weight
-        wm_params = [p for m in (self.transformer, self.dynamics, self.reward_head,
-                                 self.done_head) for p in m.parameters()]
-        sac_params = [*self.actor.parameters(), *(p for c in self.critics
-                                                  for p in c.parameters()), self.log_alpha]
+        wm_params = [
+            p
+            for m in (self.transformer, self.dynamics, self.reward_head, self.done_head)
+            for p in m.parameters()
+        ]
+        sac_params = [
+            *self.actor.parameters(),
+            *(p for c in self.critics for p in c.parameters()),
+            self.log_alpha,
+        ]
         self.optim_wm = torch.optim.Adam(wm_params, lr=lr, foreach=True)
         self.optim_sac = torch.optim.Adam(sac_params, lr=lr, foreach=True)
         self.latent_dims = len(downstream.config.latent_shape)
@@ -77,9 +90,11 @@ class PlainUpdate:
         # world model: next latent, reward and done from (summary, action)
         summary = self.transformer(b["context"])
         hidden, pred_z = self.dynamics(summary, b["action"])
-        loss_wm = (F.mse_loss(pred_z, b["next_z"]) + F.mse_loss(self.reward_head(hidden),
-                                                                 b["reward"])
-                   + F.mse_loss(self.done_head(hidden), b["done"].float()))
+        loss_wm = (
+            F.mse_loss(pred_z, b["next_z"])
+            + F.mse_loss(self.reward_head(hidden), b["reward"])
+            + F.mse_loss(self.done_head(hidden), b["done"].float())
+        )
         self.optim_wm.zero_grad(set_to_none=True)
         loss_wm.backward()
         self.optim_wm.step()
@@ -95,8 +110,9 @@ class PlainUpdate:
             next_v = (next_logp.exp() * (next_q - alpha * next_logp)).sum(-1, keepdim=True)
             target = b["reward"] + self.gamma * (1.0 - b["terminated"].float()) * next_v
         action = b["action"].float()
-        loss_q = sum(F.smooth_l1_loss((c(s) * action).sum(-1, keepdim=True), target)
-                     for c in self.critics)
+        loss_q = sum(
+            F.smooth_l1_loss((c(s) * action).sum(-1, keepdim=True), target) for c in self.critics
+        )
         logp = self.actor(s).log_softmax(-1)
         with torch.no_grad():
             min_q = torch.minimum(*(c(s) for c in self.critics))
@@ -112,10 +128,16 @@ class PlainUpdate:
 
 
 def as_plain(batch) -> dict:
-    return {"context": batch["context"], "z": batch["z"], "action": batch["action"],
-            "next_context": batch["next", "context"], "next_z": batch["next", "z"],
-            "reward": batch["next", "reward"], "done": batch["next", "done"],
-            "terminated": batch["next", "terminated"]}
+    return {
+        "context": batch["context"],
+        "z": batch["z"],
+        "action": batch["action"],
+        "next_context": batch["next", "context"],
+        "next_z": batch["next", "z"],
+        "reward": batch["next", "reward"],
+        "done": batch["next", "done"],
+        "terminated": batch["next", "terminated"],
+    }
 
 
 def timings(fns: dict, n: int, rounds: int = 5) -> dict:
@@ -145,48 +167,82 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--updates", type=int, default=20, help="updates per timing round")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--train-frames", type=int, default=1500,
-                        help="steps of the training loop to time (0: skip)")
+    parser.add_argument(
+        "--train-frames",
+        type=int,
+        default=1500,
+        help="steps of the training loop to time (0: skip)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
     factory = partial(make_driving_env, args.encoder, None, FULL.context)
     env = factory()
-    config = DownstreamConfig(latent_shape=tuple(env.observation_spec["z"].shape),
-                              action="discrete", context=FULL.context, d_model=args.d_model,
-                              layers=args.layers, hidden=args.hidden)
+    config = DownstreamConfig(
+        latent_shape=tuple(env.observation_spec["z"].shape),
+        action="discrete",
+        context=FULL.context,
+        d_model=args.d_model,
+        layers=args.layers,
+        hidden=args.hidden,
+    )
     torch.manual_seed(0)
     downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.lr)
     batch = env.rollout(args.batch, downstream.policy(False), break_when_any_done=False)
     batch = batch.select(*TRANSITION_KEYS)
     plain = PlainUpdate(downstream, lr=FULL.lr)
     rows = []
-    t = timings({"torchrl": lambda: downstream.update(batch),
-                 "plain": lambda: plain(as_plain(batch))}, args.updates)
+    t = timings(
+        {"torchrl": lambda: downstream.update(batch), "plain": lambda: plain(as_plain(batch))},
+        args.updates,
+    )
     for name, label in (("torchrl", "TorchRL losses"), ("plain", "plain PyTorch")):
-        rows.append([f"update, {label} (batch {args.batch})",
-                     f"{1 / t[name]['wall']:.1f} updates/s",
-                     f"{1000 * t[name]['wall']:.1f} ms wall, {1000 * t[name]['cpu']:.1f} ms CPU"])
-    rows.append(["TorchRL / plain", "", f"{t['torchrl']['wall'] / t['plain']['wall']:.2f}x wall, "
-                 f"{t['torchrl']['cpu'] / t['plain']['cpu']:.2f}x CPU"])
+        rows.append(
+            [
+                f"update, {label} (batch {args.batch})",
+                f"{1 / t[name]['wall']:.1f} updates/s",
+                f"{1000 * t[name]['wall']:.1f} ms wall, {1000 * t[name]['cpu']:.1f} ms CPU",
+            ]
+        )
+    rows.append(
+        [
+            "TorchRL / plain",
+            "",
+            f"{t['torchrl']['wall'] / t['plain']['wall']:.2f}x wall, "
+            f"{t['torchrl']['cpu'] / t['plain']['cpu']:.2f}x CPU",
+        ]
+    )
     if args.train_frames > 0:
         settings = TrainSettings(
-            total_frames=args.train_frames, frames_per_batch=FULL.frames_per_batch,
-            init_random_frames=FULL.frames_per_batch, batch_size=args.batch,
-            updates_per_frame=1.0, eval_every_frames=10**9, eval_routes=1,
-            checkpoint_every_frames=10**9, collector_backend="process", num_workers=1,
-            collector_sync=False)
+            total_frames=args.train_frames,
+            frames_per_batch=FULL.frames_per_batch,
+            init_random_frames=FULL.frames_per_batch,
+            batch_size=args.batch,
+            updates_per_frame=1.0,
+            eval_every_frames=10**9,
+            eval_routes=1,
+            checkpoint_every_frames=10**9,
+            collector_backend="process",
+            num_workers=1,
+            collector_sync=False,
+        )
         with tempfile.TemporaryDirectory() as run_dir:
             start = time.perf_counter()
             record = train_downstream(downstream, factory, env, run_dir, settings, {})
             wall = time.perf_counter() - start - record["eval_s"]
-        rows.append([f"training loop, 1 update/step, async collector ({record['frames']} steps)",
-                     f"{record['frames'] / wall:.1f} env steps/s",
-                     f"{record['updates']} updates"])
+        rows.append(
+            [
+                f"training loop, 1 update/step, async collector ({record['frames']} steps)",
+                f"{record['frames'] / wall:.1f} env steps/s",
+                f"{record['updates']} updates",
+            ]
+        )
     print(markdown_table(["what", "speed", ""], rows))
-    print(f"\n(d_model {args.d_model}, {args.layers} layers, hidden {args.hidden}; torch "
-          f"{torch.__version__}, {args.threads} thread(s) per process, "
-          f"{os.cpu_count()} cores)")
+    print(
+        f"\n(d_model {args.d_model}, {args.layers} layers, hidden {args.hidden}; torch "
+        f"{torch.__version__}, {args.threads} thread(s) per process, "
+        f"{os.cpu_count()} cores)"
+    )
 
 
 if __name__ == "__main__":

@@ -52,17 +52,32 @@ def main() -> None:
         return torch.nn.functional.cross_entropy(dec(z), lab)
 
     conv = ConvStitcher(SHAPE, SHAPE, epochs=1, batch_size=16)
-    t_conv = best_of(lambda: conv.fit(z_src, z_tgt, decoder=decoder, labels=labels,
-                                      task_loss=loss, progress=False), repeats=1)
-    print(markdown_table(["fit", f"{args.pairs} pairs, 512 -> 512", "note"], [
-        ["LinearStitcher (torch lstsq, float64)", f"{1000 * t_ours:.1f} ms",
-         f"max rel. diff to numpy {rel:.1e}"],
-        ["numpy.linalg.lstsq + bias column", f"{1000 * t_numpy:.1f} ms", ""],
-        ["sklearn LinearRegression", f"{1000 * t_sklearn:.1f} ms", ""],
-        ["SpatialLinearStitcher (1x1, closed form)", f"{1000 * t_spatial:.1f} ms", ""],
-        ["ConvStitcher, 1 epoch, batch 16, through BEVDecoder", f"{t_conv:.1f} s",
-         f"{(args.pairs + 15) // 16} steps"],
-    ]))
+    t_conv = best_of(
+        lambda: conv.fit(
+            z_src, z_tgt, decoder=decoder, labels=labels, task_loss=loss, progress=False
+        ),
+        repeats=1,
+    )
+    print(
+        markdown_table(
+            ["fit", f"{args.pairs} pairs, 512 -> 512", "note"],
+            [
+                [
+                    "LinearStitcher (torch lstsq, float64)",
+                    f"{1000 * t_ours:.1f} ms",
+                    f"max rel. diff to numpy {rel:.1e}",
+                ],
+                ["numpy.linalg.lstsq + bias column", f"{1000 * t_numpy:.1f} ms", ""],
+                ["sklearn LinearRegression", f"{1000 * t_sklearn:.1f} ms", ""],
+                ["SpatialLinearStitcher (1x1, closed form)", f"{1000 * t_spatial:.1f} ms", ""],
+                [
+                    "ConvStitcher, 1 epoch, batch 16, through BEVDecoder",
+                    f"{t_conv:.1f} s",
+                    f"{(args.pairs + 15) // 16} steps",
+                ],
+            ],
+        )
+    )
 
 
 if __name__ == "__main__":

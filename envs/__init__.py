@@ -9,11 +9,25 @@ from importlib import import_module
 
 _NAMES = {
     ".domains": ("DOMAINS", "Domain", "Palette", "Rendering", "World", "get_domain"),
-    ".driving_env": ("ACTIONS", "EGO_DRIVERS", "INFO_DTYPES", "ROUTE_KEY", "DrivingEnv",
-                     "make_env", "route_state"),
+    ".driving_env": (
+        "ACTIONS",
+        "EGO_DRIVERS",
+        "INFO_DTYPES",
+        "ROUTE_KEY",
+        "DrivingEnv",
+        "make_env",
+        "route_state",
+    ),
     ".raster": ("BEV_CLASSES",),
-    ".scenarios": ("EVAL_ROUTES", "ROUTES", "SCENARIOS", "TRAIN_ROUTE_LIMIT", "Scenario",
-                   "get_scenario", "train_routes"),
+    ".scenarios": (
+        "EVAL_ROUTES",
+        "ROUTES",
+        "SCENARIOS",
+        "TRAIN_ROUTE_LIMIT",
+        "Scenario",
+        "get_scenario",
+        "train_routes",
+    ),
     ".sensors": ("BOX_FIELDS", "LabelConfig"),
     ".suites": ("MODALITIES", "SUITES", "Camera", "Lidar", "Suite", "get_suite"),
 }

@@ -44,8 +44,13 @@ class Driver:
 DRIVERS: dict[str, Driver] = {
     d.name: d
     for d in (
-        Driver("expert", "agent", "expert", False,
-               "IDM/MOBIL on the true state, through the env's actions"),
+        Driver(
+            "expert",
+            "agent",
+            "expert",
+            False,
+            "IDM/MOBIL on the true state, through the env's actions",
+        ),
         Driver("idm", "idm", "idle", False, "highway-env's IDM/MOBIL controller drives the ego"),
         Driver("cruise10", "cruise", "idle", True, "keeps its lane at 10 m/s", 10.0),
         Driver("cruise15", "cruise", "idle", True, "keeps its lane at 15 m/s", 15.0),
@@ -53,10 +58,22 @@ DRIVERS: dict[str, Driver] = {
         Driver("cruise25", "cruise", "idle", True, "keeps its lane at 25 m/s", 25.0),
         Driver("idle", "agent", "idle", True, "always IDLE: keeps its start speed and lane"),
         Driver("random", "agent", "random", True, "uniformly random actions"),
-        Driver("left_fast", "agent", "plan", True, "changes lane left at once, then speeds up",
-               plan=(LANE_LEFT, FASTER, FASTER, IDLE)),
-        Driver("right_fast", "agent", "plan", True, "changes lane right at once, then speeds up",
-               plan=(LANE_RIGHT, FASTER, FASTER, IDLE)),
+        Driver(
+            "left_fast",
+            "agent",
+            "plan",
+            True,
+            "changes lane left at once, then speeds up",
+            plan=(LANE_LEFT, FASTER, FASTER, IDLE),
+        ),
+        Driver(
+            "right_fast",
+            "agent",
+            "plan",
+            True,
+            "changes lane right at once, then speeds up",
+            plan=(LANE_RIGHT, FASTER, FASTER, IDLE),
+        ),
     )
 }
 """The reference drivers, by name."""

@@ -162,8 +162,9 @@ class DrivingEnv(EnvBase):
         self._sim = make_simulator(self.scenario, self.domain.world, action, render=render)
         self._road_raster: RoadRaster | None = None
         self._view_rng = np.random.default_rng(0)
-        views = {"a": View(get_suite(suite), modality, self.domain.rendering, label_cfg,
-                           self._view_rng)}
+        views = {
+            "a": View(get_suite(suite), modality, self.domain.rendering, label_cfg, self._view_rng)
+        }
         self.paired = pair_suite is not None or pair_domain is not None
         if self.paired:
             views["b"] = View(
@@ -192,7 +193,8 @@ class DrivingEnv(EnvBase):
             obs["privileged"] = privileged_spec()
         obs["info"] = Composite(
             {
-                k: Categorical(2, shape=(), dtype=dt) if dt == torch.bool
+                k: Categorical(2, shape=(), dtype=dt)
+                if dt == torch.bool
                 else Unbounded(shape=(), dtype=dt)
                 for k, dt in INFO_DTYPES.items()
             }
@@ -203,7 +205,8 @@ class DrivingEnv(EnvBase):
         else:
             self.action_spec = Bounded(-1.0, 1.0, shape=(2,), device=self.device)
         self.state_spec = Composite(
-            info=Composite(route_seed=Unbounded(shape=(), dtype=torch.int64)), device=self.device)
+            info=Composite(route_seed=Unbounded(shape=(), dtype=torch.int64)), device=self.device
+        )
         self.reward_spec = Unbounded(shape=(1,), device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool),
@@ -228,8 +231,9 @@ class DrivingEnv(EnvBase):
             return seed
         return int(self._rng.integers(TRAIN_ROUTE_LIMIT))
 
-    def _reset(self, tensordict: TensorDictBase | None = None, set_state: bool = False,
-               **kwargs) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase | None = None, set_state: bool = False, **kwargs
+    ) -> TensorDictBase:
         if set_state and tensordict is not None and ROUTE_KEY in tensordict.keys(True):
             route_seed = int(tensordict[ROUTE_KEY])
         else:
@@ -284,8 +288,14 @@ class DrivingEnv(EnvBase):
             return
         sim, old = self._sim, self._sim.vehicle
         if self.ego_driver == "idm":
-            new = IDMVehicle(old.road, old.position, old.heading, old.speed,
-                             target_lane_index=old.lane_index, route=getattr(old, "route", None))
+            new = IDMVehicle(
+                old.road,
+                old.position,
+                old.heading,
+                old.speed,
+                target_lane_index=old.lane_index,
+                route=getattr(old, "route", None),
+            )
             for name, value in EXPERT_IDM.items():
                 setattr(new, name, value)
             if self.expert_noise > 0:
@@ -294,8 +304,9 @@ class DrivingEnv(EnvBase):
                 new.TIME_WANTED *= rng.uniform(1.0 - 0.4 * noise, 1.0 + noise)
                 new.POLITENESS = rng.uniform(0.0, noise)
         else:
-            new = CruiseVehicle(old.road, old.position, old.heading, old.speed,
-                                target_speed=self.cruise_speed)
+            new = CruiseVehicle(
+                old.road, old.position, old.heading, old.speed, target_speed=self.cruise_speed
+            )
         sim.road.vehicles[sim.road.vehicles.index(old)] = new
         sim.vehicle = new
         sim.controlled_vehicles = [new]
@@ -370,5 +381,12 @@ def make_env(
     ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``render``, ``ego``,
     ``cruise_speed``, ``expert_noise``).
     """
-    return DrivingEnv(scenario=scenario, suite=suite, modality=modality, domain=domain, seed=seed,
-                      device=device, **kwargs)
+    return DrivingEnv(
+        scenario=scenario,
+        suite=suite,
+        modality=modality,
+        domain=domain,
+        seed=seed,
+        device=device,
+        **kwargs,
+    )

@@ -82,14 +82,18 @@ class ExpertParams:
         )
 
 
-def idm_acceleration(speed: float, desired_speed: float, front: tuple[float, float] | None,
-                     p: ExpertParams) -> float:
+def idm_acceleration(
+    speed: float, desired_speed: float, front: tuple[float, float] | None, p: ExpertParams
+) -> float:
     """IDM acceleration at ``speed`` behind ``front`` = (distance, speed), or on a free road."""
     acc = p.acc_max * (1.0 - (max(speed, 0.0) / max(desired_speed, 1e-3)) ** p.delta)
     if front is not None:
         distance, front_speed = front
-        gap = p.min_gap_m + speed * p.time_gap_s + speed * (speed - front_speed) / (
-            2.0 * np.sqrt(p.acc_max * p.dec_comfort))
+        gap = (
+            p.min_gap_m
+            + speed * p.time_gap_s
+            + speed * (speed - front_speed) / (2.0 * np.sqrt(p.acc_max * p.dec_comfort))
+        )
         acc -= p.acc_max * (max(gap, 0.0) / max(distance, 1e-3)) ** 2
     return float(acc)
 
@@ -110,8 +114,7 @@ def _lane_neighbours(ego: np.ndarray, cars: np.ndarray, offset: int):
     return front, rear
 
 
-def expert_decision(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams
-                    ) -> tuple[int, float]:
+def expert_decision(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams) -> tuple[int, float]:
     """MOBIL's lane (offset -1, 0 or +1) and IDM's acceleration in it, from the true state."""
     cars = vehicles[vehicles[:, V["present"]] > 0.5]
     speed = float(ego[E["speed"]])
@@ -136,8 +139,12 @@ def expert_decision(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams
         follower_gain = 0.0
         if new_rear is not None:  # the new follower, behind the ego: free term ~ 0
             distance, rear_speed = new_rear
-            follower_acc = idm_acceleration(rear_speed, rear_speed, (distance, speed),
-                                            replace(p, time_gap_s=p.others_time_gap_s))
+            follower_acc = idm_acceleration(
+                rear_speed,
+                rear_speed,
+                (distance, speed),
+                replace(p, time_gap_s=p.others_time_gap_s),
+            )
             if follower_acc < -p.max_braking_imposed:
                 continue
             follower_gain = follower_acc
@@ -157,8 +164,7 @@ def discrete_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParam
     if lane != 0 and ego[E["target_lane"]] == ego[E["lane"]]:
         return LANE_LEFT if lane < 0 else LANE_RIGHT
     speed, target = float(ego[E["speed"]]), float(ego[E["target_speed"]])
-    wanted = float(np.clip(speed + acc * p.speed_horizon_s, TARGET_SPEEDS[0],
-                           TARGET_SPEEDS[-1]))
+    wanted = float(np.clip(speed + acc * p.speed_horizon_s, TARGET_SPEEDS[0], TARGET_SPEEDS[-1]))
     index = int(np.clip(np.round((speed - TARGET_SPEEDS[0]) / 5.0), 0, len(TARGET_SPEEDS) - 1))
     options = {
         IDLE: target,
@@ -172,8 +178,7 @@ KP_LATERAL, KP_HEADING, HALF_LENGTH_M = 1 / 0.6, 1 / 0.2, 2.5
 """highway-env's ``ControlledVehicle`` steering gains and half car length."""
 
 
-def continuous_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams
-                             ) -> np.ndarray:
+def continuous_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams) -> np.ndarray:
     """(acceleration, steering) in [-1, 1]^2: IDM's acceleration, and highway-env's steering
     cascade towards the centre of MOBIL's lane."""
     lane, acc = expert_decision(ego, vehicles, p)
@@ -185,10 +190,13 @@ def continuous_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertPar
     slip = np.arcsin(np.clip(HALF_LENGTH_M / speed * yaw_rate, -1.0, 1.0))
     steering = np.arctan(2 * np.tan(slip))
     low, high = ACCELERATION_RANGE
-    return np.array([
-        np.clip(2.0 * (acc - low) / (high - low) - 1.0, -1.0, 1.0),
-        np.clip(steering / STEERING_RANGE_RAD, -1.0, 1.0),
-    ], dtype=np.float32)
+    return np.array(
+        [
+            np.clip(2.0 * (acc - low) / (high - low) - 1.0, -1.0, 1.0),
+            np.clip(steering / STEERING_RANGE_RAD, -1.0, 1.0),
+        ],
+        dtype=np.float32,
+    )
 
 
 class ExpertPolicy:
@@ -226,19 +234,29 @@ class ExpertPolicy:
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         if ("privileged", "ego") not in tensordict.keys(True):
-            raise KeyError("ExpertPolicy reads ('privileged', 'ego'/'vehicles'): make the env "
-                           "with privileged=True")
+            raise KeyError(
+                "ExpertPolicy reads ('privileged', 'ego'/'vehicles'): make the env "
+                "with privileged=True"
+            )
         ego = tensordict["privileged", "ego"].reshape(-1, len(EGO_FEATURES)).cpu().numpy()
         vehicles = tensordict["privileged", "vehicles"]
         vehicles = vehicles.reshape(-1, *vehicles.shape[-2:]).cpu().numpy()
         routes = tensordict["info", "route_seed"].reshape(-1).tolist()
         if self.action == "discrete":
-            index = [discrete_expert_action(e, v, self._params(r))
-                     for e, v, r in zip(ego, vehicles, routes, strict=True)]
+            index = [
+                discrete_expert_action(e, v, self._params(r))
+                for e, v, r in zip(ego, vehicles, routes, strict=True)
+            ]
             out = torch.nn.functional.one_hot(torch.tensor(index), 5).bool()
         else:
-            out = torch.from_numpy(np.stack([
-                continuous_expert_action(e, v, self._params(r))
-                for e, v, r in zip(ego, vehicles, routes, strict=True)]))
-        return tensordict.set("action", out.reshape(*tensordict.shape, -1)
-                              .to(tensordict["privileged", "ego"].device))
+            out = torch.from_numpy(
+                np.stack(
+                    [
+                        continuous_expert_action(e, v, self._params(r))
+                        for e, v, r in zip(ego, vehicles, routes, strict=True)
+                    ]
+                )
+            )
+        return tensordict.set(
+            "action", out.reshape(*tensordict.shape, -1).to(tensordict["privileged", "ego"].device)
+        )

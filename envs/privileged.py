@@ -16,8 +16,16 @@ import numpy as np
 import torch
 from torchrl.data import Composite, Unbounded
 
-EGO_FEATURES = ("speed", "target_speed", "lane", "target_lane", "lateral_m", "heading",
-                "lanes_left", "lanes_right")
+EGO_FEATURES = (
+    "speed",
+    "target_speed",
+    "lane",
+    "target_lane",
+    "lateral_m",
+    "heading",
+    "lanes_left",
+    "lanes_right",
+)
 """Columns of ``("privileged", "ego")``: speed and the speed its controller tracks (m/s), the
 main-road lane it is in (0 the leftmost) and the lane its controller steers to (the same
 under continuous control), its offset from its lane's centre (m, positive to the right) and
@@ -51,16 +59,19 @@ def privileged_state(sim, lanes_count: int) -> dict[str, torch.Tensor]:
     x, y = ego.position
     lane = int(np.clip(np.round(y / LANE_WIDTH_M), 0, lanes_count - 1))
     target = getattr(ego, "target_lane_index", None)
-    ego_row = np.array([
-        ego.speed,
-        getattr(ego, "target_speed", ego.speed),
-        lane,
-        lane if target is None else min(int(target[2]), lanes_count - 1),
-        y - lane * LANE_WIDTH_M,
-        (ego.heading + np.pi) % (2 * np.pi) - np.pi,
-        lane,
-        lanes_count - 1 - lane,
-    ], dtype=np.float32)
+    ego_row = np.array(
+        [
+            ego.speed,
+            getattr(ego, "target_speed", ego.speed),
+            lane,
+            lane if target is None else min(int(target[2]), lanes_count - 1),
+            y - lane * LANE_WIDTH_M,
+            (ego.heading + np.pi) % (2 * np.pi) - np.pi,
+            lane,
+            lanes_count - 1 - lane,
+        ],
+        dtype=np.float32,
+    )
     rows = np.zeros((NEIGHBOURS, len(VEHICLE_FEATURES)), dtype=np.float32)
     others = [v for v in sim.road.vehicles if v is not ego]
     if others:

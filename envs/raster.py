@@ -151,8 +151,13 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
     hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
     local = np.stack(
-        [np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1), np.stack([hl, hw], -1),
-         np.stack([-hl, hw], -1)], 1
+        [
+            np.stack([-hl, -hw], -1),
+            np.stack([hl, -hw], -1),
+            np.stack([hl, hw], -1),
+            np.stack([-hl, hw], -1),
+        ],
+        1,
     )
     world_x = local[..., 0] * c[:, None] - local[..., 1] * s[:, None]
     world_y = local[..., 0] * s[:, None] + local[..., 1] * c[:, None]

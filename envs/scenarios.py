@@ -159,8 +159,9 @@ class _RouteTraffic:
 
     def _new_car(self, lane, x: float, speed: float, kind: type = IDMVehicle) -> IDMVehicle:
         cfg = self.config
-        car = kind(self.road, lane.position(x, 0.0), lane.heading_at(x), speed=speed,
-                   target_speed=speed)
+        car = kind(
+            self.road, lane.position(x, 0.0), lane.heading_at(x), speed=speed, target_speed=speed
+        )
         car.randomize_behavior()
         car.TIME_WANTED = cfg["time_wanted_s"]
         car.POLITENESS = cfg["politeness"]
@@ -181,7 +182,9 @@ class _RouteTraffic:
         ego_x = cfg["ego_start_m"]
         ego_lane = lanes[ego_lane_id]
         ego = self.action_type.vehicle_class(
-            self.road, ego_lane.position(ego_x, 0.0), ego_lane.heading_at(ego_x),
+            self.road,
+            ego_lane.position(ego_x, 0.0),
+            ego_lane.heading_at(ego_x),
             speed=float(rng.choice(cfg["ego_speeds"])),
         )
         self.road.vehicles.append(ego)
@@ -291,8 +294,9 @@ def make_simulator(scenario: Scenario, world: World, action: str, render: bool =
     config = _route_config(scenario, world, action)
     mode = "rgb_array" if render else None
     if render:  # a view wide enough to see the merge ahead, the ego a third from the left
-        config.update(screen_width=900, screen_height=220, scaling=4.0,
-                      centering_position=[0.3, 0.5])
+        config.update(
+            screen_width=900, screen_height=220, scaling=4.0, centering_position=[0.3, 0.5]
+        )
     if scenario.name == "merge":
         before, converge, parallel, after = world.merge_lengths
         config.update(

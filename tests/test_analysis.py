@@ -61,8 +61,9 @@ def test_cka_gram_and_feature_paths_agree():
     x = _gaussian(20, 30)
     y = x @ _gaussian(30, 40, 2)
     small = linear_cka(x[:, :3], y[:, :3])
-    wide = linear_cka(np.hstack([x[:, :3], np.zeros((20, 30))]),
-                      np.hstack([y[:, :3], np.zeros((20, 30))]))
+    wide = linear_cka(
+        np.hstack([x[:, :3], np.zeros((20, 30))]), np.hstack([y[:, :3], np.zeros((20, 30))])
+    )
     assert small == pytest.approx(wide, abs=1e-9)
 
 
@@ -116,8 +117,13 @@ def test_feature_maps_errors():
 
 def test_cka_heatmap_png(tmp_path):
     names = ["a", "b"]
-    path = cka_heatmap(tmp_path / "sub" / "cka.png", names, ["c", "d", "e"],
-                       np.array([[1.0, 0.5, 0.2], [0.4, 0.9, 0.1]]), title="t")
+    path = cka_heatmap(
+        tmp_path / "sub" / "cka.png",
+        names,
+        ["c", "d", "e"],
+        np.array([[1.0, 0.5, 0.2], [0.4, 0.9, 0.1]]),
+        title="t",
+    )
     assert path.exists() and path.stat().st_size > 0
     with pytest.raises(ValueError, match="does not match the names"):
         cka_heatmap(tmp_path / "bad.png", names, names, np.zeros((3, 2)))

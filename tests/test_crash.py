@@ -11,7 +11,7 @@ import torch
 
 from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
 
-RUN = r'''
+RUN = r"""
 import json, os, signal, sys
 import torch
 import torchrl_stitch.training.sac as sac
@@ -63,19 +63,29 @@ record = sac.train_downstream(downstream, factory, eval_env, run_dir, settings,
 print(json.dumps({"frames": record["frames"], "updates": record["updates"],
                   "curve": [p["frames"] for p in record["curve"]],
                   "hash": sac.parameter_hash(downstream)}))
-'''
+"""
 
 
 def run(tmp_path, where, nth):
     script = tmp_path / "run.py"
     script.write_text(RUN)
-    return subprocess.run([sys.executable, str(script), str(tmp_path / "run"), where, str(nth)],
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "run"), where, str(nth)],
+        capture_output=True,
+        text=True,
+    )
 
 
 def test_sigkill_anywhere_then_resume_finishes_consistently(tmp_path):
-    kills = [("demos", 1), ("update", 6), ("buffer", 1), ("state", 1), ("weights", 1),
-             ("cleanup", 1), ("evaluate", 1)]
+    kills = [
+        ("demos", 1),
+        ("update", 6),
+        ("buffer", 1),
+        ("state", 1),
+        ("weights", 1),
+        ("cleanup", 1),
+        ("evaluate", 1),
+    ]
     for where, nth in kills:
         proc = run(tmp_path, where, nth)
         assert proc.returncode == -9, (where, proc.stderr[-2000:])  # killed, not failed

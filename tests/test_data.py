@@ -79,8 +79,14 @@ def test_resume_after_a_kill_equals_an_uninterrupted_run(tmp_path):
 def test_complete_dataset_is_not_recollected(tmp_path):
     collect(tmp_path, ENV, policy(), steps=10, seed=0, description=DESCRIPTION)
     stamp = (tmp_path / "manifest.json").stat().st_mtime_ns
-    collect(tmp_path, lambda: pytest.fail("no env needed"), None, steps=10, seed=0,
-            description=DESCRIPTION)
+    collect(
+        tmp_path,
+        lambda: pytest.fail("no env needed"),
+        None,
+        steps=10,
+        seed=0,
+        description=DESCRIPTION,
+    )
     assert (tmp_path / "manifest.json").stat().st_mtime_ns == stamp
 
 

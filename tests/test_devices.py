@@ -29,10 +29,23 @@ def test_a_missing_gpu_is_refused_with_the_way_out():
 @pytest.mark.skipif(not NO_GPU, reason="a GPU is visible: device=cuda is accepted")
 @pytest.mark.parametrize("script", ["perception.py", "stitch.py", "sac.py"])
 def test_every_trainer_takes_device(script, tmp_path):
-    roots = {"perception.py": ["run_dir"], "stitch.py": ["perception_root", "run_dir"],
-             "sac.py": ["perception_root", "stitch_root", "sac_root"]}[script]
+    roots = {
+        "perception.py": ["run_dir"],
+        "stitch.py": ["perception_root", "run_dir"],
+        "sac.py": ["perception_root", "stitch_root", "sac_root"],
+    }[script]
     roots = [f"data_root={tmp_path}/data", *(f"{r}={tmp_path}/{r}" for r in roots)]
-    proc = subprocess.run([sys.executable, str(ROOT / "trainers" / script), "preset=tiny",
-                           "device=cuda", "logger.backend=none", *roots],
-                          capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "trainers" / script),
+            "preset=tiny",
+            "device=cuda",
+            "logger.backend=none",
+            *roots,
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert proc.returncode != 0 and "device=cuda but this torch" in proc.stderr

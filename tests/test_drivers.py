@@ -16,8 +16,7 @@ def test_expert_completes_a_route_a_fast_blind_driver_crashes():
 
 def test_route_result_matches_the_rollout():
     driver = get_driver("cruise20")
-    env = make_env(ego=driver.ego, cruise_speed=driver.cruise_speed, labels=False,
-                   modality="lidar")
+    env = make_env(ego=driver.ego, cruise_speed=driver.cruise_speed, labels=False, modality="lidar")
     r = drive_route(env, driver_policy(driver, env.action_spec), EVAL_ROUTES[1])
     assert r.route_seed == EVAL_ROUTES[1]
     assert 0.0 < r.completed_m <= r.route_length_m == 300.0

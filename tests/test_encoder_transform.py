@@ -37,8 +37,9 @@ def test_single_env_specs_and_values():
 
 
 def test_del_keys_and_out_key():
-    env = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder(), out_keys=["z"],
-                                                                del_keys=True))
+    env = TransformedEnv(
+        ENV(), EncoderTransform.for_perception(encoder(), out_keys=["z"], del_keys=True)
+    )
     check_env_specs(env)
     td = env.reset()
     assert "z" in td.keys() and "sensors" not in td.keys()
@@ -65,8 +66,9 @@ def test_parallel_env_outside():
 
 
 def test_compose():
-    t = Compose(EncoderTransform.for_perception(encoder()),
-                UnsqueezeTransform(-4, in_keys=["latent"]))
+    t = Compose(
+        EncoderTransform.for_perception(encoder()), UnsqueezeTransform(-4, in_keys=["latent"])
+    )
     env = TransformedEnv(ENV(), t)
     check_env_specs(env)
     assert env.reset()["latent"].shape == (1, *CONFIG.latent_shape)
@@ -89,26 +91,32 @@ def test_no_env_any_batch_shape():
 
 
 def test_paired_sensors_key():
-    env = TransformedEnv(make_env(pair_suite="suite2", labels=False),
-                         EncoderTransform.for_perception(encoder(),
-                                                         sensors_key=("pair", "a", "sensors")))
+    env = TransformedEnv(
+        make_env(pair_suite="suite2", labels=False),
+        EncoderTransform.for_perception(encoder(), sensors_key=("pair", "a", "sensors")),
+    )
     check_env_specs(env)
 
 
 def test_from_checkpoint(tmp_path):
     model = PerceptionModel(CONFIG)
-    save_checkpoint(tmp_path / "model", model.state_dict(),
-                    {"kind": "perception", "config": CONFIG.to_dict()})
+    save_checkpoint(
+        tmp_path / "model", model.state_dict(), {"kind": "perception", "config": CONFIG.to_dict()}
+    )
     t = EncoderTransform.from_checkpoint(tmp_path / "model")
     x = ENV().reset()
-    torch.testing.assert_close(t(x.clone())["latent"],
-                               model.encoder.eval()(x["sensors", "cameras"], x["sensors", "lidar"]))
+    torch.testing.assert_close(
+        t(x.clone())["latent"], model.encoder.eval()(x["sensors", "cameras"], x["sensors", "lidar"])
+    )
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"suite": "suite2"}, r"trained on suite1/fused and expects .* \(suite2's\)"),
-    ({"modality": "camera"}, r"trained on suite1/fused and reads \('sensors', 'lidar'\)"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"suite": "suite2"}, r"trained on suite1/fused and expects .* \(suite2's\)"),
+        ({"modality": "camera"}, r"trained on suite1/fused and reads \('sensors', 'lidar'\)"),
+    ],
+)
 def test_mismatched_env_fails_at_construction(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TransformedEnv(make_env(labels=False, **kwargs), EncoderTransform.for_perception(encoder()))
@@ -134,8 +142,11 @@ class TwoInputs(torch.nn.Module):
 
 @pytest.mark.parametrize("batched", [None, SerialEnv, ParallelEnv])
 def test_any_module_in_keys_order_and_inferred_specs(batched):
-    t = EncoderTransform(TwoInputs(), in_keys=[("sensors", "lidar"), ("sensors", "cameras")],
-                         out_keys=["pooled", "diff"])
+    t = EncoderTransform(
+        TwoInputs(),
+        in_keys=[("sensors", "lidar"), ("sensors", "cameras")],
+        out_keys=["pooled", "diff"],
+    )
     env = TransformedEnv(ENV() if batched is None else batched(2, ENV), t)
     try:
         check_env_specs(env)

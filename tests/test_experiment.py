@@ -15,9 +15,18 @@ TINY = ["preset=tiny", "cases=[case1]", "extra_stitchers=[]", "ridge=1.0", "logg
 
 
 def experiment(root, *overrides):
-    out = subprocess.run([sys.executable, str(ROOT / "trainers" / "experiment.py"), *TINY,
-                          f"root={root}", *overrides], capture_output=True, text=True,
-                         cwd=ROOT)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "trainers" / "experiment.py"),
+            *TINY,
+            f"root={root}",
+            *overrides,
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     report = root / "experiment" / "tiny_discrete"
     return json.loads((report / "results.json").read_text()), report
@@ -33,23 +42,25 @@ def first_run(tmp_path_factory):
 def test_runner_fills_the_three_tables_from_real_runs(first_run):
     root, results, report = first_run
     case = results["cases"]["case1"]
-    assert list(case["driving"]) == ["no shift", NO_ACTION, "retrain", "finetune", "linear",
-                                     "conv"]
+    assert list(case["driving"]) == ["no shift", NO_ACTION, "retrain", "finetune", "linear", "conv"]
     for method, row in case["driving"].items():
         assert row["ds"]["n"] == 2 and 0.0 <= row["ds"]["mean"] <= 100.0, method
         assert row["d_A"] is not None and row["d_A"] >= 0.0, method
     assert case["driving"]["no shift"]["d_A"] == 0.0
     # the rows are the stages' own measurements
-    evals = json.loads((root / "sac" / "m1_tiny_eval_stitched_m2_conv_s0" / "metrics.json")
-                       .read_text())
+    evals = json.loads(
+        (root / "sac" / "m1_tiny_eval_stitched_m2_conv_s0" / "metrics.json").read_text()
+    )
     assert case["driving"]["conv"]["ds"] == evals["driving"]["ds"]
 
     efficiency = case["efficiency"]
     assert efficiency["retrain"]["parameters_pct_of_downstream"] == 100.0
     assert efficiency["retrain"]["interaction_steps"] == 60
     assert efficiency["finetune"]["interaction_steps"] == 60
-    assert efficiency["retrain"]["runtime_s"] > 0 and efficiency["retrain"][
-        "runtime_s_pct_of_retrain"] == 100.0
+    assert (
+        efficiency["retrain"]["runtime_s"] > 0
+        and efficiency["retrain"]["runtime_s_pct_of_retrain"] == 100.0
+    )
     for kind in ("linear", "conv"):
         assert efficiency[kind]["interaction_steps"] == 0
         assert 0 < efficiency[kind]["parameters_trained"]
@@ -85,21 +96,41 @@ def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
 
 
 def test_bad_case_is_named(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "trainers" / "experiment.py"),
-                          "cases=[case9]", f"root={tmp_path}"], capture_output=True, text=True,
-                         cwd=ROOT)
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "trainers" / "experiment.py"),
+            "cases=[case9]",
+            f"root={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert out.returncode != 0
     assert "unknown case 'case9'" in out.stderr
 
 
 def test_alignment_only_case_reports_stitchers_that_do_not_apply():
-    fit = {"decoder_metric": "map50", "alignment_table": {
-        "source_native": 0.05, "target_native": 0.5, "direct": 0.0, "stitched": 0.3},
-        "alignment": {"cka_source_target": 0.8, "cka_stitched": 0.9}}
-    results = build_results({"stitch/case7/conv": fit}, driven=[], aligned=["case7"],
-                            stitchers={"case7": ["conv"]},
-                            not_applicable={"case7": {"linear": "too large"}}, baselines=[],
-                            blind=False)
+    fit = {
+        "decoder_metric": "map50",
+        "alignment_table": {
+            "source_native": 0.05,
+            "target_native": 0.5,
+            "direct": 0.0,
+            "stitched": 0.3,
+        },
+        "alignment": {"cka_source_target": 0.8, "cka_stitched": 0.9},
+    }
+    results = build_results(
+        {"stitch/case7/conv": fit},
+        driven=[],
+        aligned=["case7"],
+        stitchers={"case7": ["conv"]},
+        not_applicable={"case7": {"linear": "too large"}},
+        baselines=[],
+        blind=False,
+    )
     case = results["cases"]["case7"]
     assert "driving" not in case and case["not_applicable"] == {"linear": "too large"}
     row = alignment_table(results, ["linear", "conv"]).splitlines()[-1]

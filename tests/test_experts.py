@@ -25,10 +25,16 @@ P = ExpertParams()
 
 
 def ego(speed=20.0, target=20.0, lane=1, lanes=2, lateral=0.0, heading=0.0, target_lane=None):
-    values = {"speed": speed, "target_speed": target, "lane": lane,
-              "target_lane": lane if target_lane is None else target_lane,
-              "lateral_m": lateral, "heading": heading, "lanes_left": lane,
-              "lanes_right": lanes - 1 - lane}
+    values = {
+        "speed": speed,
+        "target_speed": target,
+        "lane": lane,
+        "target_lane": lane if target_lane is None else target_lane,
+        "lateral_m": lateral,
+        "heading": heading,
+        "lanes_left": lane,
+        "lanes_right": lanes - 1 - lane,
+    }
     return np.array([values[f] for f in EGO_FEATURES], dtype=np.float32)
 
 
@@ -69,8 +75,10 @@ def test_speed_actions_follow_idm():
     assert discrete_expert_action(cruising, cars(), P) == IDLE
     # mid lane change: no new lane decision, speed only
     changing = ego(lane=1, target_lane=0)
-    assert discrete_expert_action(changing, cars((30.0, 0.0, 8.0)), P) not in (LANE_LEFT,
-                                                                              LANE_RIGHT)
+    assert discrete_expert_action(changing, cars((30.0, 0.0, 8.0)), P) not in (
+        LANE_LEFT,
+        LANE_RIGHT,
+    )
 
 
 @pytest.mark.parametrize("action", ["discrete", "continuous"])

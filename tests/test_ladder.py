@@ -11,20 +11,31 @@ import ladder  # noqa: E402  (trainers/ladder.py)
 
 def run(ds: list[float], rc: list[float], minutes: float = 0.0) -> dict:
     """A downstream run's metrics.json, as much as the ladder reads."""
-    routes = [{"route_seed": 1_000_000 + i, "ds": d, "rc": r}
-              for i, (d, r) in enumerate(zip(ds, rc, strict=True))]
+    routes = [
+        {"route_seed": 1_000_000 + i, "ds": d, "rc": r}
+        for i, (d, r) in enumerate(zip(ds, rc, strict=True))
+    ]
     curve = [{"frames": 1000 * (i + 1), "ds": d, "rc": d} for i, d in enumerate(ds)]
-    return {"driving": {"routes": routes, "ds": {"mean": sum(ds) / len(ds)}},
-            "training_time_s": 60 * minutes, "learning_curve": curve,
-            "curve_routes": [1_000_000, 1_000_001]}
+    return {
+        "driving": {"routes": routes, "ds": {"mean": sum(ds) / len(ds)}},
+        "training_time_s": 60 * minutes,
+        "learning_curve": curve,
+        "curve_routes": [1_000_000, 1_000_001],
+    }
 
 
 @pytest.fixture()
 def runs():
-    return {"native": {0: run([80, 90, 100], [90, 95, 100], 20),
-                       1: run([70, 90, 80], [80, 90, 85], 22)},
-            "privileged": {0: run([90, 100, 100], [95, 100, 100], 21),
-                           1: run([100, 100, 90], [100, 100, 95], 19)}}
+    return {
+        "native": {
+            0: run([80, 90, 100], [90, 95, 100], 20),
+            1: run([70, 90, 80], [80, 90, 85], 22),
+        },
+        "privileged": {
+            0: run([90, 100, 100], [95, 100, 100], 21),
+            1: run([100, 100, 90], [100, 100, 95], 19),
+        },
+    }
 
 
 def test_table_gives_means_per_seed_and_the_paired_difference_on_the_same_units(runs):

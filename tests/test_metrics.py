@@ -15,8 +15,16 @@ from torchrl_stitch.metrics import (
 
 
 def result(**kw):
-    base = dict(route_seed=0, route_length_m=300.0, completed_m=300.0, collisions=0,
-                timed_out=False, outside_lane_m=0.0, ego_speed=20.0, traffic_speed=20.0)
+    base = dict(
+        route_seed=0,
+        route_length_m=300.0,
+        completed_m=300.0,
+        collisions=0,
+        timed_out=False,
+        outside_lane_m=0.0,
+        ego_speed=20.0,
+        traffic_speed=20.0,
+    )
     return RouteResult(**{**base, **kw})
 
 
@@ -55,8 +63,9 @@ def test_single_route_has_no_spread():
     assert out["ds"]["std"] is None and out["ds"]["ci95"] is None
 
 
-@pytest.mark.parametrize("df, t", [(1, 12.706), (4, 2.776), (5, 2.571), (10, 2.228),
-                                   (24, 2.064), (100, 1.984)])
+@pytest.mark.parametrize(
+    "df, t", [(1, 12.706), (4, 2.776), (5, 2.571), (10, 2.228), (24, 2.064), (100, 1.984)]
+)
 def test_t_quantile(df, t):
     assert t_quantile_975(df) == pytest.approx(t, abs=1e-3)
 

@@ -60,36 +60,47 @@ def test_direct_connecting_any_encoder_to_a_decoder_of_its_shape(readings):
     for name in ("m2", "m3", "m6"):
         config = MODELS[name].config
         z = BEVFusionEncoder(config).eval()(
-            *[readings[config.suite]["sensors", k] for k in config.sensor_keys])
+            *[readings[config.suite]["sensors", k] for k in config.sensor_keys]
+        )
         assert decoder(z).shape == (3, len(BEV_CLASSES), 64, 64)
     with pytest.raises(ValueError, match=r"\(C, 4, 4\) latent"):
         BEVDecoder(MODELS["m7"].config.latent_shape)
 
 
 def test_detection_targets_decode_back_to_the_boxes():
-    boxes = torch.tensor([[[10.0, 4.0, 5.0, 2.0, 0.1, 3.0, 0.0],
-                           [-12.0, -3.5, 5.6, 2.2, -0.2, 0.0, 1.0],
-                           [40.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.0]]])  # the last lies outside
+    boxes = torch.tensor(
+        [
+            [
+                [10.0, 4.0, 5.0, 2.0, 0.1, 3.0, 0.0],
+                [-12.0, -3.5, 5.6, 2.2, -0.2, 0.0, 1.0],
+                [40.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.0],
+            ]
+        ]
+    )  # the last lies outside
     mask = torch.tensor([[True, True, True]])
     heat, reg, reg_mask = detection_targets(boxes, mask, size=16, extent_m=27.5)
     assert int(reg_mask.sum()) == 2
     perfect = torch.cat([torch.where(heat >= 1, 10.0, -10.0)[:, None], reg], 1)
-    (decoded, scores), = decode_detections(perfect, extent_m=27.5)
+    ((decoded, scores),) = decode_detections(perfect, extent_m=27.5)
     order = np.argsort(decoded[:, 0])
     np.testing.assert_allclose(decoded[order], boxes[0, [1, 0], :5].numpy(), atol=1e-4)
     assert (scores > 0.99).all()
     assert DetectionHead((32, 16, 16))(torch.zeros(2, 32, 16, 16)).shape == (2, 9, 16, 16)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"representation": "gan"}, "valid representations"),
-    ({"supervision": "depth"}, "valid supervisions"),
-    ({"representation": "cnn_mlp"}, "cnn_mlp goes with detection"),
-    ({"suite": "suite7"}, "valid suites"),
-    ({"modality": "sonar"}, "valid modalities"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"representation": "gan"}, "valid representations"),
+        ({"supervision": "depth"}, "valid supervisions"),
+        ({"representation": "cnn_mlp"}, "cnn_mlp goes with detection"),
+        ({"suite": "suite7"}, "valid suites"),
+        ({"modality": "sonar"}, "valid modalities"),
+    ],
+)
 def test_bad_configs(kwargs, match):
-    base = dict(representation="vae", suite="suite1", modality="fused", domain="sim",
-                supervision="bev")
+    base = dict(
+        representation="vae", suite="suite1", modality="fused", domain="sim", supervision="bev"
+    )
     with pytest.raises(ValueError, match=match):
         PerceptionConfig(**{**base, **kwargs})

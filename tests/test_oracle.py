@@ -13,8 +13,9 @@ from torchrl_stitch.transforms import BEVLabelLatent, PrivilegedLatent
 
 
 def test_privileged_latent_is_the_normalised_true_state():
-    env = TransformedEnv(make_env(labels=False, modality="lidar", privileged=True),
-                         PrivilegedLatent())
+    env = TransformedEnv(
+        make_env(labels=False, modality="lidar", privileged=True), PrivilegedLatent()
+    )
     check_env_specs(env)
     td = env.reset()
     z = td["z"]
@@ -43,8 +44,7 @@ def test_oracles_refuse_an_env_without_their_truth():
         TransformedEnv(make_env(labels=False, modality="lidar"), BEVLabelLatent())
 
 
-@pytest.mark.parametrize("oracle, shape", [("privileged", (58,)),
-                                           ("bev_label", (5, 8, 8))])
+@pytest.mark.parametrize("oracle, shape", [("privileged", (58,)), ("bev_label", (5, 8, 8))])
 def test_the_downstream_pipeline_reads_an_oracle(oracle, shape):
     env = make_driving_env(oracle, None, context=2, routes="eval")
     td = env.rollout(3, break_when_any_done=False)

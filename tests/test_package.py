@@ -18,8 +18,18 @@ def test_subpackages_import_from_the_repository_folders():
 
 def test_wheel_has_no_top_level_envs_or_transforms(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(tmp_path), str(ROOT)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
         check=True,
     )
     (wheel,) = tmp_path.glob("torchrl_stitch-*.whl")
@@ -31,9 +41,12 @@ def test_wheel_has_no_top_level_envs_or_transforms(tmp_path):
 
 
 def test_the_transforms_and_stitchers_import_no_simulator_pygame_or_hydra():
-    code = ("import sys, torchrl_stitch.transforms, torchrl_stitch.stitching; "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & "
-            "{'highway_env', 'pygame', 'hydra', 'omegaconf'}))")
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True, cwd=ROOT)
+    code = (
+        "import sys, torchrl_stitch.transforms, torchrl_stitch.stitching; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & "
+        "{'highway_env', 'pygame', 'hydra', 'omegaconf'}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=ROOT
+    )
     assert out.stdout.strip() == "[]"

@@ -101,8 +101,13 @@ def test_confusion_accumulates_over_batches():
         (torch.zeros(2, 3), torch.zeros(3, 2), 2, None, r"same shape.*\(2, 3\).*\(3, 2\)"),
         (torch.zeros(3), torch.zeros(3, dtype=torch.long), 2, None, "pred must be an integer"),
         (torch.zeros(3, dtype=torch.long), torch.zeros(3, dtype=torch.long), 0, None, ">= 1"),
-        (torch.tensor([0, 1]), torch.tensor([0, 3]), 2, None,
-         r"target values .*\[0, 1\].*\[0, 3\]"),
+        (
+            torch.tensor([0, 1]),
+            torch.tensor([0, 3]),
+            2,
+            None,
+            r"target values .*\[0, 1\].*\[0, 3\]",
+        ),
         (torch.tensor([0, 1]), torch.tensor([0, 3]), 2, 255, "or equal ignore_index=255"),
         (torch.tensor([-1, 1]), torch.tensor([0, 1]), 2, None, r"pred values .*\[-1, 1\]"),
     ],
@@ -131,8 +136,11 @@ def test_miou_from_confusion_bad_input():
         (box(0.0, 0.0, 2.0, 2.0), box(1.0, 0.0, 2.0, 2.0), 1 / 3),  # 2 / (4 + 4 - 2)
         (box(), box(heading=math.pi / 2), 1 / 3),  # 2x2 overlap of a 4x2 and its 90 deg turn
         # unit square vs its 45 deg turn: regular octagon of area 2 (sqrt 2 - 1)
-        (box(0, 0, 1, 1), box(0, 0, 1, 1, math.pi / 4),
-         2 * (math.sqrt(2) - 1) / (2 - 2 * (math.sqrt(2) - 1))),
+        (
+            box(0, 0, 1, 1),
+            box(0, 0, 1, 1, math.pi / 4),
+            2 * (math.sqrt(2) - 1) / (2 - 2 * (math.sqrt(2) - 1)),
+        ),
         (box(0, 0, 4, 4, 0.3), box(0.2, -0.1, 1, 1, 1.0), 1 / 16),  # rotated, fully inside
     ],
 )
@@ -259,8 +267,12 @@ def test_mean_average_precision():
         ([frame()], [np.zeros((0, 5))], {"criterion": "giou"}, r"one of \('iou', 'distance'\)"),
         ([frame()], [np.zeros((0, 5))], {"threshold": 1.5}, r"IoU threshold .*\(0, 1\]"),
         ([frame()], [np.zeros((0, 5))], {"criterion": "distance", "threshold": 0}, "> 0 metres"),
-        ([(np.array([box()]), np.array([0.5, 0.4]))], [np.zeros((0, 5))], {},
-         "1 boxes but 2 scores"),
+        (
+            [(np.array([box()]), np.array([0.5, 0.4]))],
+            [np.zeros((0, 5))],
+            {},
+            "1 boxes but 2 scores",
+        ),
         ([(np.array([box()]), np.array([np.nan]))], [np.zeros((0, 5))], {}, "finite"),
         ([frame()], [np.zeros((2, 4))], {}, r"ground_truths\[0\] must have shape \(N, 5\)"),
         ([(np.array([box()]),)], [np.zeros((0, 5))], {}, r"\(boxes, scores\) pair"),

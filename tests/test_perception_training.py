@@ -18,8 +18,18 @@ def datasets(tmp_path_factory):
 
 def train(name, datasets, run_dir, epochs=1, logger=None):
     spec = MODELS[name]
-    return train_perception(spec.config, name, spec.seed, datasets[spec.dataset.name], spec.side,
-                            run_dir, epochs=epochs, batch_size=16, lr=2e-3, logger=logger)
+    return train_perception(
+        spec.config,
+        name,
+        spec.seed,
+        datasets[spec.dataset.name],
+        spec.side,
+        run_dir,
+        epochs=epochs,
+        batch_size=16,
+        lr=2e-3,
+        logger=logger,
+    )
 
 
 @pytest.mark.parametrize("name", list(MODELS))
@@ -55,16 +65,27 @@ def test_a_run_folder_of_other_settings_is_refused_naming_them(datasets, tmp_pat
     train("m1", datasets, tmp_path, epochs=1)
     with pytest.raises(ValueError, match="other settings \\(config: "):
         train("m3", datasets, tmp_path, epochs=1)
-    with pytest.raises(ValueError, match="training: .*'epochs': 1.* in the checkpoint, "
-                                         ".*'epochs': 2.* now"):
+    with pytest.raises(
+        ValueError, match="training: .*'epochs': 1.* in the checkpoint, .*'epochs': 2.* now"
+    ):
         train("m1", datasets, tmp_path, epochs=2)
 
 
 def test_bad_sizes(datasets, tmp_path):
     spec = MODELS["m1"]
     with pytest.raises(ValueError, match="must be positive"):
-        train_perception(spec.config, "m1", 1, datasets["sim"], "a", tmp_path, epochs=0,
-                         batch_size=16, lr=1e-3)
+        train_perception(
+            spec.config, "m1", 1, datasets["sim"], "a", tmp_path, epochs=0, batch_size=16, lr=1e-3
+        )
     with pytest.raises(ValueError, match="too small"):
-        train_perception(spec.config, "m1", 1, datasets["sim"], "a", tmp_path, epochs=1,
-                         batch_size=10_000, lr=1e-3)
+        train_perception(
+            spec.config,
+            "m1",
+            1,
+            datasets["sim"],
+            "a",
+            tmp_path,
+            epochs=1,
+            batch_size=10_000,
+            lr=1e-3,
+        )

@@ -21,8 +21,9 @@ def test_side_lookup_names_the_sides():
         DATASETS["sim"].side("suite1", "real")
 
 
-@pytest.mark.parametrize("getter, name", [(get_model, "m10"), (get_case, "case8"),
-                                          (get_dataset, "carla")])
+@pytest.mark.parametrize(
+    "getter, name", [(get_model, "m10"), (get_case, "case8"), (get_dataset, "carla")]
+)
 def test_unknown_names(getter, name):
     with pytest.raises(ValueError, match="valid"):
         getter(name)

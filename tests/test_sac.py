@@ -32,9 +32,16 @@ from torchrl_stitch.training.sac import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-SETTINGS = dict(total_frames=40, frames_per_batch=10, init_random_frames=10, batch_size=8,
-                updates_per_frame=0.3, eval_every_frames=20, eval_routes=1,
-                checkpoint_every_frames=20)
+SETTINGS = dict(
+    total_frames=40,
+    frames_per_batch=10,
+    init_random_frames=10,
+    batch_size=8,
+    updates_per_frame=0.3,
+    eval_every_frames=20,
+    eval_routes=1,
+    checkpoint_every_frames=20,
+)
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +51,11 @@ def encoder_checkpoints(tmp_path_factory):
     for name in ("m1", "m7"):
         torch.manual_seed(0)
         config = MODELS[name].config
-        save_checkpoint(root / name, PerceptionModel(config).state_dict(),
-                        {"kind": "perception", "name": name, "config": config.to_dict()})
+        save_checkpoint(
+            root / name,
+            PerceptionModel(config).state_dict(),
+            {"kind": "perception", "name": name, "config": config.to_dict()},
+        )
         out[name] = root / name
     return out
 
@@ -56,8 +66,9 @@ def make(encoder, routes="train", **kwargs):
 
 def downstream(env, action="discrete"):
     torch.manual_seed(0)
-    config = DownstreamConfig(latent_shape=(32, 4, 4), action=action, context=2, d_model=16,
-                              layers=1, hidden=32)
+    config = DownstreamConfig(
+        latent_shape=(32, 4, 4), action=action, context=2, d_model=16, layers=1, hidden=32
+    )
     return Downstream(config, env.action_spec)
 
 
@@ -77,11 +88,19 @@ def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
     eval_env = make(enc, "eval")
     ds = downstream(eval_env)
     with pytest.raises(KeyboardInterrupt):
-        train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS),
-                         {}, logger=KillAt(30))
+        train_downstream(
+            ds,
+            lambda: make(enc),
+            eval_env,
+            tmp_path,
+            TrainSettings(**SETTINGS),
+            {},
+            logger=KillAt(30),
+        )
     ds = downstream(eval_env)
-    record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path,
-                              TrainSettings(**SETTINGS), {})
+    record = train_downstream(
+        ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {}
+    )
     assert record["frames"] == 40 and record["updates"] > 0
     assert [p["frames"] for p in record["curve"]] == [20, 40]  # counters continued
     save_downstream(tmp_path / "downstream", ds, {"perception": str(enc)})
@@ -90,7 +109,8 @@ def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
 
 
 def test_resume_restores_the_checkpoint_exactly_and_skips_an_incomplete_one(
-        encoder_checkpoints, tmp_path):
+    encoder_checkpoints, tmp_path
+):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
     ds = downstream(eval_env)
@@ -103,23 +123,44 @@ def test_resume_restores_the_checkpoint_exactly_and_skips_an_incomplete_one(
     assert parameter_hash(resumed) != trained
     record = train_downstream(resumed, lambda: make(enc), eval_env, tmp_path, settings, {})
     assert record["frames"] == 20 and parameter_hash(resumed) == trained  # weights, not counters
-    for a, b in zip(resumed.optim_state()["sac"]["state"].values(),
-                    moments["sac"]["state"].values(), strict=True):
+    for a, b in zip(
+        resumed.optim_state()["sac"]["state"].values(),
+        moments["sac"]["state"].values(),
+        strict=True,
+    ):
         assert torch.equal(a["exp_avg"], b["exp_avg"])
 
 
 def test_a_resume_with_other_settings_is_refused_naming_them(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
-    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
-                     TrainSettings(**{**SETTINGS, "total_frames": 20}), {"scenario": "merge"})
+    train_downstream(
+        downstream(eval_env),
+        lambda: make(enc),
+        eval_env,
+        tmp_path,
+        TrainSettings(**{**SETTINGS, "total_frames": 20}),
+        {"scenario": "merge"},
+    )
     other = TrainSettings(**{**SETTINGS, "batch_size": 4})
     with pytest.raises(ValueError, match="batch_size: 8 in the checkpoint, 4 now"):
-        train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path, other,
-                         {"scenario": "merge"})
+        train_downstream(
+            downstream(eval_env),
+            lambda: make(enc),
+            eval_env,
+            tmp_path,
+            other,
+            {"scenario": "merge"},
+        )
     with pytest.raises(ValueError, match="scenario: 'merge' in the checkpoint, 'highway' now"):
-        train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
-                         TrainSettings(**SETTINGS), {"scenario": "highway"})
+        train_downstream(
+            downstream(eval_env),
+            lambda: make(enc),
+            eval_env,
+            tmp_path,
+            TrainSettings(**SETTINGS),
+            {"scenario": "highway"},
+        )
 
 
 def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, tmp_path):
@@ -147,8 +188,9 @@ def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_
     ds = downstream(eval_env)
     train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {})
     longer = TrainSettings(**{**SETTINGS, "total_frames": 60})
-    record = train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path,
-                              longer, {})
+    record = train_downstream(
+        downstream(eval_env), lambda: make(enc), eval_env, tmp_path, longer, {}
+    )
     assert record["frames"] == 60 and record["buffer_capacity"] == 60
     assert [p["frames"] for p in record["curve"]] == [20, 40, 60]
 
@@ -201,12 +243,12 @@ def test_ray_collector_backend(encoder_checkpoints, tmp_path):
     ray = pytest.importorskip("ray")  # the [ray] extra (installed by make test)
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
-    settings = TrainSettings(**{**SETTINGS, "total_frames": 20, "collector_backend": "ray",
-                                "num_workers": 1})
+    settings = TrainSettings(
+        **{**SETTINGS, "total_frames": 20, "collector_backend": "ray", "num_workers": 1}
+    )
     try:
         factory = partial(make_driving_env, enc, None, 2)  # importable by the Ray workers
-        record = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings,
-                                  {})
+        record = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings, {})
     finally:
         ray.shutdown()
     assert record["frames"] == 20 and record["updates"] > 0
@@ -219,7 +261,9 @@ def test_identical_pipelines_have_zero_action_discrepancy(encoder_checkpoints):
     actions = torch.nn.functional.one_hot(torch.randint(0, 5, (7,)), 5)
     native = policy_outputs(ds, z, actions, [0, 4])
     assert action_discrepancy(native, native, "discrete") == {
-        "total_variation": 0.0, "greedy_disagreement": 0.0}
+        "total_variation": 0.0,
+        "greedy_disagreement": 0.0,
+    }
     other = policy_outputs(ds, z + 3 * torch.randn_like(z), actions, [0, 4])
     assert action_discrepancy(native, other, "discrete")["total_variation"] > 0
 
@@ -231,24 +275,45 @@ def test_mismatched_latent_shape_names_both(encoder_checkpoints):
 
 
 def run_sac(tmp_path, *overrides):
-    roots = [f"data_root={tmp_path}/data", f"perception_root={tmp_path}/perception",
-             f"stitch_root={tmp_path}/stitch", f"sac_root={tmp_path}/sac"]
+    roots = [
+        f"data_root={tmp_path}/data",
+        f"perception_root={tmp_path}/perception",
+        f"stitch_root={tmp_path}/stitch",
+        f"sac_root={tmp_path}/sac",
+    ]
     return subprocess.run(
-        [sys.executable, str(ROOT / "trainers" / "sac.py"), "preset=tiny", "logger.backend=none",
-         *roots, *overrides], check=True, capture_output=True, text=True, cwd=ROOT)
+        [
+            sys.executable,
+            str(ROOT / "trainers" / "sac.py"),
+            "preset=tiny",
+            "logger.backend=none",
+            *roots,
+            *overrides,
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
 
 
 def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
     # the defaults: case 5 (m6 -> m1), linear (a ridge: the tiny preset has 73 pairs)
     out = run_sac(tmp_path, "env.transform=stitched", "ridge=1.0")
-    for stage in ("collect/sim", "perception/m1", "perception/m6", "stitch/case5/linear",
-                  "native/m1"):
+    for stage in (
+        "collect/sim",
+        "perception/m1",
+        "perception/m6",
+        "stitch/case5/linear",
+        "native/m1",
+    ):
         assert f"building {stage}" in out.stdout
     assert "eval env.transform=stitched" in out.stdout
     sac = tmp_path / "sac"
     native = json.loads(next(sac.glob("m1_tiny_train_native_s0/metrics.json")).read_text())
-    stitched = json.loads(next(sac.glob("m1_tiny_eval_stitched_m6_linear_s0/metrics.json"))
-                          .read_text())
+    stitched = json.loads(
+        next(sac.glob("m1_tiny_eval_stitched_m6_linear_s0/metrics.json")).read_text()
+    )
     assert stitched["parameter_hash"] == native["parameter_hash"]
     assert stitched["parameters_updated"] == 0 and stitched["d_A"]["states"] > 0
     again = run_sac(tmp_path, "env.transform=direct")
@@ -264,8 +329,15 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
     assert train["interaction_steps"] == 60 and train["parameters_updated_pct"] == 100.0
     assert train["d_A"]["total_variation"] == 0.0
     for transform in ("direct", "stitched"):
-        out = run_sac(tmp_path, "mode=eval", f"env.transform={transform}", "updated=m2",
-                      "stitcher=spatial_linear", "record=true", "record_routes=[1000001]")
+        out = run_sac(
+            tmp_path,
+            "mode=eval",
+            f"env.transform={transform}",
+            "updated=m2",
+            "stitcher=spatial_linear",
+            "record=true",
+            "record_routes=[1000001]",
+        )
         assert f"eval env.transform={transform}" in out.stdout
         run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2*/metrics.json"))
         metrics = json.loads(run.read_text())

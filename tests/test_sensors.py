@@ -19,13 +19,19 @@ def road():
 def scene(ego, cars=(), velocities=None):
     cars = np.array(cars, dtype=float).reshape(-1, 5)
     vel = np.zeros((len(cars), 2)) if velocities is None else np.asarray(velocities, float)
-    return Scene(ego=np.array(ego, float), ego_velocity=np.zeros(2), vehicles=cars,
-                 velocities=vel, obstacles=np.zeros((0, 5)))
+    return Scene(
+        ego=np.array(ego, float),
+        ego_velocity=np.zeros(2),
+        vehicles=cars,
+        velocities=vel,
+        obstacles=np.zeros((0, 5)),
+    )
 
 
 def view(suite="suite1", modality="fused", domain="sim"):
-    return View(SUITES[suite], modality, DOMAINS[domain].rendering, LabelConfig(),
-                np.random.default_rng(0))
+    return View(
+        SUITES[suite], modality, DOMAINS[domain].rendering, LabelConfig(), np.random.default_rng(0)
+    )
 
 
 def test_road_raster_classes(road):
@@ -42,7 +48,8 @@ def test_car_at_known_offset_lands_on_its_bev_pixels_and_box(road, heading):
     world_velocity = np.array([[3.0 * c, 3.0 * s]])  # 3 m/s along the ego heading
     td = view().observe(
         scene([*ego_xy, heading, 5.0, 2.0], [[*car_xy, heading, 5.0, 2.0]], world_velocity),
-        road, reset=True,
+        road,
+        reset=True,
     )
     bev = td["labels", "bev"].numpy()
     cfg = LabelConfig()
@@ -73,8 +80,9 @@ def test_cameras_see_only_inside_their_field_of_view(road):
 
 
 def test_lidar_returns_the_distance_to_the_nearest_edge(road):
-    dist = cast_rays(np.zeros(2), np.array([0.0, np.pi / 2, np.pi]),
-                     np.array([[10.0, 0.0, 0.0, 5.0, 2.0]]), 40.0)
+    dist = cast_rays(
+        np.zeros(2), np.array([0.0, np.pi / 2, np.pi]), np.array([[10.0, 0.0, 0.0, 5.0, 2.0]]), 40.0
+    )
     np.testing.assert_allclose(dist, [7.5, 40.0, 40.0])
     td = view(modality="lidar").observe(
         scene([100.0, 0.0, 0.0, 5.0, 2.0], [[110.0, 0.0, 0.0, 5.0, 2.0]]), road, True

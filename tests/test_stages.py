@@ -36,14 +36,22 @@ def make_stages(tmp_path, trainer, lr=0.1, fail=False):
 
     def stage(name, config, needs=()):
         out = tmp_path / "out" / name
-        return Stage(name, trainer, {"name": name, **config}, out,
-                     paths={"out": out, "counter": counter}, needs=needs)
+        return Stage(
+            name,
+            trainer,
+            {"name": name, **config},
+            out,
+            paths={"out": out, "counter": counter},
+            needs=needs,
+        )
 
     # listed out of order on purpose: the runner orders them by what they need
-    return [stage("fit", {"lr": lr, "fail": fail}, needs=["data"]),
-            stage("data", {"steps": 10}),
-            stage("eval", {"routes": 2}, needs=["fit", "data"]),
-            stage("other", {"routes": 3}, needs=["data"])]
+    return [
+        stage("fit", {"lr": lr, "fail": fail}, needs=["data"]),
+        stage("data", {"steps": 10}),
+        stage("eval", {"routes": 2}, needs=["fit", "data"]),
+        stage("other", {"routes": 3}, needs=["data"]),
+    ]
 
 
 def runs(tmp_path):
@@ -75,8 +83,17 @@ def test_moving_the_outputs_keeps_the_keys(tmp_path, trainer):
     keys = {}
     for s in order(stages):
         keys[s.name] = stage_key(s, keys)
-    moved = [Stage(s.name, s.script, s.config, Path("/elsewhere") / s.name,
-                   paths={"out": "/elsewhere"}, needs=s.needs) for s in stages]
+    moved = [
+        Stage(
+            s.name,
+            s.script,
+            s.config,
+            Path("/elsewhere") / s.name,
+            paths={"out": "/elsewhere"},
+            needs=s.needs,
+        )
+        for s in stages
+    ]
     moved_keys = {}
     for s in order(moved):
         moved_keys[s.name] = stage_key(s, moved_keys)
@@ -86,15 +103,19 @@ def test_moving_the_outputs_keeps_the_keys(tmp_path, trainer):
 def test_an_interrupted_stage_is_handed_back_to_its_trainer(tmp_path, trainer):
     run_stages(make_stages(tmp_path, trainer), tmp_path / "logs")
     (tmp_path / "out" / "eval" / RECORD).unlink()  # killed before its record was written
-    status = {o.name: o.status for o in run_stages(make_stages(tmp_path, trainer),
-                                                     tmp_path / "logs")}
+    status = {
+        o.name: o.status for o in run_stages(make_stages(tmp_path, trainer), tmp_path / "logs")
+    }
     assert status["eval"] == "ran" and status["fit"] == "cached"
     assert not any(p.name.startswith("eval.stale") for p in (tmp_path / "out").iterdir())
 
 
 def test_a_failed_stage_names_itself_and_its_log(tmp_path, trainer):
-    with pytest.raises(StageFailed, match=r"stage fit failed \(exit code 3\); its log: .*fit\.log"
-                       r"(.|\n)*boom: bad input"):
+    with pytest.raises(
+        StageFailed,
+        match=r"stage fit failed \(exit code 3\); its log: .*fit\.log"
+        r"(.|\n)*boom: bad input",
+    ):
         run_stages(make_stages(tmp_path, trainer, fail=True), tmp_path / "logs")
     assert runs(tmp_path) == ["data"]
     assert not (tmp_path / "out" / "fit" / RECORD).exists()
@@ -112,7 +133,14 @@ def test_order_rejects_cycles_and_unknown_stages(trainer, tmp_path):
 
 
 def test_command_quotes_hydra_values(tmp_path):
-    stage = Stage("s", "t.py", {"cases": ["case1", "case5"], "x": None, "flag": True,
-                                "name": "a b"}, tmp_path)
-    assert stage.command() == [sys.executable, "t.py", "cases=[case1,case5]", "x=null",
-                               "flag=true", "name='a b'"]
+    stage = Stage(
+        "s", "t.py", {"cases": ["case1", "case5"], "x": None, "flag": True, "name": "a b"}, tmp_path
+    )
+    assert stage.command() == [
+        sys.executable,
+        "t.py",
+        "cases=[case1,case5]",
+        "x=null",
+        "flag=true",
+        "name='a b'",
+    ]

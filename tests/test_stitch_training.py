@@ -24,14 +24,30 @@ def checkpoint(root, name):
     spec, run_dir = MODELS[name], perception_dir(root / "perception", name, "tiny")
     if not (run_dir / "model.safetensors").exists():
         dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
-        train_perception(spec.config, name, spec.seed, dataset, spec.side, run_dir,
-                         epochs=TINY["epochs"], batch_size=TINY["batch_size"], lr=TINY["lr"])
+        train_perception(
+            spec.config,
+            name,
+            spec.seed,
+            dataset,
+            spec.side,
+            run_dir,
+            epochs=TINY["epochs"],
+            batch_size=TINY["batch_size"],
+            lr=TINY["lr"],
+        )
     return run_dir / "model"
 
 
-@pytest.mark.parametrize("case, kind", [("case1", "linear"), ("case1", "conv"),
-                                        ("case5", "procrustes"), ("case7", "spatial_linear"),
-                                        ("case7", "conv")])
+@pytest.mark.parametrize(
+    "case, kind",
+    [
+        ("case1", "linear"),
+        ("case1", "conv"),
+        ("case5", "procrustes"),
+        ("case7", "spatial_linear"),
+        ("case7", "conv"),
+    ],
+)
 @pytest.mark.filterwarnings("ignore:underdetermined affine fit")
 def test_stitch_case_fills_the_alignment_table(root, case, kind):
     spec = CASES[case]
@@ -39,15 +55,17 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
     run_dir = root / f"{case}_{kind}"
     options = {"conv": {"epochs": 1, "batch_size": 8}, "linear": {"ridge": 1.0}}.get(kind, {})
-    metrics = stitch_case(spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64,
-                          downstream_parameters=1000)
+    metrics = stitch_case(
+        spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64, downstream_parameters=1000
+    )
     table = metrics["alignment_table"]
     assert metrics["decoder_metric"] == ("map50" if case == "case7" else "miou")
     assert table["target_native"] is not None and table["stitched"] is not None
     assert table["direct"] is not None  # every case pairs latents of one shape
     assert metrics["n_pairs"] == 64 and metrics["fit_time_s"] > 0
     assert metrics["stitcher_parameters_pct_of_downstream"] == pytest.approx(
-        100 * metrics["stitcher_parameters"] / 1000)
+        100 * metrics["stitcher_parameters"] / 1000
+    )
     assert -1.0 <= metrics["alignment"]["cka_stitched"] <= 1.0
     assert json.loads((run_dir / "metrics.json").read_text())["stitcher"] == kind
     for figure in ("comparison.png", "cka.png", "tsne.png"):

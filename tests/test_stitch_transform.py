@@ -27,8 +27,9 @@ def encoder():
 def stitcher(target_shape=SHAPE):
     g = torch.Generator().manual_seed(0)
     z_src = torch.randn(600, *SHAPE, generator=g)
-    return LinearStitcher(SHAPE, target_shape).fit(z_src, torch.randn(600, *target_shape,
-                                                                     generator=g))
+    return LinearStitcher(SHAPE, target_shape).fit(
+        z_src, torch.randn(600, *target_shape, generator=g)
+    )
 
 
 def pipeline(s=None):
@@ -45,8 +46,13 @@ def test_single_env_replaces_the_latent():
 
 
 def test_out_key_and_other_target_shape():
-    env = TransformedEnv(ENV(), Compose(EncoderTransform.for_perception(encoder()),
-                                        StitchTransform(stitcher((16, 4, 4)), out_keys=["z"])))
+    env = TransformedEnv(
+        ENV(),
+        Compose(
+            EncoderTransform.for_perception(encoder()),
+            StitchTransform(stitcher((16, 4, 4)), out_keys=["z"]),
+        ),
+    )
     check_env_specs(env)
     td = env.reset()
     assert td["latent"].shape == SHAPE and td["z"].shape == (16, 4, 4)
@@ -65,8 +71,11 @@ def test_serial_and_parallel_envs():
 
 
 def test_replay_buffer_and_no_env():
-    data = TransformedEnv(ENV(), EncoderTransform.for_perception(encoder())).rollout(
-        5, break_when_any_done=False).exclude("next")
+    data = (
+        TransformedEnv(ENV(), EncoderTransform.for_perception(encoder()))
+        .rollout(5, break_when_any_done=False)
+        .exclude("next")
+    )
     s = stitcher()
     rb = ReplayBuffer(storage=LazyTensorStorage(8), batch_size=4)
     rb.append_transform(StitchTransform(s))
@@ -86,11 +95,13 @@ def test_from_checkpoint(tmp_path):
 
 
 def test_mismatched_latent_fails_at_construction():
-    bad = LinearStitcher((16, 4, 4), SHAPE).fit(torch.randn(300, 16, 4, 4),
-                                                torch.randn(300, *SHAPE))
+    bad = LinearStitcher((16, 4, 4), SHAPE).fit(
+        torch.randn(300, 16, 4, 4), torch.randn(300, *SHAPE)
+    )
     with pytest.raises(ValueError, match=r"maps \(16, 4, 4\) latents, but 'latent' has shape"):
-        TransformedEnv(ENV(), Compose(EncoderTransform.for_perception(encoder()),
-                                      StitchTransform(bad)))
+        TransformedEnv(
+            ENV(), Compose(EncoderTransform.for_perception(encoder()), StitchTransform(bad))
+        )
     with pytest.raises(ValueError, match="put it after an EncoderTransform"):
         TransformedEnv(ENV(), StitchTransform(stitcher()))
     with pytest.raises(ValueError, match="fitted"):

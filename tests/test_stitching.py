@@ -45,8 +45,10 @@ def test_linear_equals_numpy_lstsq_with_a_bias_column():
 
 def test_underdetermined_linear_warns_and_needs_ridge():
     z = latents(20)
-    with pytest.warns(UserWarning, match="underdetermined"), \
-            pytest.raises(ValueError, match="pass ridge > 0"):
+    with (
+        pytest.warns(UserWarning, match="underdetermined"),
+        pytest.raises(ValueError, match="pass ridge > 0"),
+    ):
         LinearStitcher(SHAPE, SHAPE).fit(z, z)
     with pytest.warns(UserWarning, match="underdetermined"):
         stitcher = LinearStitcher(SHAPE, SHAPE, ridge=1e-3).fit(z, z)
@@ -87,8 +89,7 @@ def test_conv_stitching_reduces_the_task_loss_through_a_frozen_decoder(depth):
     stitcher = ConvStitcher(SHAPE, SHAPE, depth=depth, epochs=10, batch_size=32, lr=1e-2)
     with torch.no_grad():
         before = task_loss(decoder, z_src, labels).item()
-    stitcher.fit(z_src, z_tgt, decoder=decoder, labels=labels, task_loss=task_loss,
-                 progress=False)
+    stitcher.fit(z_src, z_tgt, decoder=decoder, labels=labels, task_loss=task_loss, progress=False)
     with torch.no_grad():
         after = task_loss(decoder, stitcher(z_src), labels).item()
     assert after < 0.5 * before
@@ -142,7 +143,8 @@ def test_dense_stitchers_do_not_apply_to_detection_maps():
         assert not_applicable(kind, bev, bev) is None, kind
     for kind in ("linear", "procrustes"):
         assert "8192 -> 8192 latent values exceed the 4096" in not_applicable(
-            kind, detection, detection)
+            kind, detection, detection
+        )
     for kind in ("spatial_linear", "conv", "direct"):
         assert not_applicable(kind, detection, detection) is None, kind
     assert "equal size" in not_applicable("procrustes", (32, 4, 4), (16, 4, 4))

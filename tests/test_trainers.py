@@ -11,22 +11,31 @@ ROOT = Path(__file__).resolve().parents[1]
 def run(script, *overrides):
     return subprocess.run(
         [sys.executable, str(ROOT / "trainers" / script), *overrides],
-        check=True, capture_output=True, text=True, cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
     )
 
 
 def test_collect_then_drive(tmp_path):
     data = tmp_path / "data"
-    out = run("collect.py", "steps=12", f"out_dir={data}", "env.scenario=highway",
-              "pair.suite=suite2", "pair.domain=real", "logger.backend=none")
+    out = run(
+        "collect.py",
+        "steps=12",
+        f"out_dir={data}",
+        "env.scenario=highway",
+        "pair.suite=suite2",
+        "pair.domain=real",
+        "logger.backend=none",
+    )
     assert "12 steps" in out.stdout
     manifest = json.loads((data / "manifest.json").read_text())
     env = manifest["identity"]["env"]
     assert (env["scenario"], env["pair_suite"], env["pair_domain"]) == ("highway", "suite2", "real")
 
     drive = tmp_path / "drive"
-    out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}",
-              "record=true")
+    out = run("drive.py", "drivers=[expert,idle]", "n_routes=2", f"out_dir={drive}", "record=true")
     assert "| expert | no |" in out.stdout and "| idle | yes |" in out.stdout
     metrics = json.loads((drive / "metrics.json").read_text())
     assert len(metrics["drivers"]["expert"]["routes"]) == 2

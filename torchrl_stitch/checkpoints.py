@@ -32,8 +32,10 @@ def save_checkpoint(path: str | Path, state_dict: dict, meta: dict) -> Path:
 
 def checkpoint_exists(path: str | Path) -> bool:
     path = Path(path)
-    return (path.with_name(path.name + ".safetensors").exists()
-            and path.with_name(path.name + ".json").exists())
+    return (
+        path.with_name(path.name + ".safetensors").exists()
+        and path.with_name(path.name + ".json").exists()
+    )
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None) -> tuple[dict, dict]:
@@ -52,16 +54,20 @@ def load_checkpoint(path: str | Path, kind: str | None = None) -> tuple[dict, di
     try:
         meta = json.loads(description.read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{description} is not valid JSON ({err}): a checkpoint description "
-                         f"was expected; delete the checkpoint and rebuild it") from err
+        raise ValueError(
+            f"{description} is not valid JSON ({err}): a checkpoint description "
+            f"was expected; delete the checkpoint and rebuild it"
+        ) from err
     if kind is not None and meta.get("kind") != kind:
         raise ValueError(f"{path} holds a {meta.get('kind')!r} checkpoint, expected {kind!r}")
     weights = path.with_name(path.name + ".safetensors")
     try:
         return load_file(str(weights)), meta
     except Exception as err:  # safetensors raises its own error types
-        raise ValueError(f"{weights} is not a readable safetensors file ({err}); it may have "
-                         f"been cut short: delete the checkpoint and rebuild it") from err
+        raise ValueError(
+            f"{weights} is not a readable safetensors file ({err}); it may have "
+            f"been cut short: delete the checkpoint and rebuild it"
+        ) from err
 
 
 def save_state(path: str | Path, state: dict) -> None:
@@ -79,5 +85,7 @@ def load_state(path: str | Path) -> dict:
     except FileNotFoundError:
         raise
     except Exception as err:
-        raise ValueError(f"{path} is not a readable training state ({err}): expected a "
-                         "torch.save'd dict of tensors and counters") from err
+        raise ValueError(
+            f"{path} is not a readable training state ({err}): expected a "
+            "torch.save'd dict of tensors and counters"
+        ) from err

@@ -15,12 +15,15 @@ def resolve_device(name: str | torch.device) -> torch.device:
         raise ValueError(f"device {name!r} is not supported; valid: cpu, cuda, cuda:N")
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"device={name} but this torch ({torch.__version__}) sees no CUDA "
-                             "device: use device=cpu, or install a CUDA build of torch "
-                             "(make setup TORCH_SPEC=torch)")
+            raise ValueError(
+                f"device={name} but this torch ({torch.__version__}) sees no CUDA "
+                "device: use device=cpu, or install a CUDA build of torch "
+                "(make setup TORCH_SPEC=torch)"
+            )
         if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"device={name} but only {torch.cuda.device_count()} CUDA "
-                             "device(s) are visible")
+            raise ValueError(
+                f"device={name} but only {torch.cuda.device_count()} CUDA device(s) are visible"
+            )
     return device
 
 

@@ -20,8 +20,9 @@ class RouteMismatch(RuntimeError):
     """The env drove another route than the one requested."""
 
 
-def drive_route(env: EnvBase, policy: Callable | None, route_seed: int,
-                on_step: Callable | None = None) -> RouteResult:
+def drive_route(
+    env: EnvBase, policy: Callable | None, route_seed: int, on_step: Callable | None = None
+) -> RouteResult:
     """Drive one route (``env`` may be a ``TransformedEnv`` over a ``DrivingEnv``);
     ``on_step(env, tensordict)`` is called after the reset and after every step.
 
@@ -31,13 +32,19 @@ def drive_route(env: EnvBase, policy: Callable | None, route_seed: int,
     start = env.reset(route_state(route_seed), set_state=True)
     driven = int(start[ROUTE_KEY])
     if driven != route_seed:
-        raise RouteMismatch(f"asked for route {route_seed}, the env drove route {driven}: the "
-                            f"reset's {ROUTE_KEY} did not reach the simulator through {env}")
+        raise RouteMismatch(
+            f"asked for route {route_seed}, the env drove route {driven}: the "
+            f"reset's {ROUTE_KEY} did not reach the simulator through {env}"
+        )
     if on_step is not None:
         on_step(env, start)
     with torch.no_grad():
         rollout = env.rollout(
-            max_steps, policy, tensordict=start, auto_reset=False, break_when_any_done=True,
+            max_steps,
+            policy,
+            tensordict=start,
+            auto_reset=False,
+            break_when_any_done=True,
             callback=on_step,
         )
     info = rollout["next", "info"]
@@ -81,12 +88,17 @@ def evaluate_drivers(
     for driver in drivers:
         torch.manual_seed(seed)
         env = make_env(
-            **env_kwargs, labels=False, modality="lidar", ego=driver.ego,
-            cruise_speed=driver.cruise_speed, privileged=driver.privileged,
+            **env_kwargs,
+            labels=False,
+            modality="lidar",
+            ego=driver.ego,
+            cruise_speed=driver.cruise_speed,
+            privileged=driver.privileged,
         )
         env.set_seed(seed)
-        results = evaluate_routes(env, driver_policy(driver, env.action_spec), route_seeds,
-                                  desc=driver.name)
+        results = evaluate_routes(
+            env, driver_policy(driver, env.action_spec), route_seeds, desc=driver.name
+        )
         scores[driver.name] = driving_score(results)
         env.close()
     return scores
@@ -96,8 +108,9 @@ def _base(env: EnvBase):
     return env.base_env if isinstance(env, TransformedEnv) else env
 
 
-def route_frames(env: EnvBase, policy: Callable | None, route_seed: int, title: str
-                 ) -> tuple[list[np.ndarray], RouteResult]:
+def route_frames(
+    env: EnvBase, policy: Callable | None, route_seed: int, title: str
+) -> tuple[list[np.ndarray], RouteResult]:
     """highway-env's top view after the reset and every step of one route, each captioned
     with ``title``, the route, the time and the ego's speed (``env`` made with
     ``render=True``), and the route's result."""
@@ -105,18 +118,31 @@ def route_frames(env: EnvBase, policy: Callable | None, route_seed: int, title: 
 
     def capture(env, td):
         info = td["next", "info"] if ("next", "info") in td.keys(True) else td["info"]
-        caption = (f"{title}   route {route_seed}   t {float(info['time_s']):4.1f} s   "
-                   f"{float(info['ego_speed']):4.1f} m/s   "
-                   f"{100 * float(info['progress']):3.0f} % of the route")
+        caption = (
+            f"{title}   route {route_seed}   t {float(info['time_s']):4.1f} s   "
+            f"{float(info['ego_speed']):4.1f} m/s   "
+            f"{100 * float(info['progress']):3.0f} % of the route"
+        )
         if bool(info["collision"]):
             caption += "   COLLISION"
         frames.append(_caption(_base(env).render(), caption))
 
     result = drive_route(env, policy, route_seed, on_step=capture)
-    end = ("completed" if result.completed_m >= result.route_length_m else
-           "collision" if result.collisions else "timed out" if result.timed_out else "ended")
-    frames.append(_caption(frames[-1][24:], f"{title}   route {route_seed}: {end}, DS "
-                                            f"{route_score(result)['ds']:.0f}"))
+    end = (
+        "completed"
+        if result.completed_m >= result.route_length_m
+        else "collision"
+        if result.collisions
+        else "timed out"
+        if result.timed_out
+        else "ended"
+    )
+    frames.append(
+        _caption(
+            frames[-1][24:],
+            f"{title}   route {route_seed}: {end}, DS {route_score(result)['ds']:.0f}",
+        )
+    )
     return frames, result
 
 
@@ -127,23 +153,28 @@ def _caption(frame: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(image)
 
 
-def write_gif(path: str | Path, clips: Sequence[Sequence[np.ndarray]], fps: float = 2.0
-              ) -> Path:
+def write_gif(path: str | Path, clips: Sequence[Sequence[np.ndarray]], fps: float = 2.0) -> Path:
     """An animated GIF of ``clips`` played one above the other (the shorter ones hold their
     last frame), or one after the other for a single clip."""
     length = max(len(c) for c in clips)
-    frames = [np.concatenate([c[min(i, len(c) - 1)] for c in clips], axis=0)
-              for i in range(length)]
+    frames = [np.concatenate([c[min(i, len(c) - 1)] for c in clips], axis=0) for i in range(length)]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], loop=0,
-                   duration=int(1000 / fps), optimize=True)
+    images[0].save(
+        path,
+        save_all=True,
+        append_images=images[1:],
+        loop=0,
+        duration=int(1000 / fps),
+        optimize=True,
+    )
     return path
 
 
-def record_routes(path: str | Path, env: EnvBase, policy: Callable | None,
-                  route_seeds: Sequence[int], title: str) -> Path:
+def record_routes(
+    path: str | Path, env: EnvBase, policy: Callable | None, route_seeds: Sequence[int], title: str
+) -> Path:
     """Drive ``route_seeds`` with ``policy`` and write them, one after the other, as an
     animated GIF of highway-env's top view (``env`` made with ``render=True``)."""
     frames = [f for seed in route_seeds for f in route_frames(env, policy, seed, title)[0]]

@@ -34,19 +34,24 @@ def stitch_stage(case: str, kind: str) -> str:
 
 def stage_names(case: str, stitchers: Sequence[str], baselines: Sequence[str]) -> dict:
     """Method -> the stage that drives it, for one case (the native stack under ``no shift``)."""
-    return {"no shift": native_stage(CASES[case].target), NO_ACTION: f"eval/{case}/direct",
-            **{b: f"{b}/{case}" for b in baselines},
-            **{k: f"eval/{case}/{k}" for k in stitchers}}
+    return {
+        "no shift": native_stage(CASES[case].target),
+        NO_ACTION: f"eval/{case}/direct",
+        **{b: f"{b}/{case}" for b in baselines},
+        **{k: f"eval/{case}/{k}" for k in stitchers},
+    }
 
 
 def _driving(metrics: Mapping) -> dict:
     d_a = metrics.get("d_A") or {}
     seed = metrics["config"]["env"]["seed"]
-    return {"rc": metrics["driving"]["rc"], "ds": metrics["driving"]["ds"],
-            "infractions_per_km": metrics["driving"]["infractions_per_km"],
-            "d_A": d_a.get("total_variation", d_a.get("l2")),
-            "ds_by_route": {f"{seed}/{r['route_seed']}": r["ds"]
-                            for r in metrics["driving"]["routes"]}}
+    return {
+        "rc": metrics["driving"]["rc"],
+        "ds": metrics["driving"]["ds"],
+        "infractions_per_km": metrics["driving"]["infractions_per_km"],
+        "d_A": d_a.get("total_variation", d_a.get("l2")),
+        "ds_by_route": {f"{seed}/{r['route_seed']}": r["ds"] for r in metrics["driving"]["routes"]},
+    }
 
 
 def _units(by_route: Mapping[str, float]) -> dict[tuple[int, int], float]:
@@ -57,24 +62,34 @@ def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]
     """Each method's DS minus the no-shift DS on the same seeds and routes, with its paired
     bootstrap 95 % interval (``None`` for no shift itself)."""
     reference = _units(driving["no shift"]["ds_by_route"])
-    return {m: None if m == "no shift" else paired_difference(_units(d["ds_by_route"]),
-                                                                reference)
-            for m, d in driving.items()}
+    return {
+        m: None if m == "no shift" else paired_difference(_units(d["ds_by_route"]), reference)
+        for m, d in driving.items()
+    }
 
 
-def build_results(metrics: Mapping[str, Mapping], driven: Sequence[str],
-                  aligned: Sequence[str], stitchers: Mapping[str, Sequence[str]],
-                  not_applicable: Mapping[str, Mapping[str, str]], baselines: Sequence[str],
-                  blind: bool) -> dict:
+def build_results(
+    metrics: Mapping[str, Mapping],
+    driven: Sequence[str],
+    aligned: Sequence[str],
+    stitchers: Mapping[str, Sequence[str]],
+    not_applicable: Mapping[str, Mapping[str, str]],
+    baselines: Sequence[str],
+    blind: bool,
+) -> dict:
     """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``);
     ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why the others
     were not."""
     cases = {}
     for name in (c for c in CASES if c in {*driven, *aligned}):
         case, kinds = CASES[name], stitchers[name]
-        entry = {"factor": case.factor, "source": case.source, "target": case.target,
-                 "alignment": _alignment(metrics, name, kinds),
-                 "not_applicable": dict(not_applicable.get(name, {}))}
+        entry = {
+            "factor": case.factor,
+            "source": case.source,
+            "target": case.target,
+            "alignment": _alignment(metrics, name, kinds),
+            "not_applicable": dict(not_applicable.get(name, {})),
+        }
         if name in driven:
             methods = stage_names(name, kinds, baselines)
             entry["driving"] = {m: _driving(metrics[s]) for m, s in methods.items()}
@@ -89,9 +104,15 @@ def build_results(metrics: Mapping[str, Mapping], driven: Sequence[str],
     targets = sorted({CASES[c].target for c in driven})
     natives = {t: metrics[native_stage(t)] for t in targets}
     return {
-        "native": {t: {**_driving(m), "interaction_steps": m["interaction_steps"],
-                       "training_time_s": m["training_time_s"],
-                       "learning_curve": m["learning_curve"]} for t, m in natives.items()},
+        "native": {
+            t: {
+                **_driving(m),
+                "interaction_steps": m["interaction_steps"],
+                "training_time_s": m["training_time_s"],
+                "learning_curve": m["learning_curve"],
+            }
+            for t, m in natives.items()
+        },
         "blind": {t: _driving(metrics[blind_stage(t)]) for t in targets} if blind else {},
         "cases": cases,
     }
@@ -102,45 +123,63 @@ def _alignment(metrics: Mapping, case: str, stitchers: Sequence[str]) -> dict:
     fitted = {k: metrics[stitch_stage(case, k)] for k in stitchers}
     first = next(iter(fitted.values()))
     table = first["alignment_table"]
-    return {"metric": first["decoder_metric"], "source_native": table["source_native"],
-            "target_native": table["target_native"], "direct": table["direct"],
-            **{k: m["alignment_table"]["stitched"] for k, m in fitted.items()},
-            "cka_raw": first["alignment"]["cka_source_target"],
-            "cka_stitched": {k: m["alignment"]["cka_stitched"] for k, m in fitted.items()}}
+    return {
+        "metric": first["decoder_metric"],
+        "source_native": table["source_native"],
+        "target_native": table["target_native"],
+        "direct": table["direct"],
+        **{k: m["alignment_table"]["stitched"] for k, m in fitted.items()},
+        "cka_raw": first["alignment"]["cka_source_target"],
+        "cka_stitched": {k: m["alignment"]["cka_stitched"] for k, m in fitted.items()},
+    }
 
 
-def _efficiency(metrics: Mapping, case: str, methods: Mapping[str, str],
-                stitchers: Sequence[str]) -> dict:
+def _efficiency(
+    metrics: Mapping, case: str, methods: Mapping[str, str], stitchers: Sequence[str]
+) -> dict:
     """What each method costs: parameters trained, memory, runtime, interaction steps."""
     native = metrics[methods["no shift"]]
     downstream = native["downstream_parameters"]
-    rows = {NO_ACTION: {"parameters_trained": 0, "parameters_pct_of_downstream": 0.0,
-                        "peak_host_memory_gb": None, "peak_cuda_memory_gb": None,
-                        "runtime_s": 0.0, "interaction_steps": 0}}
+    rows = {
+        NO_ACTION: {
+            "parameters_trained": 0,
+            "parameters_pct_of_downstream": 0.0,
+            "peak_host_memory_gb": None,
+            "peak_cuda_memory_gb": None,
+            "runtime_s": 0.0,
+            "interaction_steps": 0,
+        }
+    }
     for method, stage in methods.items():
         m = metrics[stage]
         if method in ("no shift", NO_ACTION) or method in stitchers:
             continue
-        rows[method] = {"parameters_trained": m["parameters_updated"],
-                        "parameters_pct_of_downstream": m["parameters_updated_pct"],
-                        "peak_host_memory_gb": m["peak_host_memory_gb"],
-                        "peak_cuda_memory_gb": m["peak_cuda_memory_gb"],
-                        "runtime_s": m["training_time_s"],
-                        "interaction_steps": m["interaction_steps"],
-                        "steps_to_90pct_native": m["frames_to_90pct_native"]}
+        rows[method] = {
+            "parameters_trained": m["parameters_updated"],
+            "parameters_pct_of_downstream": m["parameters_updated_pct"],
+            "peak_host_memory_gb": m["peak_host_memory_gb"],
+            "peak_cuda_memory_gb": m["peak_cuda_memory_gb"],
+            "runtime_s": m["training_time_s"],
+            "interaction_steps": m["interaction_steps"],
+            "steps_to_90pct_native": m["frames_to_90pct_native"],
+        }
     for kind in stitchers:
         fit = metrics[stitch_stage(case, kind)]
-        rows[kind] = {"parameters_trained": fit["stitcher_parameters"],
-                      "parameters_pct_of_downstream": 100.0 * fit["stitcher_parameters"] /
-                      downstream, "peak_host_memory_gb": fit["peak_host_memory_gb"],
-                      "peak_cuda_memory_gb": fit.get("peak_cuda_memory_gb"),
-                      "runtime_s": fit["fit_time_s"], "interaction_steps": 0}
+        rows[kind] = {
+            "parameters_trained": fit["stitcher_parameters"],
+            "parameters_pct_of_downstream": 100.0 * fit["stitcher_parameters"] / downstream,
+            "peak_host_memory_gb": fit["peak_host_memory_gb"],
+            "peak_cuda_memory_gb": fit.get("peak_cuda_memory_gb"),
+            "runtime_s": fit["fit_time_s"],
+            "interaction_steps": 0,
+        }
     reference = rows.get("retrain")
     for row in rows.values():
         for key in ("peak_host_memory_gb", "runtime_s"):
             ref = reference[key] if reference else None
-            row[f"{key}_pct_of_retrain"] = (100.0 * row[key] / ref if ref and row[key]
-                                            is not None else None)
+            row[f"{key}_pct_of_retrain"] = (
+                100.0 * row[key] / ref if ref and row[key] is not None else None
+            )
     return rows
 
 
@@ -164,17 +203,46 @@ def driving_table(results: Mapping) -> str:
     rows = []
     for name, case in results["cases"].items():
         for method, d in case.get("driving", {}).items():
-            rows.append([name, method, mean_std(d["rc"]), mean_std(d["ds"]),
-                         _fmt(d["ds"]["ci95"]), _paired(d.get("ds_minus_no_shift")),
-                         d["ds"]["n"], _fmt(d["d_A"], 3)])
+            rows.append(
+                [
+                    name,
+                    method,
+                    mean_std(d["rc"]),
+                    mean_std(d["ds"]),
+                    _fmt(d["ds"]["ci95"]),
+                    _paired(d.get("ds_minus_no_shift")),
+                    d["ds"]["n"],
+                    _fmt(d["d_A"], 3),
+                ]
+            )
     for target, d in results["blind"].items():
         native = results["native"][target]
         diff = paired_difference(_units(d["ds_by_route"]), _units(native["ds_by_route"]))
-        rows.append([f"blind ({target})", "constant latent", mean_std(d["rc"]),
-                     mean_std(d["ds"]), _fmt(d["ds"]["ci95"]), _paired(diff), d["ds"]["n"],
-                     _fmt(d["d_A"], 3)])
-    return markdown_table(["case", "method", "RC", "DS", "DS 95% CI ±",
-                           "DS - no shift (paired, 95% CI)", "routes", "d_A (action TV)"], rows)
+        rows.append(
+            [
+                f"blind ({target})",
+                "constant latent",
+                mean_std(d["rc"]),
+                mean_std(d["ds"]),
+                _fmt(d["ds"]["ci95"]),
+                _paired(diff),
+                d["ds"]["n"],
+                _fmt(d["d_A"], 3),
+            ]
+        )
+    return markdown_table(
+        [
+            "case",
+            "method",
+            "RC",
+            "DS",
+            "DS 95% CI ±",
+            "DS - no shift (paired, 95% CI)",
+            "routes",
+            "d_A (action TV)",
+        ],
+        rows,
+    )
 
 
 def efficiency_table(results: Mapping) -> str:
@@ -182,19 +250,39 @@ def efficiency_table(results: Mapping) -> str:
     rows = []
     for name, case in results["cases"].items():
         for method, e in case.get("efficiency", {}).items():
-            rows.append([
-                name, method, _fmt(e["parameters_trained"]),
-                _fmt(e["parameters_pct_of_downstream"], 2, " %"),
-                _fmt(e["peak_host_memory_gb"], 2), _fmt(e["peak_host_memory_gb_pct_of_retrain"],
-                                                        0, " %"),
-                _fmt(e["peak_cuda_memory_gb"], 2), _fmt(e["runtime_s"], 2),
-                _fmt(e["runtime_s_pct_of_retrain"], 3, " %"), _fmt(e["interaction_steps"]),
-                _fmt(e["steps_to_90pct_native"]) if e["steps_to_90pct_native"] is not None
-                else "not reached"])
+            rows.append(
+                [
+                    name,
+                    method,
+                    _fmt(e["parameters_trained"]),
+                    _fmt(e["parameters_pct_of_downstream"], 2, " %"),
+                    _fmt(e["peak_host_memory_gb"], 2),
+                    _fmt(e["peak_host_memory_gb_pct_of_retrain"], 0, " %"),
+                    _fmt(e["peak_cuda_memory_gb"], 2),
+                    _fmt(e["runtime_s"], 2),
+                    _fmt(e["runtime_s_pct_of_retrain"], 3, " %"),
+                    _fmt(e["interaction_steps"]),
+                    _fmt(e["steps_to_90pct_native"])
+                    if e["steps_to_90pct_native"] is not None
+                    else "not reached",
+                ]
+            )
     return markdown_table(
-        ["case", "method", "parameters trained", "% of downstream", "peak host GB",
-         "% of retrain", "peak GPU GB", "runtime s", "% of retrain", "interaction steps",
-         "steps to 90% native DS"], rows)
+        [
+            "case",
+            "method",
+            "parameters trained",
+            "% of downstream",
+            "peak host GB",
+            "% of retrain",
+            "peak GPU GB",
+            "runtime s",
+            "% of retrain",
+            "interaction steps",
+            "steps to 90% native DS",
+        ],
+        rows,
+    )
 
 
 def alignment_table(results: Mapping, stitchers: Sequence[str]) -> str:
@@ -202,50 +290,98 @@ def alignment_table(results: Mapping, stitchers: Sequence[str]) -> str:
     rows = []
     for name, case in results["cases"].items():
         a = case["alignment"]
-        rows.append([name, case["factor"], f"{case['source']} -> {case['target']}",
-                     a["metric"], *(_fmt(a[k], 3) if k in a else "n/a"
-                                    for k in ("source_native", "target_native", "direct",
-                                              *stitchers)),
-                     _fmt(a["cka_raw"], 3)])
-    return markdown_table(["case", "factor", "update", "metric", "source native",
-                           "target native", "direct", *stitchers, "CKA raw"], rows)
+        rows.append(
+            [
+                name,
+                case["factor"],
+                f"{case['source']} -> {case['target']}",
+                a["metric"],
+                *(
+                    _fmt(a[k], 3) if k in a else "n/a"
+                    for k in ("source_native", "target_native", "direct", *stitchers)
+                ),
+                _fmt(a["cka_raw"], 3),
+            ]
+        )
+    return markdown_table(
+        [
+            "case",
+            "factor",
+            "update",
+            "metric",
+            "source native",
+            "target native",
+            "direct",
+            *stitchers,
+            "CKA raw",
+        ],
+        rows,
+    )
 
 
-def render_report(results: Mapping, stitchers: Sequence[str], figures: Mapping[str, str],
-                  meta: Mapping) -> str:
+def render_report(
+    results: Mapping, stitchers: Sequence[str], figures: Mapping[str, str], meta: Mapping
+) -> str:
     """``REPORT.md``: provenance, the three tables and links to the figures."""
     lines = [
-        "# torchrl-stitch experiment report", "",
+        "# torchrl-stitch experiment report",
+        "",
         f"Preset `{meta['preset']}`, {meta['action']} actions, cases "
         f"{', '.join(meta['cases'])}; seed {meta['seed']}. "
         f"Wall time {meta['wall_time_s'] / 60:.1f} min ({meta['stages_ran']} stages ran, "
         f"{meta['stages_cached']} cached). Finished {meta['finished']} on {meta['machine']}.",
-        "", "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()) + ".", "",
+        "",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()) + ".",
+        "",
         "Every number below was measured by this experiment's stages (a cached stage by an "
         "earlier run with the same config and inputs; `results.json` holds them all, "
-        "with the per-route scores in each stage's `metrics.json`).", "",
-        "## Native stacks", "",
-        markdown_table(["native", "RC", "DS", "DS 95% CI ±", "routes", "interaction steps",
-                        "training s"],
-                       [[t, mean_std(n["rc"]), mean_std(n["ds"]), _fmt(n["ds"]["ci95"]),
-                         n["ds"]["n"], _fmt(n["interaction_steps"]), _fmt(n["training_time_s"],
-                                                                          0)]
-                        for t, n in results["native"].items()]), "",
-        "## Table 1: driving (closed loop on the eval routes)", "",
+        "with the per-route scores in each stage's `metrics.json`).",
+        "",
+        "## Native stacks",
+        "",
+        markdown_table(
+            ["native", "RC", "DS", "DS 95% CI ±", "routes", "interaction steps", "training s"],
+            [
+                [
+                    t,
+                    mean_std(n["rc"]),
+                    mean_std(n["ds"]),
+                    _fmt(n["ds"]["ci95"]),
+                    n["ds"]["n"],
+                    _fmt(n["interaction_steps"]),
+                    _fmt(n["training_time_s"], 0),
+                ]
+                for t, n in results["native"].items()
+            ],
+        ),
+        "",
+        "## Table 1: driving (closed loop on the eval routes)",
+        "",
         "`no shift` is the native stack with its own encoder; `d_A` is the mean total variation "
         "between the native pipeline's and the tested pipeline's action distributions on "
-        "paired test states.", "", driving_table(results), "",
-        "## Table 2: update efficiency", "",
+        "paired test states.",
+        "",
+        driving_table(results),
+        "",
+        "## Table 2: update efficiency",
+        "",
         "Runtime is the training time of retrain / finetune and the fitting time of a "
         "stitcher, on this machine. Steps to 90 % native DS: the first evaluation during "
         "training (on the first `eval_routes` routes) at or above 90 % of the native stack's "
-        "final DS; for a method without interaction, 0 if its final DS reaches that line.", "",
-        efficiency_table(results), "",
-        "## Table 3: alignment (target decoder on the test split)", "",
-        alignment_table(results, stitchers), "",
+        "final DS; for a method without interaction, 0 if its final DS reaches that line.",
+        "",
+        efficiency_table(results),
+        "",
+        "## Table 3: alignment (target decoder on the test split)",
+        "",
+        alignment_table(results, stitchers),
+        "",
     ]
-    lines += [f"n/a: {kind} for {name}: {reason}." for name, case in results["cases"].items()
-              for kind, reason in case["not_applicable"].items()]
+    lines += [
+        f"n/a: {kind} for {name}: {reason}."
+        for name, case in results["cases"].items()
+        for kind, reason in case["not_applicable"].items()
+    ]
     lines += ["", "## Figures", ""]
     lines += [f"- [{label}]({path})" for label, path in figures.items()]
     return "\n".join(lines) + "\n"

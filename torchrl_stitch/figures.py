@@ -50,17 +50,23 @@ def bev_comparison(path: str | Path, panels: Mapping[str, np.ndarray], title: st
             ax.set_yticks([])
             if i == 0:
                 ax.set_title(name, fontsize=9)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=BEV_COLOURS[k] / 255) for k in range(len(
-        BEV_CLASSES))]
+    handles = [
+        plt.Rectangle((0, 0), 1, 1, color=BEV_COLOURS[k] / 255) for k in range(len(BEV_CLASSES))
+    ]
     fig.legend(handles, BEV_CLASSES, loc="lower center", ncol=len(BEV_CLASSES), fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
     return save_figure(fig, path, rect=(0, 0.05, 1, 0.97))
 
 
-def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.ndarray],
-                         panels: Mapping[str, Sequence[np.ndarray]], extent_m: float,
-                         title: str = "") -> Path:
+def detection_comparison(
+    path: str | Path,
+    bev: np.ndarray,
+    truth: Sequence[np.ndarray],
+    panels: Mapping[str, Sequence[np.ndarray]],
+    extent_m: float,
+    title: str = "",
+) -> Path:
     """Boxes (rows ``x, y, length, width, heading``, ego frame) over the BEV label: ground truth
     in green, each panel's predictions in red; one row per sample."""
     names = list(panels)
@@ -76,8 +82,13 @@ def detection_comparison(path: str | Path, bev: np.ndarray, truth: Sequence[np.n
                 for box in np.asarray(boxes).reshape(-1, 5):
                     corners = box_polygon(box)
                     # ego frame -> image: column along +y, row along -x
-                    xy = np.stack([(corners[:, 1] + extent_m) * scale - 0.5,
-                                   (extent_m - corners[:, 0]) * scale - 0.5], -1)
+                    xy = np.stack(
+                        [
+                            (corners[:, 1] + extent_m) * scale - 0.5,
+                            (extent_m - corners[:, 0]) * scale - 0.5,
+                        ],
+                        -1,
+                    )
                     ax.add_patch(Polygon(xy, fill=False, edgecolor=colour, linewidth=1.0))
             ax.set_xticks([])
             ax.set_yticks([])
@@ -101,8 +112,9 @@ def learning_curve(path: str | Path, curve: Sequence[Mapping], title: str = "") 
     return save_figure(fig, path, dpi=100)
 
 
-def adaptation_curves(path: str | Path, curves: Mapping[str, Sequence[Mapping]],
-                      native_ds: float, title: str = "") -> Path:
+def adaptation_curves(
+    path: str | Path, curves: Mapping[str, Sequence[Mapping]], native_ds: float, title: str = ""
+) -> Path:
     """DS against environment steps of several training runs (native, retrain, finetune),
     with the native stack's final DS and the 90 % line that counts as recovered."""
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
@@ -118,8 +130,9 @@ def adaptation_curves(path: str | Path, curves: Mapping[str, Sequence[Mapping]],
     return save_figure(fig, path, dpi=100)
 
 
-def seed_curves(path: str | Path, curves: Mapping[str, Mapping[int, Sequence[Mapping]]],
-                title: str = "") -> Path:
+def seed_curves(
+    path: str | Path, curves: Mapping[str, Mapping[int, Sequence[Mapping]]], title: str = ""
+) -> Path:
     """DS against environment steps of several inputs (one line each: the mean over seeds,
     shaded between the lowest and highest seed), e.g. the rungs of the perception ladder."""
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
@@ -129,7 +142,7 @@ def seed_curves(path: str | Path, curves: Mapping[str, Mapping[int, Sequence[Map
             continue
         frames = [p["frames"] for p in runs[0]]
         ds = np.array([[p["ds"] for p in c[: len(frames)]] for c in runs])
-        line, = ax.plot(frames, ds.mean(0), "o-", ms=3, label=f"{label} ({len(runs)} seeds)")
+        (line,) = ax.plot(frames, ds.mean(0), "o-", ms=3, label=f"{label} ({len(runs)} seeds)")
         ax.fill_between(frames, ds.min(0), ds.max(0), color=line.get_color(), alpha=0.15)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("DS (curve routes)")

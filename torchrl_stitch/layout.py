@@ -36,9 +36,17 @@ def run_tag(transform: str, updated: str | None, stitcher: str | None) -> str:
     return f"{transform}_{updated}" + (f"_{stitcher}" if transform == "stitched" else "")
 
 
-def sac_dir(root: str | Path, native: str, preset: str, mode: str, transform: str,
-            updated: str | None = None, stitcher: str | None = None,
-            action: str = "discrete", seed: int = 0) -> Path:
+def sac_dir(
+    root: str | Path,
+    native: str,
+    preset: str,
+    mode: str,
+    transform: str,
+    updated: str | None = None,
+    stitcher: str | None = None,
+    action: str = "discrete",
+    seed: int = 0,
+) -> Path:
     """A downstream run: ``<native>_<preset>_<mode>_<run_tag>_s<seed>``, ``_continuous``
     appended for continuous control. A rung of the perception ladder reads no perception
     model: ``oracle_<preset>_train_<privileged|bev_label>_s<seed>``."""
@@ -48,8 +56,9 @@ def sac_dir(root: str | Path, native: str, preset: str, mode: str, transform: st
     return Path(root) / f"{owner}_{preset}_{mode}_{tag}_s{int(seed)}{suffix}"
 
 
-def native_downstream_dir(root: str | Path, native: str, preset: str,
-                          action: str = "discrete", seed: int = 0) -> Path:
+def native_downstream_dir(
+    root: str | Path, native: str, preset: str, action: str = "discrete", seed: int = 0
+) -> Path:
     """The native stack's training run of ``seed`` (its checkpoint is ``downstream`` inside)."""
     return sac_dir(root, native, preset, "train", "native", action=action, seed=seed)
 
@@ -59,5 +68,4 @@ def register_resolvers() -> None:
     from omegaconf import OmegaConf
 
     for fn in (dataset_dir, perception_dir, stitch_dir, sac_dir):
-        OmegaConf.register_new_resolver(fn.__name__, lambda *a, fn=fn: str(fn(*a)),
-                                        replace=True)
+        OmegaConf.register_new_resolver(fn.__name__, lambda *a, fn=fn: str(fn(*a)), replace=True)

@@ -46,14 +46,20 @@ class DatasetSpec:
 
     def env_kwargs(self) -> dict:
         """:func:`~torchrl_stitch.envs.make_env` arguments of the collecting env."""
-        return {"scenario": self.scenario, "suite": self.suite_a, "domain": self.world,
-                "pair_suite": self.suite_b, "pair_domain": self.rendering_b}
+        return {
+            "scenario": self.scenario,
+            "suite": self.suite_a,
+            "domain": self.world,
+            "pair_suite": self.suite_b,
+            "pair_domain": self.rendering_b,
+        }
 
     def path(self, root: str | Path, preset: str, action: str = "discrete") -> Path:
         return dataset_dir(root, self.name, preset, action)
 
-    def collect(self, root: str | Path, preset: str, steps: int, seed: int = 0,
-                action: str = "discrete") -> Path:
+    def collect(
+        self, root: str | Path, preset: str, steps: int, seed: int = 0, action: str = "discrete"
+    ) -> Path:
         """Collect (or resume) the dataset into its folder; a folder holding another dataset
         is refused. Its rows record the expert's actions in the ``action`` space: perception
         trains on the discrete one; ``d_A`` of a continuous stack reads a continuous one.
@@ -65,8 +71,9 @@ class DatasetSpec:
 
 DATASETS: dict[str, DatasetSpec] = {
     "sim": DatasetSpec("sim", world="sim", suite_a="suite1", suite_b="suite2", rendering_b="sim"),
-    "real": DatasetSpec("real", world="real", suite_a="suite2", suite_b="suite1",
-                        rendering_b="real"),
+    "real": DatasetSpec(
+        "real", world="real", suite_a="suite2", suite_b="suite1", rendering_b="real"
+    ),
 }
 CASE_DOMAIN = "sim"
 """Where the downstream drives, and so where every case's pairs are observed."""
@@ -86,8 +93,9 @@ class ModelSpec:
 
     @property
     def config(self) -> PerceptionConfig:
-        return PerceptionConfig(self.representation, self.suite, self.modality, self.domain,
-                                self.supervision)
+        return PerceptionConfig(
+            self.representation, self.suite, self.modality, self.domain, self.supervision
+        )
 
     @property
     def dataset(self) -> DatasetSpec:

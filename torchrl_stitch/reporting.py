@@ -50,11 +50,17 @@ def make_logger(backend: str, run_dir: str | Path, name: str, project: str = "to
     if backend == "csv":
         return get_logger("csv", logger_name=str(run_dir / "logs"), experiment_name=name)
     os.environ.setdefault("WANDB_MODE", "online" if _wandb_logged_in() else "offline")
-    return get_logger("wandb", logger_name=str(run_dir), experiment_name=name,
-                      wandb_kwargs={"project": project, "dir": str(run_dir)})
+    return get_logger(
+        "wandb",
+        logger_name=str(run_dir),
+        experiment_name=name,
+        wandb_kwargs={"project": project, "dir": str(run_dir)},
+    )
 
 
 def _wandb_logged_in() -> bool:
-    return bool(os.environ.get("WANDB_API_KEY")) or Path("~/.netrc").expanduser().exists() and (
-        "api.wandb.ai" in Path("~/.netrc").expanduser().read_text()
+    return (
+        bool(os.environ.get("WANDB_API_KEY"))
+        or Path("~/.netrc").expanduser().exists()
+        and ("api.wandb.ai" in Path("~/.netrc").expanduser().read_text())
     )

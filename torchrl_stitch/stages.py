@@ -2,11 +2,11 @@
 
 A :class:`Stage` is one trainer command (``python trainers/<script> key=value ...``) that writes
 one folder. When it succeeds, the runner writes ``stage.json`` into that folder: the stage's
-*key*, a hash of its script, its config overrides and the keys of the stages it reads. A
-rerun skips a stage whose folder holds the same key; a folder without a record (a stage
-interrupted, or a trainer run by hand) is handed to the trainer, which resumes from its own
-checkpoints; a stage whose config or inputs changed reruns after its stale folder is moved
-aside (nothing written is deleted).
+*key*, a hash of its script's name (not its code), its config overrides and the keys of the
+stages it reads. A rerun skips a stage whose folder holds the same key; a folder without a
+record (a stage interrupted, or a trainer run by hand) is handed to the trainer, which resumes
+from its own checkpoints; a stage whose config or inputs changed reruns after its stale folder
+is moved aside (nothing written is deleted).
 """
 
 from __future__ import annotations
@@ -44,8 +44,11 @@ class Stage:
 
     def command(self) -> list[str]:
         overrides = {**self.config, **self.paths}
-        return [sys.executable, str(self.script), *(f"{k}={_override(v)}"
-                                                     for k, v in overrides.items())]
+        return [
+            sys.executable,
+            str(self.script),
+            *(f"{k}={_override(v)}" for k, v in overrides.items()),
+        ]
 
 
 def preset_overrides(cfg, *sections: str) -> dict:
@@ -77,9 +80,11 @@ def _override(value) -> str:
 
 def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
     """The hash of what a stage computes: its script's name, config and inputs' keys."""
-    payload = {"script": Path(stage.script).name, "config": {k: _override(v) for k, v in
-                                                             sorted(stage.config.items())},
-               "needs": {name: upstream[name] for name in sorted(stage.needs)}}
+    payload = {
+        "script": Path(stage.script).name,
+        "config": {k: _override(v) for k, v in sorted(stage.config.items())},
+        "needs": {name: upstream[name] for name in sorted(stage.needs)},
+    }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -162,12 +167,18 @@ def run_stages(stages: Sequence[Stage], log_dir: str | Path, progress=None) -> l
         seconds = time.perf_counter() - start
         if rc != 0:
             tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
-            raise StageFailed(f"stage {stage.name} failed (exit code {rc}); its log: {log}\n"
-                              f"{tail}")
-        write_json(output / RECORD, {"key": key, "stage": stage.name, "seconds": seconds,
-                                     "command": stage.command(), "needs": list(stage.needs)})
+            raise StageFailed(f"stage {stage.name} failed (exit code {rc}); its log: {log}\n{tail}")
+        write_json(
+            output / RECORD,
+            {
+                "key": key,
+                "stage": stage.name,
+                "seconds": seconds,
+                "command": stage.command(),
+                "needs": list(stage.needs),
+            },
+        )
         outcomes.append(Outcome(stage.name, key, "ran", seconds, str(output), str(log)))
         if progress:
             progress(stage, "ran")
     return outcomes
-

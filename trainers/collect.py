@@ -39,13 +39,21 @@ def make_env_kwargs(cfg: DictConfig) -> dict:
 def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
     manifest = collect_paired(
-        cfg.out_dir, make_env_kwargs(cfg), steps=cfg.steps, seed=cfg.env.seed,
-        behaviour=cfg.behaviour, expert_noise=cfg.expert_noise, test_fraction=cfg.test_fraction,
-        overwrite=cfg.overwrite, device=cfg.env.device,
+        cfg.out_dir,
+        make_env_kwargs(cfg),
+        steps=cfg.steps,
+        seed=cfg.env.seed,
+        behaviour=cfg.behaviour,
+        expert_noise=cfg.expert_noise,
+        test_fraction=cfg.test_fraction,
+        overwrite=cfg.overwrite,
+        device=cfg.env.device,
     )
     elapsed = time.perf_counter() - start
-    splits = {s: sum(e["length"] for e in manifest["episodes"] if e["split"] == s)
-              for s in ("train", "test")}
+    splits = {
+        s: sum(e["length"] for e in manifest["episodes"] if e["split"] == s)
+        for s in ("train", "test")
+    }
     logger = make_logger(cfg.logger.backend, cfg.out_dir, "collect", cfg.logger.project)
     if logger is not None:
         logger.log_scalar("collect/wall_time_s", elapsed)

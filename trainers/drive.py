@@ -27,18 +27,28 @@ def driver_table(scores: dict) -> str:
         ds = score["ds"]
         ci = f"± {ds['ci95']:.1f}" if ds["ci95"] is not None else "-"
         per_km = score["infractions_per_km"]
-        rows.append([
-            name,
-            "yes" if get_driver(name).blind else "no",
-            mean_std(score["rc"]),
-            mean_std(ds),
-            ci,
-            sum(r["collisions"] for r in score["routes"]),
-            sum(r["timed_out"] for r in score["routes"]),
-            f"{per_km['collision']:.2f}" if per_km["collision"] is not None else "-",
-        ])
-    headers = ["driver", "blind", "RC", "DS", "DS 95% CI", "collisions", "timeouts",
-               "collisions/km"]
+        rows.append(
+            [
+                name,
+                "yes" if get_driver(name).blind else "no",
+                mean_std(score["rc"]),
+                mean_std(ds),
+                ci,
+                sum(r["collisions"] for r in score["routes"]),
+                sum(r["timed_out"] for r in score["routes"]),
+                f"{per_km['collision']:.2f}" if per_km["collision"] is not None else "-",
+            ]
+        )
+    headers = [
+        "driver",
+        "blind",
+        "RC",
+        "DS",
+        "DS 95% CI",
+        "collisions",
+        "timeouts",
+        "collisions/km",
+    ]
     return markdown_table(headers, rows)
 
 
@@ -54,31 +64,52 @@ def main(cfg: DictConfig) -> None:
         routes = train_routes(cfg.env.seed, cfg.n_routes)
     start = time.perf_counter()
     scores = evaluate_drivers(
-        list(cfg.drivers), routes, seed=cfg.env.seed, scenario=cfg.env.scenario,
-        action=cfg.env.action, domain=cfg.env.domain,
+        list(cfg.drivers),
+        routes,
+        seed=cfg.env.seed,
+        scenario=cfg.env.scenario,
+        action=cfg.env.action,
+        domain=cfg.env.domain,
     )
     elapsed = time.perf_counter() - start
     table = driver_table(scores)
-    header = (f"Reference drivers on {len(routes)} {cfg.routes} routes of `{cfg.env.scenario}` "
-              f"({cfg.env.action} actions, {cfg.env.domain} domain), mean ± std over routes:")
+    header = (
+        f"Reference drivers on {len(routes)} {cfg.routes} routes of `{cfg.env.scenario}` "
+        f"({cfg.env.action} actions, {cfg.env.domain} domain), mean ± std over routes:"
+    )
     print(f"\n{header}\n\n{table}\n")
-    write_json(f"{cfg.out_dir}/metrics.json", {
-        "scenario": cfg.env.scenario, "action": cfg.env.action, "domain": cfg.env.domain,
-        "routes": routes, "wall_time_s": elapsed, "drivers": scores,
-    })
+    write_json(
+        f"{cfg.out_dir}/metrics.json",
+        {
+            "scenario": cfg.env.scenario,
+            "action": cfg.env.action,
+            "domain": cfg.env.domain,
+            "routes": routes,
+            "wall_time_s": elapsed,
+            "drivers": scores,
+        },
+    )
     with open(f"{cfg.out_dir}/drivers.md", "w") as f:
         f.write(f"{header}\n\n{table}\n")
     if cfg.record:  # every driver on the same routes, one above the other
         clips = []
         for name in cfg.drivers:
             driver = get_driver(name)
-            env = make_env(scenario=cfg.env.scenario, action=cfg.env.action,
-                           domain=cfg.env.domain, labels=False, modality="lidar",
-                           ego=driver.ego, cruise_speed=driver.cruise_speed,
-                           privileged=driver.privileged, render=True)
+            env = make_env(
+                scenario=cfg.env.scenario,
+                action=cfg.env.action,
+                domain=cfg.env.domain,
+                labels=False,
+                modality="lidar",
+                ego=driver.ego,
+                cruise_speed=driver.cruise_speed,
+                privileged=driver.privileged,
+                render=True,
+            )
             policy = driver_policy(driver, env.action_spec)
-            clips.append([f for seed in cfg.record_routes
-                          for f in route_frames(env, policy, seed, name)[0]])
+            clips.append(
+                [f for seed in cfg.record_routes for f in route_frames(env, policy, seed, name)[0]]
+            )
         print(f"video: {write_gif(f'{cfg.out_dir}/drivers.gif', clips)}")
     logger = make_logger(cfg.logger.backend, cfg.out_dir, "drive", cfg.logger.project)
     if logger is not None:

@@ -70,19 +70,22 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
 def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
     """Every stage the cases need (:mod:`prerequisites`), each naming the stages it reads."""
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
-    stages = [prerequisites.stitch_stage(cfg, case.name, kind, seed=cfg.seed)
-              for case in cases for kind in case_stitchers(cfg, case.name)[0]]
+    stages = [
+        prerequisites.stitch_stage(cfg, case.name, kind, seed=cfg.seed)
+        for case in cases
+        for kind in case_stitchers(cfg, case.name)[0]
+    ]
 
     def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=()):
-        return prerequisites.downstream_stage(cfg, name, mode, transform, native, updated,
-                                              stitcher, cfg.seed, cfg.action, needs)
+        return prerequisites.downstream_stage(
+            cfg, name, mode, transform, native, updated, stitcher, cfg.seed, cfg.action, needs
+        )
 
     targets = dict.fromkeys(get_case(c).target for c in driven)
     for t in targets:
         stages.append(downstream(native_stage(t), "train", "native", t))
         if cfg.blind:
-            stages.append(downstream(blind_stage(t), "eval", "blind", t,
-                                     needs=[native_stage(t)]))
+            stages.append(downstream(blind_stage(t), "eval", "blind", t, needs=[native_stage(t)]))
     for name in driven:
         case = get_case(name)
         s, t = case.source, case.target
@@ -91,8 +94,17 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
         native = [native_stage(t)]
         stages.append(downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native))
         for kind in kinds:
-            stages.append(downstream(names[kind], "eval", "stitched", t, s, kind,
-                                     needs=[*native, stitch_stage(name, kind)]))
+            stages.append(
+                downstream(
+                    names[kind],
+                    "eval",
+                    "stitched",
+                    t,
+                    s,
+                    kind,
+                    needs=[*native, stitch_stage(name, kind)],
+                )
+            )
         for mode in cfg.baselines:
             stages.append(downstream(names[mode], mode, "direct", t, s, needs=native))
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
@@ -127,26 +139,34 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
         take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
         take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
         for kind in kinds:
-            take(f"{case}: decoded BEV / detections, {kind}",
-                 stages[stitch_stage(case, kind)].output / "comparison.png",
-                 f"{case}_{kind}_comparison.png")
+            take(
+                f"{case}: decoded BEV / detections, {kind}",
+                stages[stitch_stage(case, kind)].output / "comparison.png",
+                f"{case}_{kind}_comparison.png",
+            )
         if "driving" in entry:
             names = stage_names(case, kinds, cfg.baselines)
             curves = {mode: metrics[names[mode]]["learning_curve"] for mode in cfg.baselines}
             native = results["native"][entry["target"]]
             if curves:
                 name = f"{case}_adaptation.png"
-                adaptation_curves(figures_dir / name, {"native": native["learning_curve"],
-                                                       **curves}, native["ds"]["mean"],
-                                  title=f"{case}: retraining and fine-tuning")
-                figures[f"{case}: learning curves of retraining and fine-tuning"] = \
+                adaptation_curves(
+                    figures_dir / name,
+                    {"native": native["learning_curve"], **curves},
+                    native["ds"]["mean"],
+                    title=f"{case}: retraining and fine-tuning",
+                )
+                figures[f"{case}: learning curves of retraining and fine-tuning"] = (
                     f"figures/{name}"
+                )
     return figures
 
 
 def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} " \
-           f"{platform.release()}, Python {platform.python_version()}"
+    return (
+        f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.system()} "
+        f"{platform.release()}, Python {platform.python_version()}"
+    )
 
 
 @hydra.main(config_path="config", config_name="experiment", version_base="1.3")
@@ -173,25 +193,47 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit(str(error)) from None
     bar.close()
     by_name = {s.name: s for s in stages}
-    metrics = {s.name: json.loads((s.output / "metrics.json").read_text())
-               for s in stages if (s.output / "metrics.json").exists()}
+    metrics = {
+        s.name: json.loads((s.output / "metrics.json").read_text())
+        for s in stages
+        if (s.output / "metrics.json").exists()
+    }
     kinds = [*cfg.stitchers, *cfg.extra_stitchers]
     applicable = {c: case_stitchers(cfg, c) for c in dict.fromkeys([*driven, *aligned])}
-    results = build_results(metrics, driven, aligned, {c: a[0] for c, a in applicable.items()},
-                            {c: a[1] for c, a in applicable.items() if a[1]},
-                            list(cfg.baselines), cfg.blind)
+    results = build_results(
+        metrics,
+        driven,
+        aligned,
+        {c: a[0] for c, a in applicable.items()},
+        {c: a[1] for c, a in applicable.items() if a[1]},
+        list(cfg.baselines),
+        cfg.blind,
+    )
     meta = {
-        "preset": cfg.preset.name, "cases": driven, "alignment_cases": aligned,
-        "seed": cfg.seed, "machine": machine(), "wall_time_s": time.perf_counter() - start,
+        "preset": cfg.preset.name,
+        "cases": driven,
+        "alignment_cases": aligned,
+        "seed": cfg.seed,
+        "machine": machine(),
+        "wall_time_s": time.perf_counter() - start,
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "versions": {p: version(p) for p in VERSIONS},
         "stages_ran": sum(o.status == "ran" for o in outcomes),
         "stages_cached": sum(o.status == "cached" for o in outcomes),
         "stages": [vars(o) for o in outcomes],
         "action": cfg.action,
-        "native_runs": {t: str(native_downstream_dir(prerequisites.roots_of(cfg)["sac_root"], t,
-                                                     cfg.preset.name, cfg.action, cfg.seed))
-                        for t in results["native"]},
+        "native_runs": {
+            t: str(
+                native_downstream_dir(
+                    prerequisites.roots_of(cfg)["sac_root"],
+                    t,
+                    cfg.preset.name,
+                    cfg.action,
+                    cfg.seed,
+                )
+            )
+            for t in results["native"]
+        },
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     figures = copy_figures(cfg, results, metrics, by_name, out)
@@ -199,8 +241,10 @@ def main(cfg: DictConfig) -> None:
     (out / "REPORT.md").write_text(render_report(results, kinds, figures, meta))
     print("\nTable 1: driving\n\n" + driving_table(results))
     print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
-    print(f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached; "
-          f"{meta['wall_time_s'] / 60:.1f} min -> {out / 'REPORT.md'}")
+    print(
+        f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached; "
+        f"{meta['wall_time_s'] / 60:.1f} min -> {out / 'REPORT.md'}"
+    )
 
 
 if __name__ == "__main__":

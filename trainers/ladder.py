@@ -33,24 +33,34 @@ import prerequisites  # trainers/prerequisites.py: the one build path
 
 register_resolvers()
 RUNGS = (*ORACLES, "native")
-LABELS = {"privileged": "(a) privileged state (true kinematics, 10 nearest cars)",
-          "bev_label": "(b) true BEV label, pooled to 5x8x8",
-          "native": "(c) m1's latent (the native stack)",
-          "blind": "native stack, constant latent (perception-blind control)"}
+LABELS = {
+    "privileged": "(a) privileged state (true kinematics, 10 nearest cars)",
+    "bev_label": "(b) true BEV label, pooled to 5x8x8",
+    "native": "(c) m1's latent (the native stack)",
+    "blind": "native stack, constant latent (perception-blind control)",
+}
 
 
 def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
     """One stage per rung and seed (the native stacks first), with the data and perception
     they need (:mod:`prerequisites`)."""
     stages = {}
-    order = [r for r in ("native", "blind", *ORACLES)
-             if r in cfg.rungs or (r == "blind" and cfg.blind)]
+    order = [
+        r for r in ("native", "blind", *ORACLES) if r in cfg.rungs or (r == "blind" and cfg.blind)
+    ]
     for rung in order:
         for seed in cfg.seeds:
             needs = [f"native/s{seed}"] if rung == "blind" else []
             stages[rung, seed] = prerequisites.downstream_stage(
-                cfg, f"{rung}/s{seed}", "eval" if rung == "blind" else "train", rung,
-                cfg.native, seed=seed, action=cfg.action, needs=needs)
+                cfg,
+                f"{rung}/s{seed}",
+                "eval" if rung == "blind" else "train",
+                rung,
+                cfg.native,
+                seed=seed,
+                action=cfg.action,
+                needs=needs,
+            )
     return stages
 
 
@@ -67,44 +77,77 @@ def check_cfg(cfg: DictConfig) -> None:
 def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") -> tuple[str, dict]:
     """The ladder's Markdown table and its figures: per rung, DS and RC over seeds x routes,
     the bootstrap interval, each seed's DS, and the paired difference to ``reference``."""
-    scores = {rung: seed_route_scores({s: m["driving"]["routes"] for s, m in by_seed.items()})
-              for rung, by_seed in runs.items()}
+    scores = {
+        rung: seed_route_scores({s: m["driving"]["routes"] for s, m in by_seed.items()})
+        for rung, by_seed in runs.items()
+    }
     rows, figures = [], {}
     for rung, by_seed in runs.items():
         ds = bootstrap_mean(_grid(scores[rung]))
         rc = [r["rc"] for m in by_seed.values() for r in m["driving"]["routes"]]
         dss = list(scores[rung].values())
-        diff = (paired_difference(scores[rung], scores[reference])
-                if reference in scores and rung != reference else None)
+        diff = (
+            paired_difference(scores[rung], scores[reference])
+            if reference in scores and rung != reference
+            else None
+        )
         seeds = {s: m["driving"]["ds"]["mean"] for s, m in by_seed.items()}
         minutes = [m["training_time_s"] / 60 for m in by_seed.values() if m["training_time_s"]]
-        figures[rung] = {"ds": ds, "ds_std": _std(dss), "rc_mean": sum(rc) / len(rc),
-                         "rc_std": _std(rc), "ds_by_seed": seeds, "paired_to_native": diff,
-                         "training_min": minutes}
-        rows.append([
-            LABELS[rung], f"{sum(rc) / len(rc):.1f} ± {_std(rc):.1f}",
-            f"{ds['mean']:.1f} ± {_std(dss):.1f}", f"[{ds['ci_low']:.1f}, {ds['ci_high']:.1f}]",
-            ", ".join(f"{v:.1f}" for v in seeds.values()),
-            "-" if diff is None else
-            f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]",
-            f"{max(minutes):.0f}" if minutes else "-",
-        ])
-    headers = ["input to the downstream", "RC", "DS", "DS 95% CI", "DS per seed",
-               f"DS - {reference} (paired, 95% CI)", "training min (max over seeds)"]
+        figures[rung] = {
+            "ds": ds,
+            "ds_std": _std(dss),
+            "rc_mean": sum(rc) / len(rc),
+            "rc_std": _std(rc),
+            "ds_by_seed": seeds,
+            "paired_to_native": diff,
+            "training_min": minutes,
+        }
+        rows.append(
+            [
+                LABELS[rung],
+                f"{sum(rc) / len(rc):.1f} ± {_std(rc):.1f}",
+                f"{ds['mean']:.1f} ± {_std(dss):.1f}",
+                f"[{ds['ci_low']:.1f}, {ds['ci_high']:.1f}]",
+                ", ".join(f"{v:.1f}" for v in seeds.values()),
+                "-"
+                if diff is None
+                else f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]",
+                f"{max(minutes):.0f}" if minutes else "-",
+            ]
+        )
+    headers = [
+        "input to the downstream",
+        "RC",
+        "DS",
+        "DS 95% CI",
+        "DS per seed",
+        f"DS - {reference} (paired, 95% CI)",
+        "training min (max over seeds)",
+    ]
     return markdown_table(headers, rows), figures
 
 
 def ladder_curves(path: Path, runs: dict[str, dict[int, dict]]) -> Path:
     """The trained rungs' learning curves (DS on the curve routes, mean and range over seeds)."""
-    return seed_curves(path, {rung: {s: m["learning_curve"] for s, m in by_seed.items()}
-                              for rung, by_seed in runs.items() if rung != "blind"},
-                       f"learning curves, {routes_curve(runs)} routes per evaluation")
+    return seed_curves(
+        path,
+        {
+            rung: {s: m["learning_curve"] for s, m in by_seed.items()}
+            for rung, by_seed in runs.items()
+            if rung != "blind"
+        },
+        f"learning curves, {routes_curve(runs)} routes per evaluation",
+    )
 
 
 def routes_curve(runs: dict[str, dict[int, dict]]) -> int:
     """Routes of each evaluation during training (the same for every rung and seed)."""
-    return next(len(m["curve_routes"]) for by_seed in runs.values() for m in by_seed.values()
-                if m.get("curve_routes"))
+    return next(
+        len(m["curve_routes"])
+        for by_seed in runs.values()
+        for m in by_seed.values()
+        if m.get("curve_routes")
+    )
 
 
 def _grid(scores: dict) -> list[list[float]]:
@@ -131,30 +174,48 @@ def main(cfg: DictConfig) -> None:
         if status != "running":
             bar.update(1)
 
-    outcomes = run_stages(prerequisites.with_prerequisites(cfg, stages.values(), cfg.action),
-                          out / "logs", progress)
+    outcomes = run_stages(
+        prerequisites.with_prerequisites(cfg, stages.values(), cfg.action), out / "logs", progress
+    )
     bar.close()
-    runs = {rung: {seed: json.loads((Path(stages[rung, seed].output) / "metrics.json")
-                                    .read_text()) for seed in cfg.seeds}
-            for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]}
+    runs = {
+        rung: {
+            seed: json.loads((Path(stages[rung, seed].output) / "metrics.json").read_text())
+            for seed in cfg.seeds
+        }
+        for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]
+    }
     table, figures = ladder_table(runs)
     routes = len(runs[cfg.rungs[0]][cfg.seeds[0]]["driving"]["routes"])
-    header = (f"Perception ladder, preset `{cfg.preset.name}`, {cfg.action} actions: "
-              f"{len(cfg.seeds)} seeds ({', '.join(map(str, cfg.seeds))}) x {routes} eval "
-              f"routes, the same trainer and budget on every rung. DS and RC: mean ± std over "
-              f"seeds x routes; the 95 % intervals are two-level bootstraps (seeds and routes "
-              f"resampled together), the difference paired on the same seeds and routes.")
+    header = (
+        f"Perception ladder, preset `{cfg.preset.name}`, {cfg.action} actions: "
+        f"{len(cfg.seeds)} seeds ({', '.join(map(str, cfg.seeds))}) x {routes} eval "
+        f"routes, the same trainer and budget on every rung. DS and RC: mean ± std over "
+        f"seeds x routes; the 95 % intervals are two-level bootstraps (seeds and routes "
+        f"resampled together), the difference paired on the same seeds and routes."
+    )
     command = "python trainers/ladder.py " + " ".join(
-        f"{k}={v}" for k, v in [("preset", cfg.preset.name),
-                                ("seeds", "[" + ",".join(map(str, cfg.seeds)) + "]")])
-    (out / "ladder.md").write_text(f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\n"
-                                   f"Made by `{command}`.\n")
+        f"{k}={v}"
+        for k, v in [
+            ("preset", cfg.preset.name),
+            ("seeds", "[" + ",".join(map(str, cfg.seeds)) + "]"),
+        ]
+    )
+    (out / "ladder.md").write_text(
+        f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\nMade by `{command}`.\n"
+    )
     ladder_curves(out / "ladder.png", runs)
-    write_json(out / "results.json", {
-        "rungs": figures, "seeds": list(cfg.seeds), "routes": routes,
-        "wall_time_s": time.perf_counter() - start,
-        "stages": [vars(o) for o in outcomes],
-        "config": OmegaConf.to_container(cfg, resolve=True)})
+    write_json(
+        out / "results.json",
+        {
+            "rungs": figures,
+            "seeds": list(cfg.seeds),
+            "routes": routes,
+            "wall_time_s": time.perf_counter() - start,
+            "stages": [vars(o) for o in outcomes],
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        },
+    )
     print(f"\n{header}\n\n{table}\n\n-> {out}")
 
 

@@ -32,18 +32,29 @@ def main(cfg: DictConfig) -> None:
     spec = get_model(cfg.model)
     prerequisites.build([prerequisites.dataset_stage(cfg, spec.dataset.name)], cfg.build_logs)
     dataset = spec.dataset.path(cfg.data_root, cfg.preset.name)
-    logger = make_logger(cfg.logger.backend, cfg.run_dir, f"perception_{spec.name}",
-                         cfg.logger.project)
+    logger = make_logger(
+        cfg.logger.backend, cfg.run_dir, f"perception_{spec.name}", cfg.logger.project
+    )
     metrics = train_perception(
-        spec.config, spec.name, spec.seed, dataset, spec.side, cfg.run_dir,
-        epochs=cfg.preset.perception.epochs, batch_size=cfg.preset.perception.batch_size,
-        lr=cfg.preset.perception.lr, logger=logger, device=device,
+        spec.config,
+        spec.name,
+        spec.seed,
+        dataset,
+        spec.side,
+        cfg.run_dir,
+        epochs=cfg.preset.perception.epochs,
+        batch_size=cfg.preset.perception.batch_size,
+        lr=cfg.preset.perception.lr,
+        logger=logger,
+        device=device,
     )
     test = metrics["test"]
-    score = (f"mIoU {test['miou']:.3f}" if "miou" in test else f"mAP@50 {test['map50']:.3f}")
-    print(f"{spec.name}: test {score} after {metrics['epochs']} epochs "
-          f"({metrics['train_time_s']:.0f} s, {metrics['samples_per_s']:.0f} samples/s) "
-          f"-> {cfg.run_dir}")
+    score = f"mIoU {test['miou']:.3f}" if "miou" in test else f"mAP@50 {test['map50']:.3f}"
+    print(
+        f"{spec.name}: test {score} after {metrics['epochs']} epochs "
+        f"({metrics['train_time_s']:.0f} s, {metrics['samples_per_s']:.0f} samples/s) "
+        f"-> {cfg.run_dir}"
+    )
 
 
 if __name__ == "__main__":

@@ -35,10 +35,17 @@ def roots_of(cfg: DictConfig) -> dict[str, Path]:
     trainer's own ``data_root``, ``perception_root``, ``stitch_root`` and ``sac_root``."""
     if "root" in cfg:
         root = Path(cfg.root)
-        return {"data_root": root / "data", "perception_root": root / "perception",
-                "stitch_root": root / "stitch", "sac_root": root / "sac"}
-    return {k: Path(cfg[k]) for k in ("data_root", "perception_root", "stitch_root",
-                                      "sac_root") if k in cfg}
+        return {
+            "data_root": root / "data",
+            "perception_root": root / "perception",
+            "stitch_root": root / "stitch",
+            "sac_root": root / "sac",
+        }
+    return {
+        k: Path(cfg[k])
+        for k in ("data_root", "perception_root", "stitch_root", "sac_root")
+        if k in cfg
+    }
 
 
 def _logger(cfg: DictConfig) -> dict:
@@ -59,10 +66,13 @@ def dataset_stage(cfg: DictConfig, dataset: str, action: str = "discrete") -> St
     (perception trains on the discrete one; a continuous stack's ``d_A`` reads its own)."""
     out = dataset_dir(roots_of(cfg)["data_root"], dataset, cfg.preset.name, action)
     logger = {k: v for k, v in _logger(cfg).items() if k != "device"}  # collection: the CPU
-    return Stage(dataset_name(dataset, action), TRAINERS / "collect.py",
-                 {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0,
-                  "env.action": action},
-                 out, paths={"out_dir": out, **logger})
+    return Stage(
+        dataset_name(dataset, action),
+        TRAINERS / "collect.py",
+        {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0, "env.action": action},
+        out,
+        paths={"out_dir": out, **logger},
+    )
 
 
 def perception_name(model: str) -> str:
@@ -73,10 +83,14 @@ def perception_stage(cfg: DictConfig, model: str) -> Stage:
     """A registry perception model trained with the preset, on its own dataset."""
     roots = roots_of(cfg)
     out = perception_dir(roots["perception_root"], model, cfg.preset.name)
-    return Stage(perception_name(model), TRAINERS / "perception.py",
-                 {"model": model, **preset_overrides(cfg, "data", "perception")}, out,
-                 paths={"data_root": roots["data_root"], "run_dir": out, **_logger(cfg)},
-                 needs=[dataset_name(MODELS[model].dataset.name)])
+    return Stage(
+        perception_name(model),
+        TRAINERS / "perception.py",
+        {"model": model, **preset_overrides(cfg, "data", "perception")},
+        out,
+        paths={"data_root": roots["data_root"], "run_dir": out, **_logger(cfg)},
+        needs=[dataset_name(MODELS[model].dataset.name)],
+    )
 
 
 def stitcher_options(cfg: DictConfig, kind: str) -> dict:
@@ -97,60 +111,103 @@ def stitch_stage(cfg: DictConfig, case: str, kind: str, seed: int = 0) -> Stage:
     """A ``kind`` stitcher fitted for ``case`` on the case's paired dataset."""
     roots, spec = roots_of(cfg), get_case(case)
     out = stitch_dir(roots["stitch_root"], case, kind, cfg.preset.name)
-    return Stage(stitch_name(case, kind), TRAINERS / "stitch.py",
-                 {"case": case, "stitcher": kind, "seed": seed, **stitcher_options(cfg, kind),
-                  **preset_overrides(cfg, "data", "perception")}, out,
-                 paths={"data_root": roots["data_root"],
-                        "perception_root": roots["perception_root"], "run_dir": out,
-                        **_logger(cfg)},
-                 needs=[perception_name(spec.source), perception_name(spec.target),
-                        dataset_name(CASE_DOMAIN)])
+    return Stage(
+        stitch_name(case, kind),
+        TRAINERS / "stitch.py",
+        {
+            "case": case,
+            "stitcher": kind,
+            "seed": seed,
+            **stitcher_options(cfg, kind),
+            **preset_overrides(cfg, "data", "perception"),
+        },
+        out,
+        paths={
+            "data_root": roots["data_root"],
+            "perception_root": roots["perception_root"],
+            "run_dir": out,
+            **_logger(cfg),
+        },
+        needs=[
+            perception_name(spec.source),
+            perception_name(spec.target),
+            dataset_name(CASE_DOMAIN),
+        ],
+    )
 
 
-def downstream_stage(cfg: DictConfig, name: str, mode: str, transform: str, native: str,
-                     updated: str | None = None, stitcher: str | None = None, seed: int = 0,
-                     action: str = "discrete", needs: Sequence[str] = ()) -> Stage:
+def downstream_stage(
+    cfg: DictConfig,
+    name: str,
+    mode: str,
+    transform: str,
+    native: str,
+    updated: str | None = None,
+    stitcher: str | None = None,
+    seed: int = 0,
+    action: str = "discrete",
+    needs: Sequence[str] = (),
+) -> Stage:
     """A run of ``trainers/sac.py``: train / retrain / finetune / eval of a downstream stack.
     Its datasets and, for a learned perception, its perception models are needed; ``needs``
     adds the stages it reads besides (the native stack, a stitcher)."""
     roots = roots_of(cfg)
-    out = sac_dir(roots["sac_root"], native, cfg.preset.name, mode, transform, updated,
-                  stitcher, action, seed)
-    datasets = [dataset_name(CASE_DOMAIN), *([] if action == "discrete"
-                                             else [dataset_name(CASE_DOMAIN, action)])]
-    models = [] if transform in ("privileged", "bev_label") else [
-        perception_name(native), *([perception_name(updated)] if updated else [])]
+    out = sac_dir(
+        roots["sac_root"], native, cfg.preset.name, mode, transform, updated, stitcher, action, seed
+    )
+    datasets = [
+        dataset_name(CASE_DOMAIN),
+        *([] if action == "discrete" else [dataset_name(CASE_DOMAIN, action)]),
+    ]
+    models = (
+        []
+        if transform in ("privileged", "bev_label")
+        else [perception_name(native), *([perception_name(updated)] if updated else [])]
+    )
     collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
-    config = {"mode": mode, "env.transform": transform, "native": native, "env.seed": seed,
-              "env.action": action, **preset_overrides(cfg, "data", "perception", "sac")}
+    config = {
+        "mode": mode,
+        "env.transform": transform,
+        "native": native,
+        "env.seed": seed,
+        "env.action": action,
+        **preset_overrides(cfg, "data", "perception", "sac"),
+    }
     if updated is not None:
         config["updated"] = updated
     if stitcher is not None:
         config.update({"stitcher": stitcher, **stitcher_options(cfg, stitcher)})
-    return Stage(name, TRAINERS / "sac.py", config, out,
-                 paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector,
-                        **_logger(cfg)},
-                 needs=[*datasets, *dict.fromkeys(models), *needs])
+    return Stage(
+        name,
+        TRAINERS / "sac.py",
+        config,
+        out,
+        paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector, **_logger(cfg)},
+        needs=[*datasets, *dict.fromkeys(models), *needs],
+    )
 
 
 def native_name(native: str, seed: int = 0) -> str:
     return f"native/{native}" + ("" if seed == 0 else f"/s{seed}")
 
 
-def native_stage(cfg: DictConfig, native: str, seed: int = 0, action: str = "discrete"
-                 ) -> Stage:
+def native_stage(cfg: DictConfig, native: str, seed: int = 0, action: str = "discrete") -> Stage:
     """The native stack: world model + SAC trained on ``native``'s latent."""
-    return downstream_stage(cfg, native_name(native, seed), "train", "native", native,
-                            seed=seed, action=action)
+    return downstream_stage(
+        cfg, native_name(native, seed), "train", "native", native, seed=seed, action=action
+    )
 
 
 def native_checkpoint(cfg: DictConfig, native: str, seed: int, action: str) -> Path:
-    return native_downstream_dir(roots_of(cfg)["sac_root"], native, cfg.preset.name, action,
-                                 seed) / "downstream"
+    return (
+        native_downstream_dir(roots_of(cfg)["sac_root"], native, cfg.preset.name, action, seed)
+        / "downstream"
+    )
 
 
-def with_prerequisites(cfg: DictConfig, stages: Iterable[Stage], action: str = "discrete"
-                       ) -> list[Stage]:
+def with_prerequisites(
+    cfg: DictConfig, stages: Iterable[Stage], action: str = "discrete"
+) -> list[Stage]:
     """``stages`` and every dataset and perception stage they need, in dependency order."""
     stages = list(stages)
     wanted = {n for s in stages for n in s.needs}
@@ -174,12 +231,12 @@ def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[s
     def progress(stage: Stage, status: str) -> None:
         if status == "running":
             started[stage.name] = time.perf_counter()
-            printer(f"building {stage.name} -> {stage.output} (log: {log_dir}/"
-                    f"{stage.name.replace('/', '__')}.log)")
+            printer(
+                f"building {stage.name} -> {stage.output} (log: {log_dir}/"
+                f"{stage.name.replace('/', '__')}.log)"
+            )
         elif status == "ran":
             printer(f"built {stage.name} in {time.perf_counter() - started[stage.name]:.0f} s")
 
     outcomes = run_stages(stages, log_dir, progress)
     return {o.name: Path(o.output) for o in outcomes}
-
-

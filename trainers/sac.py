@@ -68,8 +68,7 @@ RUNS = {
     **{oracle: ("train",) for oracle in ORACLES},
 }
 """The valid runs: each ``env.transform`` and its modes, the first one its default."""
-BUDGETS = {"train": "total_frames", "retrain": "retrain_frames",
-           "finetune": "finetune_frames"}
+BUDGETS = {"train": "total_frames", "retrain": "retrain_frames", "finetune": "finetune_frames"}
 """The preset's interaction budget of each training mode."""
 OWN_KEYS = {*BUDGETS.values(), "final_eval_routes"}
 
@@ -81,9 +80,11 @@ def run_mode(mode: str | None, transform: str) -> str:
         raise ValueError(f"unknown env.transform {transform!r}; valid: {list(RUNS)}")
     mode = RUNS[transform][0] if mode is None else mode
     if mode not in RUNS[transform]:
-        raise ValueError(f"env.transform={transform} runs in mode {'/'.join(RUNS[transform])}, "
-                         f"not mode={mode} (retrain / finetune adapt the downstream to the "
-                         "updated encoder as it is: env.transform=direct)")
+        raise ValueError(
+            f"env.transform={transform} runs in mode {'/'.join(RUNS[transform])}, "
+            f"not mode={mode} (retrain / finetune adapt the downstream to the "
+            "updated encoder as it is: env.transform=direct)"
+        )
     return mode
 
 
@@ -97,14 +98,17 @@ def split_preset(sac: DictConfig) -> tuple[dict, dict, dict]:
     factor, temperature): every key goes to exactly one of them or is the trainer's own
     (budgets, final evaluation), so the YAML and the dataclasses cannot drift apart."""
     values = OmegaConf.to_container(sac)
-    groups = ({f.name for f in fields(TrainSettings)},
-              {f.name for f in fields(DownstreamConfig)},
-              set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"})
+    groups = (
+        {f.name for f in fields(TrainSettings)},
+        {f.name for f in fields(DownstreamConfig)},
+        set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"},
+    )
     unknown = sorted(set(values) - OWN_KEYS - set().union(*groups))
     if unknown:
         raise ValueError(f"preset.sac has keys no setting reads: {unknown}")
-    return tuple({k: v for k, v in values.items() if k in group and k not in OWN_KEYS}
-                 for group in groups)
+    return tuple(
+        {k: v for k, v in values.items() if k in group and k not in OWN_KEYS} for group in groups
+    )
 
 
 def updated_model(cfg: DictConfig) -> str | None:
@@ -119,8 +123,9 @@ def make_case(cfg: DictConfig):
         if (case.source, case.target) == (cfg.updated, cfg.native):
             return case
     valid = [(c.source, c.target) for c in CASES.values()]
-    raise ValueError(f"no case updates {cfg.native} with {cfg.updated}; valid (updated, native) "
-                     f"pairs: {valid}")
+    raise ValueError(
+        f"no case updates {cfg.native} with {cfg.updated}; valid (updated, native) pairs: {valid}"
+    )
 
 
 def prerequisite_stages(cfg: DictConfig) -> list:
@@ -171,12 +176,21 @@ def make_env_factory(cfg: DictConfig, routes: str):
     else:
         encoder = perception_checkpoint(cfg, cfg.updated)
         if transform == "stitched":
-            stitcher = stitch_dir(cfg.stitch_root, make_case(cfg).name, cfg.stitcher,
-                                  cfg.preset.name) / "stitcher"
-    return partial(make_driving_env, encoder, stitcher, cfg.preset.sac.context,
-                   scenario=cfg.env.scenario, action=cfg.env.action, routes=routes,
-                   seed=cfg.env.seed, device=cfg.env.device), {
-        "encoder": str(encoder), "stitcher": None if stitcher is None else str(stitcher)}
+            stitcher = (
+                stitch_dir(cfg.stitch_root, make_case(cfg).name, cfg.stitcher, cfg.preset.name)
+                / "stitcher"
+            )
+    return partial(
+        make_driving_env,
+        encoder,
+        stitcher,
+        cfg.preset.sac.context,
+        scenario=cfg.env.scenario,
+        action=cfg.env.action,
+        routes=routes,
+        seed=cfg.env.seed,
+        device=cfg.env.device,
+    ), {"encoder": str(encoder), "stitcher": None if stitcher is None else str(stitcher)}
 
 
 def native_path(cfg: DictConfig) -> Path:
@@ -193,8 +207,11 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     _, architecture, learning = split_preset(cfg.preset.sac)
     device = resolve_device(cfg.device)
     if cfg.mode in ("train", "retrain"):
-        config = DownstreamConfig(latent_shape=tuple(env.observation_spec["z"].shape),
-                                  action=cfg.env.action, **architecture)
+        config = DownstreamConfig(
+            latent_shape=tuple(env.observation_spec["z"].shape),
+            action=cfg.env.action,
+            **architecture,
+        )
         return Downstream(config, env.action_spec, device=device, **learning), {}
     path = native_path(cfg)
     downstream, meta = load_downstream(path, env.action_spec, device=device, **learning)
@@ -202,8 +219,9 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     return downstream, meta
 
 
-def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict,
-        native_downstream: Downstream | None) -> dict | None:
+def d_a(
+    cfg: DictConfig, downstream: Downstream, pipeline: dict, native_downstream: Downstream | None
+) -> dict | None:
     """The action discrepancy of this pipeline against the native one on paired test states
     of the downstream's world (:func:`pipeline_discrepancy`); ``None`` without a native
     stack to compare with."""
@@ -213,9 +231,14 @@ def d_a(cfg: DictConfig, downstream: Downstream, pipeline: dict,
     spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
     return pipeline_discrepancy(
         spec.path(cfg.data_root, cfg.preset.name, cfg.env.action),
-        perception_checkpoint(cfg, cfg.native), spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
-        perception_checkpoint(cfg, tested), spec.side(MODELS[tested].suite, CASE_DOMAIN),
-        pipeline["stitcher"], native_downstream, downstream)
+        perception_checkpoint(cfg, cfg.native),
+        spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
+        perception_checkpoint(cfg, tested),
+        spec.side(MODELS[tested].suite, CASE_DOMAIN),
+        pipeline["stitcher"],
+        native_downstream,
+        downstream,
+    )
 
 
 def native_target_ds(cfg: DictConfig, routes) -> float | None:
@@ -224,12 +247,13 @@ def native_target_ds(cfg: DictConfig, routes) -> float | None:
     path = native_path(cfg).parent / "metrics.json"
     if not path.exists():
         return None
-    by_route = {r["route_seed"]: r["ds"] for r in
-                json.loads(path.read_text())["driving"]["routes"]}
+    by_route = {r["route_seed"]: r["ds"] for r in json.loads(path.read_text())["driving"]["routes"]}
     missing = [r for r in routes if r not in by_route]
     if missing:
-        raise ValueError(f"the native stack at {path} was not evaluated on the curve routes "
-                         f"{missing}: rerun its final evaluation on at least these")
+        raise ValueError(
+            f"the native stack at {path} was not evaluated on the curve routes "
+            f"{missing}: rerun its final evaluation on at least these"
+        )
     return sum(by_route[r] for r in routes) / len(routes)
 
 
@@ -241,10 +265,12 @@ def main(cfg: DictConfig) -> None:
     os.environ["OMP_NUM_THREADS"] = str(cfg.threads)  # collector workers are spawned with it
     start = time.perf_counter()
     run_dir = Path(cfg.run_dir)
-    print(f"sac.py: mode={cfg.mode} env.transform={cfg.env.transform} native={cfg.native}"
-          + (f" updated={cfg.updated}" if updated_model(cfg) else "")
-          + (f" stitcher={cfg.stitcher}" if cfg.env.transform == "stitched" else "")
-          + f" preset={cfg.preset.name} -> {run_dir}")
+    print(
+        f"sac.py: mode={cfg.mode} env.transform={cfg.env.transform} native={cfg.native}"
+        + (f" updated={cfg.updated}" if updated_model(cfg) else "")
+        + (f" stitcher={cfg.stitcher}" if cfg.env.transform == "stitched" else "")
+        + f" preset={cfg.preset.name} -> {run_dir}"
+    )
     prerequisites.build(prerequisite_stages(cfg), cfg.build_logs)
 
     # -- the pipeline and the stack
@@ -254,10 +280,12 @@ def main(cfg: DictConfig) -> None:
     downstream, loaded_meta = make_downstream(cfg, eval_env)
     native_downstream = downstream  # what d_A compares against: the stack before any update
     if cfg.mode in ("retrain", "finetune"):
-        native_downstream = load_downstream(native_path(cfg), eval_env.action_spec,
-                                            device=downstream.device)[0]
-    logger = make_logger(cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}",
-                         cfg.logger.project)
+        native_downstream = load_downstream(
+            native_path(cfg), eval_env.action_spec, device=downstream.device
+        )[0]
+    logger = make_logger(
+        cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}", cfg.logger.project
+    )
     before = parameter_hash(downstream)
 
     # -- training (not for a frozen evaluation)
@@ -265,62 +293,89 @@ def main(cfg: DictConfig) -> None:
     if cfg.mode != "eval":
         schedule, _, _ = split_preset(cfg.preset.sac)
         settings = TrainSettings(
-            **schedule, total_frames=cfg.preset.sac[BUDGETS[cfg.mode]],
-            collector_backend=cfg.collector.backend, num_workers=cfg.collector.workers,
-            collector_sync=cfg.collector.sync, seed=cfg.env.seed)
+            **schedule,
+            total_frames=cfg.preset.sac[BUDGETS[cfg.mode]],
+            collector_backend=cfg.collector.backend,
+            num_workers=cfg.collector.workers,
+            collector_sync=cfg.collector.sync,
+            seed=cfg.env.seed,
+        )
         if cfg.mode == "finetune":  # starts from a trained policy: no random steps
             settings.init_random_frames = 0
         if cfg.mode != "train":
             settings.target_ds = native_target_ds(cfg, settings.curve_routes)
-        meta = {"mode": cfg.mode, "perception": pipeline, "native": cfg.native,
-                "updated": updated_model(cfg),
-                "latent_shape": list(downstream.config.latent_shape),
-                "scenario": cfg.env.scenario, "action": cfg.env.action}
-        record = train_downstream(downstream, train_env_factory, eval_env, run_dir, settings,
-                                  meta, logger)
+        meta = {
+            "mode": cfg.mode,
+            "perception": pipeline,
+            "native": cfg.native,
+            "updated": updated_model(cfg),
+            "latent_shape": list(downstream.config.latent_shape),
+            "scenario": cfg.env.scenario,
+            "action": cfg.env.action,
+        }
+        record = train_downstream(
+            downstream, train_env_factory, eval_env, run_dir, settings, meta, logger
+        )
         save_downstream(run_dir / "downstream", downstream, {**meta, "frames": record["frames"]})
 
     # -- the final evaluation and its record
-    score = evaluate_downstream(downstream, eval_env,
-                                EVAL_ROUTES[: cfg.preset.sac.final_eval_routes])
+    score = evaluate_downstream(
+        downstream, eval_env, EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
+    )
     after = parameter_hash(downstream)
     if cfg.mode == "eval" and before != after:
         raise RuntimeError("evaluation changed downstream weights")
     n_params = downstream.num_parameters()
     updated = n_params if cfg.mode != "eval" else 0
     metrics = {
-        "mode": cfg.mode, "transform": cfg.env.transform, "native": cfg.native,
+        "mode": cfg.mode,
+        "transform": cfg.env.transform,
+        "native": cfg.native,
         "updated": updated_model(cfg),
         "stitcher": cfg.stitcher if cfg.env.transform == "stitched" else None,
-        "preset": cfg.preset.name, "perception": pipeline,
-        "driving": score, "d_A": d_a(cfg, downstream, pipeline, native_downstream),
+        "preset": cfg.preset.name,
+        "perception": pipeline,
+        "driving": score,
+        "d_A": d_a(cfg, downstream, pipeline, native_downstream),
         "wall_time_s": time.perf_counter() - start,
         "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),
         "expert_demo_steps": record.get("demo_frames", 0),
         "peak_host_memory_gb": peak_host_memory_gb(),
         "peak_cuda_memory_gb": peak_cuda_memory_gb(),
-        "downstream_parameters": n_params, "parameters_updated": updated,
+        "downstream_parameters": n_params,
+        "parameters_updated": updated,
         "parameters_updated_pct": 100.0 * updated / n_params,
-        "interaction_steps": record["frames"], "frames_to_90pct_native": record[
-            "frames_to_target"], "learning_curve": record["curve"],
+        "interaction_steps": record["frames"],
+        "frames_to_90pct_native": record["frames_to_target"],
+        "learning_curve": record["curve"],
         "curve_routes": record.get("curve_routes"),
-        "parameter_hash": after, "loaded": loaded_meta.get("perception"),
+        "parameter_hash": after,
+        "loaded": loaded_meta.get("perception"),
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     if cfg.record:  # watch it drive
-        video = record_routes(run_dir / "drive.gif", make_env_factory(cfg, "eval")[0](
-            render=True), downstream.policy(deterministic=True), list(cfg.record_routes),
-            f"{cfg.mode} {cfg.env.transform}")
+        video = record_routes(
+            run_dir / "drive.gif",
+            make_env_factory(cfg, "eval")[0](render=True),
+            downstream.policy(deterministic=True),
+            list(cfg.record_routes),
+            f"{cfg.mode} {cfg.env.transform}",
+        )
         metrics["video"] = str(video)
     write_json(run_dir / "metrics.json", metrics)
     if record["curve"]:
-        learning_curve(run_dir / "learning_curve.png", record["curve"],
-                       f"{cfg.mode} {cfg.env.transform} ({cfg.native}, {updated_model(cfg)})")
+        learning_curve(
+            run_dir / "learning_curve.png",
+            record["curve"],
+            f"{cfg.mode} {cfg.env.transform} ({cfg.native}, {updated_model(cfg)})",
+        )
     ds, rc = score["ds"], score["rc"]
-    print(f"\n{cfg.mode} env.transform={cfg.env.transform}: RC {rc['mean']:.1f} ± "
-          f"{rc['std'] or 0:.1f}, DS {ds['mean']:.1f} ± {ds['std'] or 0:.1f} on "
-          f"{ds['n']} eval routes; d_A {metrics['d_A']}; {record['frames']} env steps; "
-          f"{metrics['wall_time_s']:.0f} s -> {run_dir}")
+    print(
+        f"\n{cfg.mode} env.transform={cfg.env.transform}: RC {rc['mean']:.1f} ± "
+        f"{rc['std'] or 0:.1f}, DS {ds['mean']:.1f} ± {ds['std'] or 0:.1f} on "
+        f"{ds['n']} eval routes; d_A {metrics['d_A']}; {record['frames']} env steps; "
+        f"{metrics['wall_time_s']:.0f} s -> {run_dir}"
+    )
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ def make_options(cfg: DictConfig) -> dict:
         return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
     return {}
 
+
 register_resolvers()
 
 
@@ -36,19 +37,35 @@ register_resolvers()
 def main(cfg: DictConfig) -> None:
     case = get_case(cfg.case)
     p = cfg.preset
-    prerequisites.build(prerequisites.with_prerequisites(cfg, [
-        prerequisites.perception_stage(cfg, m) for m in dict.fromkeys((case.source,
-                                                                      case.target))]),
-        cfg.build_logs)
-    checkpoints = {role: perception_dir(cfg.perception_root, name, p.name) / "model"
-                   for role, name in (("source", case.source), ("target", case.target))}
+    prerequisites.build(
+        prerequisites.with_prerequisites(
+            cfg,
+            [
+                prerequisites.perception_stage(cfg, m)
+                for m in dict.fromkeys((case.source, case.target))
+            ],
+        ),
+        cfg.build_logs,
+    )
+    checkpoints = {
+        role: perception_dir(cfg.perception_root, name, p.name) / "model"
+        for role, name in (("source", case.source), ("target", case.target))
+    }
     dataset = case.dataset.path(cfg.data_root, p.name)
     n_pairs = cfg.n_pairs or (None if cfg.stitcher == "conv" else CLOSED_FORM_PAIRS)
-    metrics = stitch_case(case, cfg.stitcher, make_options(cfg), checkpoints["source"],
-                          checkpoints["target"], dataset, cfg.run_dir, n_pairs=n_pairs,
-                          seed=cfg.seed, device=resolve_device(cfg.device))
-    logger = make_logger(cfg.logger.backend, cfg.run_dir, f"stitch_{case.name}",
-                         cfg.logger.project)
+    metrics = stitch_case(
+        case,
+        cfg.stitcher,
+        make_options(cfg),
+        checkpoints["source"],
+        checkpoints["target"],
+        dataset,
+        cfg.run_dir,
+        n_pairs=n_pairs,
+        seed=cfg.seed,
+        device=resolve_device(cfg.device),
+    )
+    logger = make_logger(cfg.logger.backend, cfg.run_dir, f"stitch_{case.name}", cfg.logger.project)
     table = metrics["alignment_table"]
     if logger is not None:
         logger.log_scalar("stitch/fit_time_s", metrics["fit_time_s"])
@@ -59,15 +76,34 @@ def main(cfg: DictConfig) -> None:
     def fmt(value):
         return "-" if value is None else f"{value:.3f}"
 
-    print(f"\n{case.name} ({case.factor}): {case.source} -> {case.target}, {cfg.stitcher} "
-          f"stitcher fitted on {metrics['n_pairs']} pairs in {metrics['fit_time_s']:.3f} s\n")
-    print(markdown_table(
-        ["metric", "source native", "target native", "direct", cfg.stitcher,
-         "CKA stitched", "CKA raw"],
-        [[metrics["decoder_metric"], *(fmt(table[k]) for k in ("source_native",
-          "target_native", "direct", "stitched")), fmt(metrics["alignment"]["cka_stitched"]),
-          fmt(metrics["alignment"]["cka_source_target"])]],
-    ))
+    print(
+        f"\n{case.name} ({case.factor}): {case.source} -> {case.target}, {cfg.stitcher} "
+        f"stitcher fitted on {metrics['n_pairs']} pairs in {metrics['fit_time_s']:.3f} s\n"
+    )
+    print(
+        markdown_table(
+            [
+                "metric",
+                "source native",
+                "target native",
+                "direct",
+                cfg.stitcher,
+                "CKA stitched",
+                "CKA raw",
+            ],
+            [
+                [
+                    metrics["decoder_metric"],
+                    *(
+                        fmt(table[k])
+                        for k in ("source_native", "target_native", "direct", "stitched")
+                    ),
+                    fmt(metrics["alignment"]["cka_stitched"]),
+                    fmt(metrics["alignment"]["cka_source_target"]),
+                ]
+            ],
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -4,5 +4,4 @@ from .encoder import EncoderTransform
 from .oracle import ORACLES, BEVLabelLatent, PrivilegedLatent
 from .stitch import StitchTransform
 
-__all__ = ["ORACLES", "BEVLabelLatent", "EncoderTransform", "PrivilegedLatent",
-           "StitchTransform"]
+__all__ = ["ORACLES", "BEVLabelLatent", "EncoderTransform", "PrivilegedLatent", "StitchTransform"]

@@ -59,8 +59,9 @@ class EncoderTransform(Transform):
     ):
         if not in_keys or not out_keys:
             raise ValueError("EncoderTransform needs at least one in key and one out key")
-        super().__init__(in_keys=[_as_key(k) for k in in_keys],
-                         out_keys=[_as_key(k) for k in out_keys])
+        super().__init__(
+            in_keys=[_as_key(k) for k in in_keys], out_keys=[_as_key(k) for k in out_keys]
+        )
         self.module = module.eval().requires_grad_(False)
         self.del_keys = del_keys
         self._expected = {_as_key(k): tuple(v) for k, v in (expected_shapes or {}).items()}
@@ -68,9 +69,13 @@ class EncoderTransform(Transform):
         self.config = getattr(module, "config", None)
 
     @classmethod
-    def for_perception(cls, encoder: nn.Module, sensors_key: NestedKey = "sensors",
-                       out_keys: Sequence[NestedKey] = ("latent",), del_keys: bool = False
-                       ) -> EncoderTransform:
+    def for_perception(
+        cls,
+        encoder: nn.Module,
+        sensors_key: NestedKey = "sensors",
+        out_keys: Sequence[NestedKey] = ("latent",),
+        del_keys: bool = False,
+    ) -> EncoderTransform:
         """One of this project's encoders (a module with a
         :class:`~torchrl_stitch.models.PerceptionConfig` ``config``, e.g. a
         ``BEVFusionEncoder``): it reads ``config.sensor_keys`` under ``sensors_key``
@@ -81,9 +86,14 @@ class EncoderTransform(Transform):
         in_keys = [(*prefix, k) for k in config.sensor_keys]
         suite = get_suite(config.suite)
         shapes = {"cameras": suite.camera_shape, "lidar": suite.lidar_shape}
-        return cls(encoder, in_keys, out_keys, del_keys,
-                   expected_shapes={k: shapes[k[-1]] for k in in_keys},
-                   describe=f"{config.suite}/{config.modality}")
+        return cls(
+            encoder,
+            in_keys,
+            out_keys,
+            del_keys,
+            expected_shapes={k: shapes[k[-1]] for k in in_keys},
+            describe=f"{config.suite}/{config.modality}",
+        )
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs) -> EncoderTransform:
@@ -96,8 +106,10 @@ class EncoderTransform(Transform):
     def latent_shape(self) -> tuple[int, ...]:
         """The shape of the (first) output, for one of this project's encoders."""
         if self.config is None:
-            raise AttributeError("latent_shape is known for this project's encoders only: "
-                                 "read the env's observation_spec")
+            raise AttributeError(
+                "latent_shape is known for this project's encoders only: "
+                "read the env's observation_spec"
+            )
         return tuple(self.config.latent_shape)
 
     def train(self, mode: bool = True) -> EncoderTransform:
@@ -113,8 +125,10 @@ class EncoderTransform(Transform):
             out = self.module(*[x.to(device) for x in inputs])
         out = out if isinstance(out, tuple) else (out,)
         if len(out) != len(self.out_keys):
-            raise ValueError(f"EncoderTransform: the module returned {len(out)} outputs for "
-                             f"{len(self.out_keys)} out keys {self.out_keys}")
+            raise ValueError(
+                f"EncoderTransform: the module returned {len(out)} outputs for "
+                f"{len(self.out_keys)} out keys {self.out_keys}"
+            )
         return tuple(o.to(inputs[0].device) for o in out)
 
     def _encode(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -133,8 +147,9 @@ class EncoderTransform(Transform):
 
     forward = _call
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     # ------------------------------------------------------------------ specs
@@ -145,18 +160,24 @@ class EncoderTransform(Transform):
                 raise ValueError(
                     f"EncoderTransform: the encoder was trained on {self.describe} and reads "
                     f"{key}, which the env does not provide (it provides "
-                    f"{sorted(k for k in provided if _as_key(k)[0] == key[0])})")
+                    f"{sorted(k for k in provided if _as_key(k)[0] == key[0])})"
+                )
         for key, shape in self._expected.items():
-            got = tuple(observation_spec[key].shape[-len(shape):])
+            got = tuple(observation_spec[key].shape[-len(shape) :])
             if got != shape:
                 raise ValueError(self._shape_error(key, shape, got))
 
     def _shape_error(self, key, shape, got) -> str:
-        message = (f"EncoderTransform: the encoder was trained on {self.describe} and expects "
-                   f"{key} of shape {shape}, but the env provides {got}")
+        message = (
+            f"EncoderTransform: the encoder was trained on {self.describe} and expects "
+            f"{key} of shape {shape}, but the env provides {got}"
+        )
         if self.config is not None:  # name the suite the env's sensors belong to
-            matches = [n for n, s in SUITES.items()
-                       if (s.camera_shape if key[-1] == "cameras" else s.lidar_shape) == got]
+            matches = [
+                n
+                for n, s in SUITES.items()
+                if (s.camera_shape if key[-1] == "cameras" else s.lidar_shape) == got
+            ]
             message += f" ({'/'.join(matches)}'s)" if matches else ""
         return message
 
@@ -169,11 +190,13 @@ class EncoderTransform(Transform):
                 del observation_spec[key]
             for prefix in {k[:-1] for k in self.in_keys if len(k) > 1}:
                 if prefix in observation_spec.keys(True) and not list(
-                        observation_spec[prefix].keys()):
+                    observation_spec[prefix].keys()
+                ):
                     del observation_spec[prefix]
         for key, value in zip(self.out_keys, outputs, strict=True):
-            observation_spec[key] = Unbounded(shape=value.shape, dtype=value.dtype,
-                                              device=specs[0].device)
+            observation_spec[key] = Unbounded(
+                shape=value.shape, dtype=value.dtype, device=specs[0].device
+            )
         return observation_spec
 
     def set_container(self, container) -> None:
@@ -183,8 +206,10 @@ class EncoderTransform(Transform):
             self._check_inputs(parent.observation_spec)
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}({self.describe}, in_keys={self.in_keys}, "
-                f"out_keys={self.out_keys})")
+        return (
+            f"{type(self).__name__}({self.describe}, in_keys={self.in_keys}, "
+            f"out_keys={self.out_keys})"
+        )
 
 
 __all__: Sequence[str] = ["EncoderTransform"]

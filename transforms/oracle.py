@@ -39,8 +39,9 @@ class PrivilegedLatent(Transform):
     stay (an expert may read them)."""
 
     def __init__(self, out_key: NestedKey = "z"):
-        super().__init__(in_keys=[("privileged", "ego"), ("privileged", "vehicles")],
-                         out_keys=[out_key])
+        super().__init__(
+            in_keys=[("privileged", "ego"), ("privileged", "vehicles")], out_keys=[out_key]
+        )
         self.register_buffer("ego_scale", torch.tensor(EGO_SCALE))
         self.register_buffer("vehicle_scale", torch.tensor(VEHICLE_SCALE))
 
@@ -55,17 +56,20 @@ class PrivilegedLatent(Transform):
 
     forward = _call
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         if self.in_keys[0] not in observation_spec.keys(True, True):
-            raise ValueError("PrivilegedLatent reads ('privileged', ...): make the env with "
-                             "privileged=True")
+            raise ValueError(
+                "PrivilegedLatent reads ('privileged', ...): make the env with privileged=True"
+            )
         ego = observation_spec[self.in_keys[0]]
         observation_spec[self.out_keys[0]] = Unbounded(
-            shape=(*ego.shape[:-1], *self.latent_shape), dtype=torch.float32, device=ego.device)
+            shape=(*ego.shape[:-1], *self.latent_shape), dtype=torch.float32, device=ego.device
+        )
         return observation_spec
 
     def set_container(self, container) -> None:
@@ -97,21 +101,26 @@ class BEVLabelLatent(Transform):
 
     forward = _call
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         if self.in_keys[0] not in observation_spec.keys(True, True):
-            raise ValueError("BEVLabelLatent reads ('labels', 'bev'): make the env with "
-                             "labels=True")
+            raise ValueError(
+                "BEVLabelLatent reads ('labels', 'bev'): make the env with labels=True"
+            )
         bev = observation_spec[self.in_keys[0]]
         if bev.shape[-1] % self.grid:
-            raise ValueError(f"BEVLabelLatent: a {bev.shape[-1]}-cell label does not pool to a "
-                             f"{self.grid}x{self.grid} grid")
+            raise ValueError(
+                f"BEVLabelLatent: a {bev.shape[-1]}-cell label does not pool to a "
+                f"{self.grid}x{self.grid} grid"
+            )
         del observation_spec["labels"]
         observation_spec[self.out_keys[0]] = Unbounded(
-            shape=(*bev.shape[:-2], *self.latent_shape), dtype=torch.float32, device=bev.device)
+            shape=(*bev.shape[:-2], *self.latent_shape), dtype=torch.float32, device=bev.device
+        )
         return observation_spec
 
     def set_container(self, container) -> None:

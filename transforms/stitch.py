@@ -27,16 +27,26 @@ class StitchTransform(Transform):
     ``out_keys`` (default: the same keys, replaced). Fails at construction when an incoming
     latent does not have the stitcher's source shape."""
 
-    def __init__(self, stitcher: Stitcher, in_keys: Sequence[NestedKey] = ("latent",),
-                 out_keys: Sequence[NestedKey] | None = None):
+    def __init__(
+        self,
+        stitcher: Stitcher,
+        in_keys: Sequence[NestedKey] = ("latent",),
+        out_keys: Sequence[NestedKey] | None = None,
+    ):
         if not stitcher.fitted:
             raise ValueError("StitchTransform needs a fitted stitcher")
         in_keys = [in_keys] if isinstance(in_keys, str) else list(in_keys)
-        out_keys = (in_keys if out_keys is None else
-                    [out_keys] if isinstance(out_keys, str) else list(out_keys))
+        out_keys = (
+            in_keys
+            if out_keys is None
+            else [out_keys]
+            if isinstance(out_keys, str)
+            else list(out_keys)
+        )
         if len(out_keys) != len(in_keys):
-            raise ValueError(f"StitchTransform: {len(in_keys)} in_keys but {len(out_keys)} "
-                             "out_keys")
+            raise ValueError(
+                f"StitchTransform: {len(in_keys)} in_keys but {len(out_keys)} out_keys"
+            )
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.stitcher = stitcher.eval().requires_grad_(False)
 
@@ -55,24 +65,29 @@ class StitchTransform(Transform):
         with torch.no_grad():
             return self.stitcher(latent)
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         source = self.stitcher.source_shape
         for key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             if key not in observation_spec.keys(True, True):
-                raise ValueError(f"StitchTransform reads {key!r}, which the env does not "
-                                 "provide: put it after an EncoderTransform")
+                raise ValueError(
+                    f"StitchTransform reads {key!r}, which the env does not "
+                    "provide: put it after an EncoderTransform"
+                )
             spec = observation_spec[key]
-            if tuple(spec.shape[len(spec.shape) - len(source):]) != source:
-                raise ValueError(f"StitchTransform: the stitcher maps {source} latents, but "
-                                 f"{key!r} has shape {tuple(spec.shape)}")
+            if tuple(spec.shape[len(spec.shape) - len(source) :]) != source:
+                raise ValueError(
+                    f"StitchTransform: the stitcher maps {source} latents, but "
+                    f"{key!r} has shape {tuple(spec.shape)}"
+                )
             batch = spec.shape[: len(spec.shape) - len(source)]
             observation_spec[out_key] = Unbounded(
-                shape=(*batch, *self.stitcher.target_shape), dtype=torch.float32,
-                device=spec.device)
+                shape=(*batch, *self.stitcher.target_shape), dtype=torch.float32, device=spec.device
+            )
         return observation_spec
 
     def set_container(self, container) -> None:
@@ -83,5 +98,7 @@ class StitchTransform(Transform):
 
     def __repr__(self) -> str:
         s = self.stitcher
-        return (f"{type(self).__name__}({s.kind}, {s.source_shape} -> {s.target_shape}, "
-                f"in_keys={self.in_keys}, out_keys={self.out_keys})")
+        return (
+            f"{type(self).__name__}({s.kind}, {s.source_shape} -> {s.target_shape}, "
+            f"in_keys={self.in_keys}, out_keys={self.out_keys})"
+        )

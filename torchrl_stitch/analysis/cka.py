@@ -79,50 +79,62 @@ def _hsic(x: np.ndarray, y: np.ndarray, debiased: bool) -> float:
     ) / (n * (n - 3))
 
 
-def linear_cka(x: torch.Tensor | np.ndarray, y: torch.Tensor | np.ndarray,
-               debiased: bool = True) -> float:
+def linear_cka(
+    x: torch.Tensor | np.ndarray, y: torch.Tensor | np.ndarray, debiased: bool = True
+) -> float:
     """Linear CKA between ``x`` (n, ...) and ``y`` (n, ...), two representations of the same n
     inputs in the same order (see the module docstring for both estimators). 1 for
     representations equal up to an orthogonal transform, isotropic scaling and translation."""
     x, y = to_matrix(x, "x"), to_matrix(y, "y")
     n = x.shape[0]
     if y.shape[0] != n:
-        raise ValueError(f"x and y must hold the same number of samples, got {n} and "
-                         f"{y.shape[0]}")
+        raise ValueError(f"x and y must hold the same number of samples, got {n} and {y.shape[0]}")
     min_n = 4 if debiased else 2
     if n < min_n:
-        raise ValueError(f"{'debiased' if debiased else 'biased'} CKA needs at least {min_n} "
-                         f"samples, got {n}")
+        raise ValueError(
+            f"{'debiased' if debiased else 'biased'} CKA needs at least {min_n} samples, got {n}"
+        )
     for name, z in (("x", x), ("y", y)):
         if z.shape[1] == 0 or np.ptp(z, axis=0).max() == 0:
-            raise ValueError(f"{name} has zero variance: every feature is constant across the "
-                             f"{n} samples, so CKA is undefined")
+            raise ValueError(
+                f"{name} has zero variance: every feature is constant across the "
+                f"{n} samples, so CKA is undefined"
+            )
     x, y = x - x.mean(0), y - y.mean(0)
     hsic_xx, hsic_yy = _hsic(x, x, debiased), _hsic(y, y, debiased)
     if hsic_xx <= 0 or hsic_yy <= 0:
-        raise ValueError(f"debiased self-HSIC is not positive (x: {hsic_xx:.3g}, y: "
-                         f"{hsic_yy:.3g}) with n = {n}: use more samples or debiased=False")
+        raise ValueError(
+            f"debiased self-HSIC is not positive (x: {hsic_xx:.3g}, y: "
+            f"{hsic_yy:.3g}) with n = {n}: use more samples or debiased=False"
+        )
     return _hsic(x, y, debiased) / float(np.sqrt(hsic_xx * hsic_yy))
 
 
-def layerwise_cka(features_a: Mapping[str, torch.Tensor], features_b: Mapping[str, torch.Tensor],
-                  debiased: bool = True) -> tuple[list[str], list[str], np.ndarray]:
+def layerwise_cka(
+    features_a: Mapping[str, torch.Tensor],
+    features_b: Mapping[str, torch.Tensor],
+    debiased: bool = True,
+) -> tuple[list[str], list[str], np.ndarray]:
     """CKA between every layer of model A and every layer of model B, each value a (n, ...)
     representation of the same n inputs. Returns the layer names of A and of B and the
     (len(names_a), len(names_b)) matrix, row i column j being CKA(A[i], B[j])."""
     if not features_a or not features_b:
-        raise ValueError(f"layerwise_cka needs at least one layer per model, got "
-                         f"{len(features_a)} and {len(features_b)}")
+        raise ValueError(
+            f"layerwise_cka needs at least one layer per model, got "
+            f"{len(features_a)} and {len(features_b)}"
+        )
     names_a, names_b = list(features_a), list(features_b)
     mats_a = {k: to_matrix(v, f"features_a[{k!r}]") for k, v in features_a.items()}
     mats_b = {k: to_matrix(v, f"features_b[{k!r}]") for k, v in features_b.items()}
-    matrix = np.array([[linear_cka(mats_a[a], mats_b[b], debiased) for b in names_b]
-                       for a in names_a])
+    matrix = np.array(
+        [[linear_cka(mats_a[a], mats_b[b], debiased) for b in names_b] for a in names_a]
+    )
     return names_a, names_b, matrix
 
 
-def feature_maps(module: torch.nn.Module, layer_names: Sequence[str],
-                 *inputs: torch.Tensor) -> dict[str, torch.Tensor]:
+def feature_maps(
+    module: torch.nn.Module, layer_names: Sequence[str], *inputs: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Outputs of the named submodules (names as in ``module.named_modules()``) when running
     ``module(*inputs)`` under ``no_grad``; the first tensor of a tuple/list output. The module's
     train/eval mode is left as is: call ``module.eval()`` first to freeze dropout and
@@ -144,6 +156,7 @@ def feature_maps(module: torch.nn.Module, layer_names: Sequence[str],
                 raise TypeError(f"layer {name!r} returned no tensor to record")
             # clone: a later in-place op (e.g. ReLU(inplace=True)) must not change the record
             outputs[name].append(output.detach().clone())
+
         return hook
 
     handles = [modules[name].register_forward_hook(hook_for(name)) for name in outputs]
@@ -155,27 +168,41 @@ def feature_maps(module: torch.nn.Module, layer_names: Sequence[str],
             handle.remove()
     counts = {name: len(out) for name, out in outputs.items() if len(out) != 1}
     if counts:
-        raise ValueError(f"each layer must run exactly once per forward pass; run counts: "
-                         f"{counts}")
+        raise ValueError(f"each layer must run exactly once per forward pass; run counts: {counts}")
     return {name: out[0] for name, out in outputs.items()}
 
 
-def cka_heatmap(path: str | Path, names_a: Sequence[str], names_b: Sequence[str],
-                matrix: np.ndarray, title: str = "", label_a: str = "model A",
-                label_b: str = "model B") -> Path:
+def cka_heatmap(
+    path: str | Path,
+    names_a: Sequence[str],
+    names_b: Sequence[str],
+    matrix: np.ndarray,
+    title: str = "",
+    label_a: str = "model A",
+    label_b: str = "model B",
+) -> Path:
     """PNG heat-map of a layerwise CKA matrix: layers of A as rows, of B as columns, each cell
     annotated with its value, colour scale fixed to [0, 1]."""
     matrix = np.asarray(matrix, dtype=np.float64)
     if matrix.shape != (len(names_a), len(names_b)):
-        raise ValueError(f"matrix shape {matrix.shape} does not match the names: expected "
-                         f"({len(names_a)}, {len(names_b)})")
+        raise ValueError(
+            f"matrix shape {matrix.shape} does not match the names: expected "
+            f"({len(names_a)}, {len(names_b)})"
+        )
     fig, ax = plt.subplots(figsize=(1.5 + 0.7 * len(names_b), 1.2 + 0.6 * len(names_a)))
     image = ax.imshow(matrix, cmap="magma", vmin=0.0, vmax=1.0, interpolation="nearest")
     for i in range(matrix.shape[0]):
         for j in range(matrix.shape[1]):
             value = matrix[i, j]
-            ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7,
-                    color="black" if value > 0.6 else "white")
+            ax.text(
+                j,
+                i,
+                f"{value:.2f}",
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="black" if value > 0.6 else "white",
+            )
     ax.set_xticks(range(len(names_b)), names_b, rotation=45, ha="right", fontsize=8)
     ax.set_yticks(range(len(names_a)), names_a, fontsize=8)
     ax.set_xlabel(label_b)

@@ -30,12 +30,18 @@ def _kmeans_labels(z: np.ndarray, n_clusters: int, seed: int) -> np.ndarray:
 
 
 def _tsne(z: np.ndarray, seed: int, perplexity: float) -> np.ndarray:
-    return TSNE(n_components=2, perplexity=perplexity, init="pca",
-                random_state=seed).fit_transform(z)
+    return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(
+        z
+    )
 
 
-def tsne_pair(z_a: torch.Tensor | np.ndarray, z_b: torch.Tensor | np.ndarray,
-              n_clusters: int = 6, seed: int = 0, perplexity: float = 30.0) -> dict:
+def tsne_pair(
+    z_a: torch.Tensor | np.ndarray,
+    z_b: torch.Tensor | np.ndarray,
+    n_clusters: int = 6,
+    seed: int = 0,
+    perplexity: float = 30.0,
+) -> dict:
     """t-SNE embeddings of the latents of models A and B on the same n inputs (each (n, ...),
     flattened), with cluster labels from KMeans on A shared by both. The perplexity is clipped
     to n - 1. Returns ``embedding_a`` and ``embedding_b`` (n, 2), ``labels`` (n,) and
@@ -43,11 +49,13 @@ def tsne_pair(z_a: torch.Tensor | np.ndarray, z_b: torch.Tensor | np.ndarray,
     a, b = to_matrix(z_a, "z_a"), to_matrix(z_b, "z_b")
     n = a.shape[0]
     if b.shape[0] != n:
-        raise ValueError(f"z_a and z_b must hold the same number of samples, got {n} and "
-                         f"{b.shape[0]}")
+        raise ValueError(
+            f"z_a and z_b must hold the same number of samples, got {n} and {b.shape[0]}"
+        )
     if not 2 <= n_clusters <= n:
-        raise ValueError(f"n_clusters must be between 2 and the number of samples ({n}), got "
-                         f"{n_clusters}")
+        raise ValueError(
+            f"n_clusters must be between 2 and the number of samples ({n}), got {n_clusters}"
+        )
     if perplexity <= 0:
         raise ValueError(f"perplexity must be positive, got {perplexity}")
     perplexity = min(float(perplexity), n - 1.0)
@@ -60,8 +68,13 @@ def tsne_pair(z_a: torch.Tensor | np.ndarray, z_b: torch.Tensor | np.ndarray,
     }
 
 
-def tsne_figure(path: str | Path, result: dict, title_a: str = "model A",
-                title_b: str = "model B", title: str = "") -> Path:
+def tsne_figure(
+    path: str | Path,
+    result: dict,
+    title_a: str = "model A",
+    title_b: str = "model B",
+    title: str = "",
+) -> Path:
     """PNG of a ``tsne_pair`` result: A's and B's embeddings side by side, coloured by the
     shared cluster labels."""
     labels = np.asarray(result["labels"])
@@ -69,11 +82,13 @@ def tsne_figure(path: str | Path, result: dict, title_a: str = "model A",
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 4.0))
     for ax, key, name in ((axes[0], "embedding_a", title_a), (axes[1], "embedding_b", title_b)):
         embedding = np.asarray(result[key])
-        ax.scatter(embedding[:, 0], embedding[:, 1], c=labels, cmap=cmap, vmin=0,
-                   vmax=cmap.N - 1, s=8)
+        ax.scatter(
+            embedding[:, 0], embedding[:, 1], c=labels, cmap=cmap, vmin=0, vmax=cmap.N - 1, s=8
+        )
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(name, fontsize=9)
-    fig.suptitle(f"{title}  (cluster agreement ARI = {result['agreement']:.2f})".strip(),
-                 fontsize=10)
+    fig.suptitle(
+        f"{title}  (cluster agreement ARI = {result['agreement']:.2f})".strip(), fontsize=10
+    )
     return save_figure(fig, path, dpi=90)

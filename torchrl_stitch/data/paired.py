@@ -62,8 +62,10 @@ def world_fingerprint(env_kwargs: dict) -> str:
     """A hash of every parameter of the scenario and domains a dataset is collected in, so a
     dataset of another world (after a change to a scenario's traffic, say) is never reused."""
     scenario = get_scenario(env_kwargs.get("scenario", "merge"))
-    domains = [get_domain(env_kwargs.get(k) or env_kwargs.get("domain", "sim"))
-               for k in ("domain", "pair_domain")]
+    domains = [
+        get_domain(env_kwargs.get(k) or env_kwargs.get("domain", "sim"))
+        for k in ("domain", "pair_domain")
+    ]
     payload = json.dumps([asdict(scenario), *map(asdict, domains)], sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
@@ -75,8 +77,10 @@ def load_manifest(path: str | Path) -> dict:
     try:
         return json.loads((path / MANIFEST).read_text())
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path / MANIFEST} is not valid JSON ({err}): expected a dataset "
-                         "manifest; rerun the collection") from err
+        raise ValueError(
+            f"{path / MANIFEST} is not valid JSON ({err}): expected a dataset "
+            "manifest; rerun the collection"
+        ) from err
 
 
 def load_dataset(path: str | Path, split: str | None = None) -> TensorDict:
@@ -91,9 +95,10 @@ def load_dataset(path: str | Path, split: str | None = None) -> TensorDict:
     try:
         data = TensorDict.load_memmap(path / DATA)
     except Exception as err:
-        raise ValueError(f"{path / DATA} is not a readable memory-mapped TensorDict ({err}): "
-                         f"expected the rows of the dataset described in {path / MANIFEST}") \
-            from err
+        raise ValueError(
+            f"{path / DATA} is not a readable memory-mapped TensorDict ({err}): "
+            f"expected the rows of the dataset described in {path / MANIFEST}"
+        ) from err
     if split is None:
         return data
     if split not in ("train", "test"):
@@ -125,14 +130,22 @@ def collect(
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
     path = Path(path)
-    identity = {**description, "steps": int(steps), "seed": int(seed),
-                "test_fraction": float(test_fraction), "format": FORMAT_VERSION}
+    identity = {
+        **description,
+        "steps": int(steps),
+        "seed": int(seed),
+        "test_fraction": float(test_fraction),
+        "format": FORMAT_VERSION,
+    }
     manifest = None
     if (path / MANIFEST).exists() and not overwrite:
         manifest = load_manifest(path)
         if manifest["identity"] != identity:
-            changed = sorted(k for k in identity.keys() | manifest["identity"].keys()
-                             if identity.get(k) != manifest["identity"].get(k))
+            changed = sorted(
+                k
+                for k in identity.keys() | manifest["identity"].keys()
+                if identity.get(k) != manifest["identity"].get(k)
+            )
             raise ValueError(
                 f"{path} holds another dataset (differs in {changed}); pass overwrite=True "
                 "or choose another folder"
@@ -144,8 +157,14 @@ def collect(
         if (path / DATA).exists():
             shutil.rmtree(path / DATA)
         path.mkdir(parents=True, exist_ok=True)
-        manifest = {"identity": identity, "steps": int(steps), "written": 0, "episodes": [],
-                    "complete": False, "versions": _versions()}
+        manifest = {
+            "identity": identity,
+            "steps": int(steps),
+            "written": 0,
+            "episodes": [],
+            "complete": False,
+            "versions": _versions(),
+        }
         data = None
     else:
         data = TensorDict.load_memmap(path / DATA)
@@ -170,10 +189,14 @@ def collect(
             data = rows[0].expand(int(steps)).memmap_like(prefix=path / DATA)
         begin = manifest["written"]
         data[begin : begin + rows.shape[0]] = rows
-        manifest["episodes"].append({
-            "route_seed": int(route_seed), "start": begin, "length": int(rows.shape[0]),
-            "split": "test" if is_test_route(route_seed, test_fraction) else "train",
-        })
+        manifest["episodes"].append(
+            {
+                "route_seed": int(route_seed),
+                "start": begin,
+                "length": int(rows.shape[0]),
+                "split": "test" if is_test_route(route_seed, test_fraction) else "train",
+            }
+        )
         manifest["written"] = begin + int(rows.shape[0])
         manifest["complete"] = manifest["written"] >= steps
         write_json(path / MANIFEST, manifest)
@@ -202,11 +225,29 @@ def collect_paired(
     """
     driver = get_driver(behaviour)
     noise = float(expert_noise) if driver.ego == "idm" or driver.privileged else 0.0
-    factory = partial(make_env, **env_kwargs, device=device, ego=driver.ego,
-                      cruise_speed=driver.cruise_speed, privileged=True,
-                      expert_noise=noise if driver.ego == "idm" else 0.0)
-    description = {"env": dict(sorted(env_kwargs.items())), "behaviour": behaviour,
-                   "expert_noise": noise, "world": world_fingerprint(env_kwargs)}
+    factory = partial(
+        make_env,
+        **env_kwargs,
+        device=device,
+        ego=driver.ego,
+        cruise_speed=driver.cruise_speed,
+        privileged=True,
+        expert_noise=noise if driver.ego == "idm" else 0.0,
+    )
+    description = {
+        "env": dict(sorted(env_kwargs.items())),
+        "behaviour": behaviour,
+        "expert_noise": noise,
+        "world": world_fingerprint(env_kwargs),
+    }
     policy = driver_policy(driver, factory().action_spec, noise=noise)
-    return collect(path, factory, policy, steps=steps, seed=seed, description=description,
-                   test_fraction=test_fraction, overwrite=overwrite)
+    return collect(
+        path,
+        factory,
+        policy,
+        steps=steps,
+        seed=seed,
+        description=description,
+        test_fraction=test_fraction,
+        overwrite=overwrite,
+    )

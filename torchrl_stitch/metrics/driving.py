@@ -68,8 +68,17 @@ def route_score(result: RouteResult) -> dict:
     return {"rc": rc, "penalty": penalty, "ds": rc * penalty, "factors": factors}
 
 
-_T975_SMALL_DF = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 6: 2.4469,
-                  7: 2.3646, 8: 2.3060, 9: 2.2622}
+_T975_SMALL_DF = {
+    1: 12.7062,
+    2: 4.3027,
+    3: 3.1824,
+    4: 2.7764,
+    5: 2.5706,
+    6: 2.4469,
+    7: 2.3646,
+    8: 2.3060,
+    9: 2.2622,
+}
 
 
 def t_quantile_975(df: int) -> float:
@@ -120,16 +129,19 @@ def driving_score(results: Sequence[RouteResult]) -> dict:
     }
 
 
-def _score_grid(scores: Mapping[tuple[int, int], float], units: Sequence[tuple[int, int]]
-                ) -> tuple[list[int], list[int], np.ndarray]:
+def _score_grid(
+    scores: Mapping[tuple[int, int], float], units: Sequence[tuple[int, int]]
+) -> tuple[list[int], list[int], np.ndarray]:
     """``scores`` keyed by ``(seed, route)`` as a seeds x routes matrix over ``units``, which
     must cover every seed x route combination."""
     seeds = sorted({s for s, _ in units})
     routes = sorted({r for _, r in units})
     missing = [(s, r) for s in seeds for r in routes if (s, r) not in scores]
     if missing:
-        raise ValueError(f"scores are missing for (seed, route) pairs {missing[:5]}: every seed "
-                         "must drive every route")
+        raise ValueError(
+            f"scores are missing for (seed, route) pairs {missing[:5]}: every seed "
+            "must drive every route"
+        )
     return seeds, routes, np.array([[scores[s, r] for r in routes] for s in seeds])
 
 
@@ -146,13 +158,21 @@ def bootstrap_mean(grid: np.ndarray, n_boot: int = 4000, seed: int = 0) -> dict:
     r = rng.integers(n_routes, size=(n_boot, n_routes))
     means = np.array([grid[np.ix_(si, ri)].mean() for si, ri in zip(s, r, strict=True)])
     low, high = np.percentile(means, [2.5, 97.5])
-    return {"mean": float(grid.mean()), "ci_low": float(low), "ci_high": float(high),
-            "seeds": n_seeds, "routes": n_routes}
+    return {
+        "mean": float(grid.mean()),
+        "ci_low": float(low),
+        "ci_high": float(high),
+        "seeds": n_seeds,
+        "routes": n_routes,
+    }
 
 
-def paired_difference(tested: Mapping[tuple[int, int], float],
-                      reference: Mapping[tuple[int, int], float], n_boot: int = 4000,
-                      seed: int = 0) -> dict:
+def paired_difference(
+    tested: Mapping[tuple[int, int], float],
+    reference: Mapping[tuple[int, int], float],
+    n_boot: int = 4000,
+    seed: int = 0,
+) -> dict:
     """``tested - reference`` on the same ``(seed, route)`` units: its mean and a paired
     bootstrap 95 % interval (seeds and routes resampled together, see
     :func:`bootstrap_mean`). The units are those of ``reference``; ``tested`` must have them
@@ -163,9 +183,13 @@ def paired_difference(tested: Mapping[tuple[int, int], float],
     return bootstrap_mean(test - ref, n_boot, seed)
 
 
-def seed_route_scores(runs: Mapping[int, Sequence[Mapping]], key: str = "ds"
-                      ) -> dict[tuple[int, int], float]:
+def seed_route_scores(
+    runs: Mapping[int, Sequence[Mapping]], key: str = "ds"
+) -> dict[tuple[int, int], float]:
     """``{(seed, route_seed): score}`` from the per-route results of one run per seed
     (``driving_score(...)["routes"]`` keyed by seed)."""
-    return {(int(seed), int(r["route_seed"])): float(r[key])
-            for seed, routes in runs.items() for r in routes}
+    return {
+        (int(seed), int(r["route_seed"])): float(r[key])
+        for seed, routes in runs.items()
+        for r in routes
+    }

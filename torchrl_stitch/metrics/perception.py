@@ -87,9 +87,7 @@ def miou_from_confusion(cm: torch.Tensor | np.ndarray) -> dict:
         raise ValueError("confusion matrix entries must be non-negative counts")
     tp = cm.diagonal()
     union = cm.sum(dim=0) + cm.sum(dim=1) - tp  # TP + FP + FN
-    per_class = [
-        t / u if u > 0 else None for t, u in zip(tp.tolist(), union.tolist(), strict=True)
-    ]
+    per_class = [t / u if u > 0 else None for t, u in zip(tp.tolist(), union.tolist(), strict=True)]
     present = [iou for iou in per_class if iou is not None]
     return {"per_class": per_class, "mean": sum(present) / len(present) if present else None}
 
@@ -113,8 +111,7 @@ def _as_boxes(boxes: np.ndarray | torch.Tensor | Sequence, name: str) -> np.ndar
         return arr.reshape(0, 5)
     if arr.ndim != 2 or arr.shape[1] != 5:
         raise ValueError(
-            f"{name} must have shape (N, 5) with rows x, y, length, width, heading, "
-            f"got {arr.shape}"
+            f"{name} must have shape (N, 5) with rows x, y, length, width, heading, got {arr.shape}"
         )
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite")
@@ -217,9 +214,7 @@ def average_precision(
         boxes = _as_boxes(entry[0], f"predictions[{f}] boxes")
         scores = _to_numpy(entry[1]).reshape(-1)
         if len(scores) != len(boxes):
-            raise ValueError(
-                f"predictions[{f}] has {len(boxes)} boxes but {len(scores)} scores"
-            )
+            raise ValueError(f"predictions[{f}] has {len(boxes)} boxes but {len(scores)} scores")
         if not np.isfinite(scores).all():
             raise ValueError(f"predictions[{f}] scores must be finite")
         frames.append((boxes, scores))
@@ -266,8 +261,7 @@ def mean_average_precision(
     any of those APs is ``None`` (no ground-truth box).
     """
     ap_distance = {
-        t: average_precision(predictions, ground_truths, "distance", t)
-        for t in DISTANCE_THRESHOLDS
+        t: average_precision(predictions, ground_truths, "distance", t) for t in DISTANCE_THRESHOLDS
     }
     values = list(ap_distance.values())
     return {

@@ -74,8 +74,9 @@ class ContextTransformer(nn.Module):
         d = config.d_model
         self.embed = nn.Linear(config.latent_size + config.action_size, d)
         self.position = nn.Parameter(torch.zeros(config.context, d))
-        layer = nn.TransformerEncoderLayer(d, config.heads, 2 * d, dropout=0.0, batch_first=True,
-                                           norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            d, config.heads, 2 * d, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
         mask = torch.triu(torch.full((config.context, config.context), float("-inf")), 1)
@@ -93,9 +94,14 @@ class Dynamics(nn.Module):
 
     def __init__(self, config: DownstreamConfig):
         super().__init__()
-        self.net = MLP(in_features=config.d_model + config.action_size,
-                       out_features=config.hidden, depth=1, num_cells=config.hidden,
-                       activation_class=nn.SiLU, activate_last_layer=True)
+        self.net = MLP(
+            in_features=config.d_model + config.action_size,
+            out_features=config.hidden,
+            depth=1,
+            num_cells=config.hidden,
+            activation_class=nn.SiLU,
+            activate_last_layer=True,
+        )
         self.next_latent = nn.Linear(config.hidden, config.latent_size)
         self.latent_shape = tuple(config.latent_shape)
 
@@ -110,30 +116,43 @@ def make_world_model(config: DownstreamConfig) -> WorldModel:
     transformer = ContextTransformer(config)
     return WorldModel(
         encoder=TensorDictModule(transformer, in_keys=["context"], out_keys=["wm_state"]),
-        dynamics=TensorDictModule(Dynamics(config), in_keys=["wm_state", "action"],
-                                  out_keys=[("next", "wm_hidden"), ("next", "pred_z")]),
-        reward_head=TensorDictModule(nn.Linear(config.hidden, 1), in_keys=[("next", "wm_hidden")],
-                                     out_keys=[("next", "reward")]),
-        done_head=TensorDictModule(nn.Sequential(nn.Linear(config.hidden, 1), nn.Sigmoid()),
-                                   in_keys=[("next", "wm_hidden")], out_keys=[("next", "done")]),
+        dynamics=TensorDictModule(
+            Dynamics(config),
+            in_keys=["wm_state", "action"],
+            out_keys=[("next", "wm_hidden"), ("next", "pred_z")],
+        ),
+        reward_head=TensorDictModule(
+            nn.Linear(config.hidden, 1),
+            in_keys=[("next", "wm_hidden")],
+            out_keys=[("next", "reward")],
+        ),
+        done_head=TensorDictModule(
+            nn.Sequential(nn.Linear(config.hidden, 1), nn.Sigmoid()),
+            in_keys=[("next", "wm_hidden")],
+            out_keys=[("next", "done")],
+        ),
     )
 
 
 class Head(nn.Module):
     """An MLP on ``(z, wm_state[, action])``: ``z`` flattened, everything concatenated."""
 
-    def __init__(self, config: DownstreamConfig, n_out: int, extra: int = 0,
-                 layer_norm: bool = False):
+    def __init__(
+        self, config: DownstreamConfig, n_out: int, extra: int = 0, layer_norm: bool = False
+    ):
         super().__init__()
         self.dims = len(config.latent_shape)
-        self.net = MLP(in_features=config.latent_size + config.d_model + extra,
-                       out_features=n_out, depth=2, num_cells=config.hidden,
-                       activation_class=nn.SiLU,
-                       norm_class=nn.LayerNorm if layer_norm else None,
-                       norm_kwargs={"normalized_shape": config.hidden} if layer_norm else None)
+        self.net = MLP(
+            in_features=config.latent_size + config.d_model + extra,
+            out_features=n_out,
+            depth=2,
+            num_cells=config.hidden,
+            activation_class=nn.SiLU,
+            norm_class=nn.LayerNorm if layer_norm else None,
+            norm_kwargs={"normalized_shape": config.hidden} if layer_norm else None,
+        )
 
-    def forward(self, z: torch.Tensor, state: torch.Tensor, *extra: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, state: torch.Tensor, *extra: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([z.flatten(-self.dims), state, *extra], -1))
 
 
@@ -156,21 +175,33 @@ def make_sac_networks(config: DownstreamConfig, world_model: WorldModel, action_
     n = config.action_size
     if config.action == "discrete":
         head = TensorDictModule(Head(config, n), in_keys=["z", "wm_state"], out_keys=["logits"])
-        actor_kwargs = {"in_keys": ["logits"], "distribution_class": OneHotCategorical,
-                        "spec": action_spec, "return_log_prob": False}
-        qvalue = TensorDictModule(Head(config, n, layer_norm=config.layer_norm),
-                                  in_keys=["z", "wm_state"], out_keys=["action_value"])
-    else:
-        head = TensorDictModule(_GaussianHead(config, n), in_keys=["z", "wm_state"],
-                                out_keys=["loc", "scale"])
         actor_kwargs = {
-            "in_keys": ["loc", "scale"], "distribution_class": TanhNormal, "spec": action_spec,
+            "in_keys": ["logits"],
+            "distribution_class": OneHotCategorical,
+            "spec": action_spec,
+            "return_log_prob": False,
+        }
+        qvalue = TensorDictModule(
+            Head(config, n, layer_norm=config.layer_norm),
+            in_keys=["z", "wm_state"],
+            out_keys=["action_value"],
+        )
+    else:
+        head = TensorDictModule(
+            _GaussianHead(config, n), in_keys=["z", "wm_state"], out_keys=["loc", "scale"]
+        )
+        actor_kwargs = {
+            "in_keys": ["loc", "scale"],
+            "distribution_class": TanhNormal,
+            "spec": action_spec,
             "return_log_prob": False,
             "distribution_kwargs": {"low": action_spec.space.low, "high": action_spec.space.high},
         }
-        qvalue = TensorDictModule(Head(config, 1, extra=n, layer_norm=config.layer_norm),
-                                  in_keys=["z", "wm_state", "action"],
-                                  out_keys=["state_action_value"])
+        qvalue = TensorDictModule(
+            Head(config, 1, extra=n, layer_norm=config.layer_norm),
+            in_keys=["z", "wm_state", "action"],
+            out_keys=["state_action_value"],
+        )
     actor = ProbabilisticActor(head, **actor_kwargs)
     policy = ProbabilisticActor(TensorDictSequential(world_model.encoder, head), **actor_kwargs)
     return actor, qvalue, policy

@@ -58,11 +58,15 @@ class PerceptionConfig:
 
     def __post_init__(self):
         if self.representation not in REPRESENTATIONS:
-            raise ValueError(f"unknown representation {self.representation!r}; "
-                             f"valid representations: {list(REPRESENTATIONS)}")
+            raise ValueError(
+                f"unknown representation {self.representation!r}; "
+                f"valid representations: {list(REPRESENTATIONS)}"
+            )
         if self.supervision not in SUPERVISIONS:
-            raise ValueError(f"unknown supervision {self.supervision!r}; "
-                             f"valid supervisions: {list(SUPERVISIONS)}")
+            raise ValueError(
+                f"unknown supervision {self.supervision!r}; "
+                f"valid supervisions: {list(SUPERVISIONS)}"
+            )
         if (self.representation == "cnn_mlp") != (self.supervision == "detection"):
             raise ValueError("cnn_mlp goes with detection supervision, vae/ae with bev")
         get_suite(self.suite).sensor_keys(self.modality)
@@ -91,8 +95,9 @@ class CameraToBEV(nn.Module):
     def __init__(self, config: PerceptionConfig):
         super().__init__()
         suite = get_suite(config.suite)
-        points, visible = camera_rig(suite, get_domain(config.domain).rendering.camera_range_scale,
-                                     stride=CAMERA_STRIDE)
+        points, visible = camera_rig(
+            suite, get_domain(config.domain).rendering.camera_range_scale, stride=CAMERA_STRIDE
+        )
         rows, cols = ego_to_grid(points, BEV_FEATURE_SIZE, config.bev_extent_m)
         inside = visible & (rows >= 0) & (rows < BEV_FEATURE_SIZE) & (cols >= 0)
         inside &= cols < BEV_FEATURE_SIZE
@@ -122,16 +127,19 @@ class BEVFusionEncoder(nn.Module):
         branches = 0
         if "cameras" in config.sensor_keys:
             self.camera_net = nn.Sequential(
-                nn.Conv2d(suite.frame_stack, w // 2, 5, CAMERA_STRIDE, 2), nn.SiLU(),
-                nn.Conv2d(w // 2, w // 2, 3, 1, 1), nn.SiLU(),
+                nn.Conv2d(suite.frame_stack, w // 2, 5, CAMERA_STRIDE, 2),
+                nn.SiLU(),
+                nn.Conv2d(w // 2, w // 2, 3, 1, 1),
+                nn.SiLU(),
             )
             self.camera_to_bev = CameraToBEV(config)
             branches += 1
         if "lidar" in config.sensor_keys:
             self.lidar_net = nn.Sequential(_conv(1, w // 2, stride=2), _conv(w // 2, w // 2))
             branches += 1
-        self.fuse = nn.Sequential(_conv(branches * (w // 2), w), _conv(w, 2 * w, stride=2),
-                                  _conv(2 * w, 2 * w))  # (2w, 16, 16)
+        self.fuse = nn.Sequential(
+            _conv(branches * (w // 2), w), _conv(w, 2 * w, stride=2), _conv(2 * w, 2 * w)
+        )  # (2w, 16, 16)
         c = config.latent_channels
         if config.representation == "cnn_mlp":
             self.head = nn.Conv2d(2 * w, c, 1)
@@ -156,7 +164,7 @@ class BEVFusionEncoder(nn.Module):
         with any leading batch dimensions."""
         first = self.config.sensor_keys[0]
         batch = sensors[0].shape[: sensors[0].dim() - SENSOR_DIMS[first]]
-        flat = tuple(s.reshape(-1, *s.shape[len(batch):]) for s in sensors)
+        flat = tuple(s.reshape(-1, *s.shape[len(batch) :]) for s in sensors)
         out = self.head(self._features(flat))
         if self.config.representation == "vae":
             mu, logvar = out.chunk(2, dim=1)
@@ -182,11 +190,17 @@ class BEVDecoder(nn.Module):
         w, c = width, latent_shape[0]
 
         def up(cin, cout):
-            return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1), nn.GroupNorm(4, cout),
-                                 nn.SiLU())
+            return nn.Sequential(
+                nn.ConvTranspose2d(cin, cout, 4, 2, 1), nn.GroupNorm(4, cout), nn.SiLU()
+            )
 
-        self.net = nn.Sequential(up(c, 2 * w), up(2 * w, 2 * w), up(2 * w, w), up(w, w // 2),
-                                 nn.Conv2d(w // 2, len(BEV_CLASSES), 3, 1, 1))
+        self.net = nn.Sequential(
+            up(c, 2 * w),
+            up(2 * w, 2 * w),
+            up(2 * w, w),
+            up(w, w // 2),
+            nn.Conv2d(w // 2, len(BEV_CLASSES), 3, 1, 1),
+        )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         batch = z.shape[:-3]
@@ -201,7 +215,10 @@ class DetectionHead(nn.Module):
         super().__init__()
         self.latent_shape = tuple(latent_shape)
         self.net = nn.Sequential(
-            nn.Conv2d(latent_shape[0], width, 1), nn.SiLU(), nn.Conv2d(width, width, 1), nn.SiLU(),
+            nn.Conv2d(latent_shape[0], width, 1),
+            nn.SiLU(),
+            nn.Conv2d(width, width, 1),
+            nn.SiLU(),
             nn.Conv2d(width, DETECTION_CHANNELS, 1),
         )
         nn.init.constant_(self.net[-1].bias[:1], -2.2)  # start with few detections
@@ -212,8 +229,9 @@ class DetectionHead(nn.Module):
         return out.view(*batch, *out.shape[1:])
 
 
-def detection_targets(boxes: torch.Tensor, mask: torch.Tensor, size: int, extent_m: float,
-                      sigma_cells: float = 0.8) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def detection_targets(
+    boxes: torch.Tensor, mask: torch.Tensor, size: int, extent_m: float, sigma_cells: float = 0.8
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Centre heat-map (B, S, S), regression targets (B, 8, S, S) and their mask (B, S, S) from
     ego-frame boxes (B, K, 7) as in ``("labels", "boxes")``."""
     b = boxes.shape[0]
@@ -227,22 +245,33 @@ def detection_targets(boxes: torch.Tensor, mask: torch.Tensor, size: int, extent
     inside = mask & (u >= 0) & (u < size) & (v >= 0) & (v < size)
     centres = torch.arange(size, device=boxes.device, dtype=boxes.dtype) + 0.5
     for i, k in inside.nonzero().tolist():
-        g = torch.exp(-((centres[:, None] - u[i, k]) ** 2 + (centres[None] - v[i, k]) ** 2)
-                      / (2 * sigma_cells**2))
+        g = torch.exp(
+            -((centres[:, None] - u[i, k]) ** 2 + (centres[None] - v[i, k]) ** 2)
+            / (2 * sigma_cells**2)
+        )
         heat[i] = torch.maximum(heat[i], g)
         r, c = int(u[i, k]), int(v[i, k])
         x, y, length, width, heading, vx, vy = boxes[i, k]
-        reg[i, :, r, c] = torch.stack([
-            u[i, k] - r, v[i, k] - c, length.log(), width.log(), heading.sin(), heading.cos(),
-            vx / VELOCITY_SCALE, vy / VELOCITY_SCALE,
-        ])
+        reg[i, :, r, c] = torch.stack(
+            [
+                u[i, k] - r,
+                v[i, k] - c,
+                length.log(),
+                width.log(),
+                heading.sin(),
+                heading.cos(),
+                vx / VELOCITY_SCALE,
+                vy / VELOCITY_SCALE,
+            ]
+        )
         reg_mask[i, r, c] = True
         heat[i, r, c] = 1.0
     return heat, reg, reg_mask
 
 
-def detection_loss(pred: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor,
-                   reg_mask: torch.Tensor) -> torch.Tensor:
+def detection_loss(
+    pred: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor, reg_mask: torch.Tensor
+) -> torch.Tensor:
     """CenterNet's penalty-reduced focal loss on the heat-map plus L1 on the box regression."""
     logit = pred[:, 0]
     p = logit.sigmoid().clamp(1e-4, 1 - 1e-4)
@@ -256,8 +285,9 @@ def detection_loss(pred: torch.Tensor, heat: torch.Tensor, reg: torch.Tensor,
     return focal + l1
 
 
-def decode_detections(pred: torch.Tensor, extent_m: float, threshold: float = 0.3,
-                      max_boxes: int = 16) -> list[tuple[np.ndarray, np.ndarray]]:
+def decode_detections(
+    pred: torch.Tensor, extent_m: float, threshold: float = 0.3, max_boxes: int = 16
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per-frame ``(boxes (N, 5) x, y, length, width, heading; scores (N,))`` from head output."""
     size = pred.shape[-1]
     cell_m = 2 * extent_m / size
@@ -272,8 +302,16 @@ def decode_detections(pred: torch.Tensor, extent_m: float, threshold: float = 0.
         r, c = idx // size, idx % size
         reg = pred[i, 1:, r, c]
         u, v = r.float() + reg[0], c.float() + reg[1]
-        boxes = torch.stack([extent_m - u * cell_m, v * cell_m - extent_m, reg[2].exp(),
-                             reg[3].exp(), torch.atan2(reg[4], reg[5])], -1)
+        boxes = torch.stack(
+            [
+                extent_m - u * cell_m,
+                v * cell_m - extent_m,
+                reg[2].exp(),
+                reg[3].exp(),
+                torch.atan2(reg[4], reg[5]),
+            ],
+            -1,
+        )
         out.append((boxes.detach().cpu().numpy(), scores.detach().cpu().numpy()))
     return out
 
@@ -285,8 +323,11 @@ class PerceptionModel(nn.Module):
         super().__init__()
         self.config = config
         self.encoder = BEVFusionEncoder(config)
-        self.decoder = (BEVDecoder(config.latent_shape, config.width)
-                        if config.supervision == "bev" else DetectionHead(config.latent_shape))
+        self.decoder = (
+            BEVDecoder(config.latent_shape, config.width)
+            if config.supervision == "bev"
+            else DetectionHead(config.latent_shape)
+        )
 
 
 def load_perception(path) -> tuple[PerceptionModel, dict]:

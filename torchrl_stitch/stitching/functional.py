@@ -14,8 +14,10 @@ import torch
 def check_pairs(z_src: torch.Tensor, z_tgt: torch.Tensor, min_pairs: int = 2) -> None:
     """Refuse mismatched counts, too few pairs, and NaN/Inf values, naming the problem."""
     if z_src.shape[0] != z_tgt.shape[0]:
-        raise ValueError(f"paired latents differ in count: {z_src.shape[0]} source vs "
-                         f"{z_tgt.shape[0]} target rows")
+        raise ValueError(
+            f"paired latents differ in count: {z_src.shape[0]} source vs "
+            f"{z_tgt.shape[0]} target rows"
+        )
     if z_src.shape[0] < min_pairs:
         raise ValueError(f"too few pairs: {z_src.shape[0]} (at least {min_pairs} needed)")
     for name, z in (("source", z_src), ("target", z_tgt)):
@@ -23,8 +25,9 @@ def check_pairs(z_src: torch.Tensor, z_tgt: torch.Tensor, min_pairs: int = 2) ->
             raise ValueError(f"{name} latents contain NaN or Inf")
 
 
-def fit_affine(z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+def fit_affine(
+    z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Least squares ``min ||Z_src A^T + 1 b - Z_tgt||_F^2 + ridge ||A||_F^2`` (the bias is not
     penalised), on flattened latents. Returns ``A`` (k, n) and ``b`` (k,).
 
@@ -37,11 +40,14 @@ def fit_affine(z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
     check_pairs(x, y)
     m, n = x.shape
     if m < n + 1:
-        warnings.warn(f"underdetermined affine fit: {m} pairs for {n + 1} unknowns per output",
-                      stacklevel=2)
+        warnings.warn(
+            f"underdetermined affine fit: {m} pairs for {n + 1} unknowns per output", stacklevel=2
+        )
         if ridge == 0:
-            raise ValueError(f"{m} pairs cannot determine an affine map of {n} inputs "
-                             f"(needs >= {n + 1}); pass ridge > 0")
+            raise ValueError(
+                f"{m} pairs cannot determine an affine map of {n} inputs "
+                f"(needs >= {n + 1}); pass ridge > 0"
+            )
     x_mean, y_mean = x.mean(0), y.mean(0)
     xc, yc = x - x_mean, y - y_mean
     if ridge == 0:
@@ -67,8 +73,9 @@ def fit_procrustes(z_src: torch.Tensor, z_tgt: torch.Tensor) -> dict[str, torch.
     y = z_tgt.reshape(z_tgt.shape[0], -1).double()
     check_pairs(x, y)
     if x.shape[1] != y.shape[1]:
-        raise ValueError(f"procrustes needs latents of equal size, got {x.shape[1]} and "
-                         f"{y.shape[1]}")
+        raise ValueError(
+            f"procrustes needs latents of equal size, got {x.shape[1]} and {y.shape[1]}"
+        )
     mu_x, mu_y = x.mean(0), y.mean(0)
     xc, yc = x - mu_x, y - mu_y
     norm_x, norm_y = xc.norm(), yc.norm()
@@ -85,23 +92,25 @@ def apply_procrustes(z: torch.Tensor, mu_src, mu_tgt, rotation, scale) -> torch.
     return ((z.to(rotation.dtype) - mu_src) @ rotation.T * scale + mu_tgt).to(z.dtype)
 
 
-def fit_spatial_affine(z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+def fit_spatial_affine(
+    z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A per-position channel map shared over space (a 1x1 convolution) in closed form.
 
     ``z_src`` (m, C, H, W), ``z_tgt`` (m, C', H, W): every position of every pair is a sample,
     so it also fits the large detection feature maps. Returns ``weight`` (C', C), ``bias`` (C').
     """
     if z_src.dim() != 4 or z_tgt.dim() != 4 or z_src.shape[2:] != z_tgt.shape[2:]:
-        raise ValueError(f"spatial_linear needs (m, C, H, W) maps of one spatial size, got "
-                         f"{tuple(z_src.shape)} and {tuple(z_tgt.shape)}")
+        raise ValueError(
+            f"spatial_linear needs (m, C, H, W) maps of one spatial size, got "
+            f"{tuple(z_src.shape)} and {tuple(z_tgt.shape)}"
+        )
     x = z_src.permute(0, 2, 3, 1).reshape(-1, z_src.shape[1])
     y = z_tgt.permute(0, 2, 3, 1).reshape(-1, z_tgt.shape[1])
     return fit_affine(x, y, ridge)
 
 
-def apply_spatial_affine(z: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
-                         ) -> torch.Tensor:
+def apply_spatial_affine(z: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     out = torch.einsum("oc,...chw->...ohw", weight.to(z.dtype), z)
     return out + bias.to(z.dtype)[:, None, None]
 

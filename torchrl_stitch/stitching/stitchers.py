@@ -43,9 +43,11 @@ class Stitcher(nn.Module):
         return {}
 
     def _check_latents(self, z: torch.Tensor, shape: tuple[int, ...], name: str) -> None:
-        if tuple(z.shape[z.dim() - len(shape):]) != shape:
-            raise ValueError(f"{type(self).__name__}: {name} latents of shape "
-                             f"{tuple(z.shape)} do not end in {shape}")
+        if tuple(z.shape[z.dim() - len(shape) :]) != shape:
+            raise ValueError(
+                f"{type(self).__name__}: {name} latents of shape "
+                f"{tuple(z.shape)} do not end in {shape}"
+            )
 
     def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
         self._check_latents(z_src, self.source_shape, "source")
@@ -83,8 +85,10 @@ class DirectStitcher(Stitcher):
     def __init__(self, source_shape, target_shape):
         super().__init__(source_shape, target_shape)
         if self.source_shape != self.target_shape:
-            raise ValueError(f"direct connecting needs equal latent shapes, got "
-                             f"{self.source_shape} and {self.target_shape}")
+            raise ValueError(
+                f"direct connecting needs equal latent shapes, got "
+                f"{self.source_shape} and {self.target_shape}"
+            )
         self.fitted = True
 
     def fit(self, z_src, z_tgt, **kwargs) -> DirectStitcher:
@@ -151,8 +155,10 @@ class ProcrustesStitcher(Stitcher):
         super().__init__(source_shape, target_shape)
         n = _numel(self.source_shape)
         if n != _numel(self.target_shape):
-            raise ValueError(f"procrustes needs latents of equal size, got {self.source_shape} "
-                             f"and {self.target_shape}")
+            raise ValueError(
+                f"procrustes needs latents of equal size, got {self.source_shape} "
+                f"and {self.target_shape}"
+            )
         self.register_buffer("mu_src", torch.zeros(n))
         self.register_buffer("mu_tgt", torch.zeros(n))
         self.register_buffer("rotation", torch.eye(n))
@@ -166,8 +172,7 @@ class ProcrustesStitcher(Stitcher):
         return self
 
     def _map(self, z):
-        return F.apply_procrustes(z.flatten(1), self.mu_src, self.mu_tgt, self.rotation,
-                                  self.scale)
+        return F.apply_procrustes(z.flatten(1), self.mu_src, self.mu_tgt, self.rotation, self.scale)
 
 
 class SpatialLinearStitcher(Stitcher):
@@ -178,8 +183,10 @@ class SpatialLinearStitcher(Stitcher):
     def __init__(self, source_shape, target_shape, ridge: float = 0.0):
         super().__init__(source_shape, target_shape)
         if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-            raise ValueError(f"spatial_linear needs (C, H, W) latents of one spatial size, got "
-                             f"{self.source_shape} and {self.target_shape}")
+            raise ValueError(
+                f"spatial_linear needs (C, H, W) latents of one spatial size, got "
+                f"{self.source_shape} and {self.target_shape}"
+            )
         self.ridge = float(ridge)
         self.register_buffer("weight", torch.zeros(self.target_shape[0], self.source_shape[0]))
         self.register_buffer("bias", torch.zeros(self.target_shape[0]))
@@ -215,13 +222,24 @@ class ConvStitcher(Stitcher):
 
     kind = "conv"
 
-    def __init__(self, source_shape, target_shape, depth: int = 1, epochs: int = 1,
-                 batch_size: int = 16, lr: float = 1e-3, align_weight: float = 1.0,
-                 init: str = "closed_form", seed: int = 0):
+    def __init__(
+        self,
+        source_shape,
+        target_shape,
+        depth: int = 1,
+        epochs: int = 1,
+        batch_size: int = 16,
+        lr: float = 1e-3,
+        align_weight: float = 1.0,
+        init: str = "closed_form",
+        seed: int = 0,
+    ):
         super().__init__(source_shape, target_shape)
         if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-            raise ValueError(f"conv stitching needs (C, H, W) latents of one spatial size, got "
-                             f"{self.source_shape} and {self.target_shape}")
+            raise ValueError(
+                f"conv stitching needs (C, H, W) latents of one spatial size, got "
+                f"{self.source_shape} and {self.target_shape}"
+            )
         if depth not in (1, 2):
             raise ValueError(f"depth must be 1 or 2, got {depth}")
         for name, value in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr)):
@@ -250,9 +268,15 @@ class ConvStitcher(Stitcher):
 
     @property
     def options(self) -> dict:
-        return {"depth": self.depth, "epochs": self.epochs, "batch_size": self.batch_size,
-                "lr": self.lr, "align_weight": self.align_weight, "init": self.init,
-                "seed": self.seed}
+        return {
+            "depth": self.depth,
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "align_weight": self.align_weight,
+            "init": self.init,
+            "seed": self.seed,
+        }
 
     @torch.no_grad()
     def _init_closed_form(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
@@ -267,8 +291,16 @@ class ConvStitcher(Stitcher):
         norm.weight.copy_((var + norm.eps).sqrt())
         norm.bias.copy_(mean)
 
-    def fit(self, z_src, z_tgt, decoder: nn.Module | None = None, labels=None,
-            task_loss: Callable | None = None, progress: bool = True, **kwargs) -> ConvStitcher:
+    def fit(
+        self,
+        z_src,
+        z_tgt,
+        decoder: nn.Module | None = None,
+        labels=None,
+        task_loss: Callable | None = None,
+        progress: bool = True,
+        **kwargs,
+    ) -> ConvStitcher:
         """Train for ``epochs`` over the pairs. ``task_loss(decoder, z, labels_batch)`` is the
         target decoder's supervision loss; ``labels`` is indexable like the latents."""
         self._check_fit_inputs(z_src, z_tgt)
@@ -313,8 +345,14 @@ class ConvStitcher(Stitcher):
 
 STITCHERS: dict[str, type[Stitcher]] = {
     cls.kind: cls
-    for cls in (DirectStitcher, ConstantStitcher, LinearStitcher, ProcrustesStitcher,
-                SpatialLinearStitcher, ConvStitcher)
+    for cls in (
+        DirectStitcher,
+        ConstantStitcher,
+        LinearStitcher,
+        ProcrustesStitcher,
+        SpatialLinearStitcher,
+        ConvStitcher,
+    )
 }
 """Stitcher classes by kind."""
 
@@ -326,8 +364,10 @@ def not_applicable(kind: str, source_shape, target_shape) -> str | None:
         raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
     n, k = _numel(source_shape), _numel(target_shape)
     if kind in ("linear", "procrustes") and max(n, k) > DENSE_MAX_VALUES:
-        return (f"{kind} is a dense map: {n} -> {k} latent values exceed the "
-                f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)")
+        return (
+            f"{kind} is a dense map: {n} -> {k} latent values exceed the "
+            f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)"
+        )
     if kind == "procrustes" and n != k:
         return f"procrustes needs latents of equal size, got {n} and {k} values"
     return None
@@ -346,9 +386,14 @@ def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
     checkpoints)."""
     if not stitcher.fitted:
         raise RuntimeError("refusing to save an unfitted stitcher")
-    meta = {"kind": KIND, "stitcher": stitcher.kind, "options": stitcher.options,
-            "source_shape": list(stitcher.source_shape),
-            "target_shape": list(stitcher.target_shape), **provenance}
+    meta = {
+        "kind": KIND,
+        "stitcher": stitcher.kind,
+        "options": stitcher.options,
+        "source_shape": list(stitcher.source_shape),
+        "target_shape": list(stitcher.target_shape),
+        **provenance,
+    }
     json.dumps(meta)  # fail before writing anything if provenance is not JSON
     return save_checkpoint(path, stitcher.state_dict(), meta)
 
@@ -356,8 +401,9 @@ def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
 def load_stitcher(path: str | Path) -> tuple[Stitcher, dict]:
     """A fitted stitcher (eval mode) and its checkpoint description."""
     state, meta = load_checkpoint(path, kind=KIND)
-    stitcher = make_stitcher(meta["stitcher"], meta["source_shape"], meta["target_shape"],
-                             **meta["options"])
+    stitcher = make_stitcher(
+        meta["stitcher"], meta["source_shape"], meta["target_shape"], **meta["options"]
+    )
     stitcher.load_state_dict(state)
     stitcher.fitted = True
     return stitcher.eval(), meta

@@ -45,8 +45,9 @@ KL_WEIGHT = 0.01
 
 def manifest_hash(dataset_path: str | Path) -> str:
     manifest = load_manifest(dataset_path)
-    payload = json.dumps({"identity": manifest["identity"], "episodes": manifest["episodes"]},
-                         sort_keys=True)
+    payload = json.dumps(
+        {"identity": manifest["identity"], "episodes": manifest["episodes"]}, sort_keys=True
+    )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -54,8 +55,10 @@ def side_data(dataset_path: str | Path, side: str, split: str, keys) -> TensorDi
     """The sensors ``keys`` and labels of one side of a split, loaded in memory."""
     data = load_dataset(dataset_path, split)["pair", side]
     return TensorDict(
-        {"sensors": data["sensors"].select(*keys).to_tensordict(),
-         "labels": data["labels"].to_tensordict()},
+        {
+            "sensors": data["sensors"].select(*keys).to_tensordict(),
+            "labels": data["labels"].to_tensordict(),
+        },
         batch_size=data.batch_size,
     )
 
@@ -67,14 +70,21 @@ def bev_class_weights(bev: torch.Tensor) -> torch.Tensor:
     return w / w.mean()
 
 
-def task_loss(model_decoder, z: torch.Tensor, labels: TensorDict, supervision: str,
-              class_weights: torch.Tensor | None, extent_m: float) -> torch.Tensor:
+def task_loss(
+    model_decoder,
+    z: torch.Tensor,
+    labels: TensorDict,
+    supervision: str,
+    class_weights: torch.Tensor | None,
+    extent_m: float,
+) -> torch.Tensor:
     """The supervision's loss of decoding ``z`` (BEV cross-entropy or detection loss)."""
     out = model_decoder(z)
     if supervision == "bev":
         return F.cross_entropy(out, labels["bev"].long(), weight=class_weights)
-    heat, reg, reg_mask = detection_targets(labels["boxes"], labels["boxes_mask"],
-                                            out.shape[-1], extent_m)
+    heat, reg, reg_mask = detection_targets(
+        labels["boxes"], labels["boxes_mask"], out.shape[-1], extent_m
+    )
     return detection_loss(out, heat, reg, reg_mask)
 
 
@@ -85,15 +95,23 @@ def encode(encoder, sensors: TensorDict, keys, batch_size: int = 256) -> torch.T
     was_training = encoder.training
     encoder.eval()
     device = next(encoder.parameters()).device
-    out = [encoder(*[sensors[k][i : i + batch_size].to(device) for k in keys]).cpu()
-           for i in range(0, sensors.shape[0], batch_size)]
+    out = [
+        encoder(*[sensors[k][i : i + batch_size].to(device) for k in keys]).cpu()
+        for i in range(0, sensors.shape[0], batch_size)
+    ]
     encoder.train(was_training)
     return torch.cat(out)
 
 
 @torch.no_grad()
-def evaluate_latents(decoder, latents: torch.Tensor, labels: TensorDict, supervision: str,
-                     extent_m: float, batch_size: int = 256) -> dict:
+def evaluate_latents(
+    decoder,
+    latents: torch.Tensor,
+    labels: TensorDict,
+    supervision: str,
+    extent_m: float,
+    batch_size: int = 256,
+) -> dict:
     """The decoder's metric on ``latents``: mIoU (per class and mean) or mAP."""
     decoder.eval()
     device = next(decoder.parameters()).device
@@ -105,11 +123,12 @@ def evaluate_latents(decoder, latents: torch.Tensor, labels: TensorDict, supervi
         cm = torch.zeros(len(BEV_CLASSES), len(BEV_CLASSES), dtype=torch.int64)
         for i in range(0, latents.shape[0], batch_size):
             pred = decode(i).argmax(1)
-            cm += confusion_matrix(pred, labels["bev"][i : i + batch_size].long(),
-                                   len(BEV_CLASSES))
+            cm += confusion_matrix(pred, labels["bev"][i : i + batch_size].long(), len(BEV_CLASSES))
         result = miou_from_confusion(cm)
-        return {"miou": result["mean"],
-                "miou_per_class": dict(zip(BEV_CLASSES, result["per_class"], strict=True))}
+        return {
+            "miou": result["mean"],
+            "miou_per_class": dict(zip(BEV_CLASSES, result["per_class"], strict=True)),
+        }
     predictions = []
     for i in range(0, latents.shape[0], batch_size):
         predictions += decode_detections(decode(i), extent_m)
@@ -144,61 +163,83 @@ def train_perception(
     ``run_dir`` and returns the metrics.
     """
     if epochs <= 0 or batch_size <= 0 or lr <= 0:
-        raise ValueError(f"epochs, batch_size and lr must be positive, got {epochs}, "
-                         f"{batch_size}, {lr}")
+        raise ValueError(
+            f"epochs, batch_size and lr must be positive, got {epochs}, {batch_size}, {lr}"
+        )
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     keys = config.sensor_keys
     train = side_data(dataset_path, side, "train", keys)
     test = side_data(dataset_path, side, "test", keys)
     if train.shape[0] < batch_size or test.shape[0] == 0:
-        raise ValueError(f"dataset {dataset_path} is too small: {train.shape[0]} train rows "
-                         f"(batch {batch_size}), {test.shape[0]} test rows")
+        raise ValueError(
+            f"dataset {dataset_path} is too small: {train.shape[0]} train rows "
+            f"(batch {batch_size}), {test.shape[0]} test rows"
+        )
     torch.manual_seed(seed)
     model = PerceptionModel(config).to(device)
     steps_per_epoch = train.shape[0] // batch_size
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, lr, total_steps=epochs *
-                                                   steps_per_epoch, pct_start=0.15)
-    weights = (bev_class_weights(train["labels", "bev"]).to(device)
-               if config.supervision == "bev" else None)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, lr, total_steps=epochs * steps_per_epoch, pct_start=0.15
+    )
+    weights = (
+        bev_class_weights(train["labels", "bev"]).to(device)
+        if config.supervision == "bev"
+        else None
+    )
     meta = {
-        "kind": KIND, "name": name, "seed": seed, "config": config.to_dict(),
-        "latent_shape": list(config.latent_shape), "sensor_keys": list(keys),
-        "dataset": {"path": str(dataset_path), "side": side,
-                    "manifest_hash": manifest_hash(dataset_path)},
+        "kind": KIND,
+        "name": name,
+        "seed": seed,
+        "config": config.to_dict(),
+        "latent_shape": list(config.latent_shape),
+        "sensor_keys": list(keys),
+        "dataset": {
+            "path": str(dataset_path),
+            "side": side,
+            "manifest_hash": manifest_hash(dataset_path),
+        },
         "training": {"epochs": epochs, "batch_size": batch_size, "lr": lr},
     }
     history, epoch, train_time = [], 0, 0.0
     last = run_dir / "last"
     if checkpoint_exists(last) and (run_dir / "last_state.pt").exists():
         state, saved_meta = load_checkpoint(last, kind=KIND)
-        differ = [k for k in ("config", "dataset", "training")
-                  if saved_meta.get(k) != meta[k]]
+        differ = [k for k in ("config", "dataset", "training") if saved_meta.get(k) != meta[k]]
         if differ:
-            detail = "; ".join(f"{k}: {saved_meta.get(k)} in the checkpoint, {meta[k]} now"
-                               for k in differ)
-            raise ValueError(f"{run_dir} holds a run made with other settings ({detail}): "
-                             "resume it with its own settings, or train into another folder")
+            detail = "; ".join(
+                f"{k}: {saved_meta.get(k)} in the checkpoint, {meta[k]} now" for k in differ
+            )
+            raise ValueError(
+                f"{run_dir} holds a run made with other settings ({detail}): "
+                "resume it with its own settings, or train into another folder"
+            )
         model.load_state_dict({k: v.to(device) for k, v in state.items()})
         resume = load_state(run_dir / "last_state.pt")
         optimizer.load_state_dict(resume["optimizer"])
         schedule.load_state_dict(resume["schedule"])
         epoch, history, train_time = resume["epoch"], resume["history"], resume["train_time"]
         torch.set_rng_state(resume["rng"])
-    bar = tqdm(total=epochs * steps_per_epoch, initial=epoch * steps_per_epoch,
-               desc=f"train {name}", unit="batch")
+    bar = tqdm(
+        total=epochs * steps_per_epoch,
+        initial=epoch * steps_per_epoch,
+        desc=f"train {name}",
+        unit="batch",
+    )
     while epoch < epochs:
         start = time.perf_counter()
         model.train()
-        order = torch.randperm(train.shape[0], generator=torch.Generator().manual_seed(
-            seed * 1000 + epoch))
+        order = torch.randperm(
+            train.shape[0], generator=torch.Generator().manual_seed(seed * 1000 + epoch)
+        )
         losses = []
         for b in range(steps_per_epoch):
             batch = train[order[b * batch_size : (b + 1) * batch_size]].to(device)
             z, kl = model.encoder.encode(*[batch["sensors", k] for k in keys])
-            loss = task_loss(model.decoder, z, batch["labels"], config.supervision, weights,
-                             config.bev_extent_m)
+            loss = task_loss(
+                model.decoder, z, batch["labels"], config.supervision, weights, config.bev_extent_m
+            )
             loss = loss + KL_WEIGHT * kl.mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -211,24 +252,35 @@ def train_perception(
         train_time += time.perf_counter() - start
         history.append(float(np.mean(losses)))
         save_checkpoint(last, model.state_dict(), meta)
-        save_state(run_dir / "last_state.pt", {
-            "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
-            "epoch": epoch, "history": history, "train_time": train_time,
-            "rng": torch.get_rng_state(),
-        })
+        save_state(
+            run_dir / "last_state.pt",
+            {
+                "optimizer": optimizer.state_dict(),
+                "schedule": schedule.state_dict(),
+                "epoch": epoch,
+                "history": history,
+                "train_time": train_time,
+                "rng": torch.get_rng_state(),
+            },
+        )
         if logger is not None:
             logger.log_scalar("perception/train_loss", history[-1], step=epoch)
     bar.close()
 
     model.eval()
     latents = encode(model.encoder, test["sensors"], keys)
-    scores = evaluate_latents(model.decoder, latents, test["labels"], config.supervision,
-                              config.bev_extent_m)
+    scores = evaluate_latents(
+        model.decoder, latents, test["labels"], config.supervision, config.bev_extent_m
+    )
     metrics = {
-        "model": name, "test": scores, "loss_curve": history, "epochs": epochs,
-        "train_rows": int(train.shape[0]), "test_rows": int(test.shape[0]),
-        "train_time_s": train_time, "samples_per_s": epochs * steps_per_epoch * batch_size /
-        max(train_time, 1e-9),
+        "model": name,
+        "test": scores,
+        "loss_curve": history,
+        "epochs": epochs,
+        "train_rows": int(train.shape[0]),
+        "test_rows": int(test.shape[0]),
+        "train_time_s": train_time,
+        "samples_per_s": epochs * steps_per_epoch * batch_size / max(train_time, 1e-9),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
     if logger is not None:
@@ -241,8 +293,9 @@ def train_perception(
     return metrics
 
 
-def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch.Tensor,
-                  name: str, n: int = 4) -> Path:
+def sample_figure(
+    path, model: PerceptionModel, test: TensorDict, latents: torch.Tensor, name: str, n: int = 4
+) -> Path:
     """Ground truth against the model's prediction on ``n`` test frames spread over the split."""
     idx = torch.linspace(0, test.shape[0] - 1, n).long()
     labels = test["labels"][idx]
@@ -250,8 +303,17 @@ def sample_figure(path, model: PerceptionModel, test: TensorDict, latents: torch
         out = model.decoder(latents[idx].to(next(model.parameters()).device)).cpu()
     extent = model.config.bev_extent_m
     if model.config.supervision == "bev":
-        return bev_comparison(path, {"ground truth": labels["bev"].numpy(),
-                                     name: out.argmax(1).numpy()}, title=f"{name} (test)")
+        return bev_comparison(
+            path,
+            {"ground truth": labels["bev"].numpy(), name: out.argmax(1).numpy()},
+            title=f"{name} (test)",
+        )
     predictions = [boxes for boxes, _ in decode_detections(out, extent)]
-    return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
-                                {name: predictions}, extent, title=f"{name} (test)")
+    return detection_comparison(
+        path,
+        labels["bev"].numpy(),
+        ground_truth_boxes(labels, extent),
+        {name: predictions},
+        extent,
+        title=f"{name} (test)",
+    )

@@ -69,8 +69,13 @@ KIND = "downstream"
 
 
 # ---------------------------------------------------------------------------- environment
-def make_pipeline(perception: Transform, stitcher: StitchTransform | None,
-                  context: int, action: str, latent_dims: int = 3) -> Compose:
+def make_pipeline(
+    perception: Transform,
+    stitcher: StitchTransform | None,
+    context: int,
+    action: str,
+    latent_dims: int = 3,
+) -> Compose:
     """V and the context: sensors -> ``z`` -> (``z``, last action) x ``context`` steps.
     ``perception`` writes ``z`` (an :class:`EncoderTransform` or an oracle of the ladder), a
     latent of ``latent_dims`` dimensions after the stitcher, if any."""
@@ -93,18 +98,29 @@ def make_pipeline(perception: Transform, stitcher: StitchTransform | None,
     return Compose(*transforms)
 
 
-def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None,
-                     context: int, scenario: str = "merge", action: str = "discrete",
-                     routes: str = "train", seed: int = 0, device: str = "cpu",
-                     privileged: bool = False, render: bool = False) -> TransformedEnv:
+def make_driving_env(
+    encoder: str | Path,
+    stitcher_checkpoint: str | Path | None,
+    context: int,
+    scenario: str = "merge",
+    action: str = "discrete",
+    routes: str = "train",
+    seed: int = 0,
+    device: str = "cpu",
+    privileged: bool = False,
+    render: bool = False,
+) -> TransformedEnv:
     """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
 
     ``encoder`` is a perception checkpoint, or the name of an oracle of the perception ladder
     (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent).
     ``privileged`` adds the true state (for the expert's demonstrations); ``render`` makes the
     base env render highway-env's top view (for videos)."""
-    stitcher = (StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
-                if stitcher_checkpoint is not None else None)
+    stitcher = (
+        StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
+        if stitcher_checkpoint is not None
+        else None
+    )
     sensors = {"suite": "suite1", "modality": "lidar", "labels": False}
     if encoder == "privileged":
         perception, privileged = PrivilegedLatent(), True
@@ -113,13 +129,21 @@ def make_driving_env(encoder: str | Path, stitcher_checkpoint: str | Path | None
     else:
         perception = EncoderTransform.from_checkpoint(encoder, out_keys=["z"], del_keys=True)
         sensors.update(suite=perception.config.suite, modality=perception.config.modality)
-    env = make_env(scenario=scenario, domain="sim", action=action, routes=routes, seed=seed,
-                   device=device, privileged=privileged, render=render, **sensors)
+    env = make_env(
+        scenario=scenario,
+        domain="sim",
+        action=action,
+        routes=routes,
+        seed=seed,
+        device=device,
+        privileged=privileged,
+        render=render,
+        **sensors,
+    )
     latent = stitcher.stitcher.target_shape if stitcher is not None else perception.latent_shape
     if encoder in ORACLES:  # nothing reads the sensors
         perception = Compose(ExcludeTransform(("sensors", "lidar")), perception)
-    return TransformedEnv(env, make_pipeline(perception, stitcher, context, action,
-                                             len(latent)))
+    return TransformedEnv(env, make_pipeline(perception, stitcher, context, action, len(latent)))
 
 
 # ---------------------------------------------------------------------------- the stack
@@ -140,26 +164,40 @@ class Downstream:
             where the env puts them; the acting policy moves them).
     """
 
-    def __init__(self, config: DownstreamConfig, action_spec, lr: float = 3e-4,
-                 wm_lr: float = 3e-4, gamma: float = 0.95, target_eps: float = 0.995,
-                 alpha_init: float = 1.0, target_entropy_weight: float = 0.3,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        config: DownstreamConfig,
+        action_spec,
+        lr: float = 3e-4,
+        wm_lr: float = 3e-4,
+        gamma: float = 0.95,
+        target_eps: float = 0.995,
+        alpha_init: float = 1.0,
+        target_entropy_weight: float = 0.3,
+        device: str | torch.device = "cpu",
+    ):
         self.config = config
         self.device = torch.device(device)
         action_spec = action_spec.to(self.device)
         self.world_model = make_world_model(config).to(self.device)
         self.actor, self.qvalue, self.acting_policy = make_sac_networks(
-            config, self.world_model, action_spec)
+            config, self.world_model, action_spec
+        )
         self.actor.to(self.device)
         self.qvalue.to(self.device)
         if config.action == "discrete":
-            self.sac_loss = DiscreteSACLoss(self.actor, self.qvalue, action_space=action_spec,
-                                            num_actions=config.action_size,
-                                            target_entropy_weight=target_entropy_weight,
-                                            alpha_init=alpha_init)
+            self.sac_loss = DiscreteSACLoss(
+                self.actor,
+                self.qvalue,
+                action_space=action_spec,
+                num_actions=config.action_size,
+                target_entropy_weight=target_entropy_weight,
+                alpha_init=alpha_init,
+            )
         else:
-            self.sac_loss = SACLoss(self.actor, self.qvalue, num_qvalue_nets=2,
-                                    alpha_init=alpha_init)
+            self.sac_loss = SACLoss(
+                self.actor, self.qvalue, num_qvalue_nets=2, alpha_init=alpha_init
+            )
         self.sac_loss.to(self.device)
         self.sac_loss.make_value_estimator(gamma=gamma)
         self.updater = SoftUpdate(self.sac_loss, eps=target_eps)
@@ -201,9 +239,13 @@ class Downstream:
         loss.backward()
         self.optim_sac.step()
         self.updater.step()
-        return {"loss_wm": loss_wm.detach(), "loss_actor": out["loss_actor"].detach(),
-                "loss_qvalue": out["loss_qvalue"].detach(), "alpha": out["alpha"],
-                **{k: v.detach() for k, v in wm.items()}}
+        return {
+            "loss_wm": loss_wm.detach(),
+            "loss_actor": out["loss_actor"].detach(),
+            "loss_qvalue": out["loss_qvalue"].detach(),
+            "alpha": out["alpha"],
+            **{k: v.detach() for k, v in wm.items()},
+        }
 
     def policy(self, deterministic: bool):
         """The actor as a TorchRL policy (the mode of its distribution when deterministic)."""
@@ -222,18 +264,27 @@ class Downstream:
         # WorldModel's own state_dict aliases every weight through its sequences: save the
         # components once each
         wm = self.world_model
-        return {"wm_encoder": wm.encoder, "wm_dynamics": wm.dynamics,
-                "wm_reward": wm.reward_head, "wm_done": wm.done_head, "sac": self.sac_loss}
+        return {
+            "wm_encoder": wm.encoder,
+            "wm_dynamics": wm.dynamics,
+            "wm_reward": wm.reward_head,
+            "wm_done": wm.done_head,
+            "sac": self.sac_loss,
+        }
 
     def state_dict(self) -> dict:
-        return {f"{name}.{k}": v for name, part in self._parts().items()
-                for k, v in part.state_dict().items()}
+        return {
+            f"{name}.{k}": v
+            for name, part in self._parts().items()
+            for k, v in part.state_dict().items()
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for name, part in self._parts().items():
             prefix = f"{name}."
-            part.load_state_dict({k[len(prefix):]: v for k, v in state.items()
-                                  if k.startswith(prefix)})
+            part.load_state_dict(
+                {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+            )
 
     def optim_state(self) -> dict:
         return {"sac": self.optim_sac.state_dict(), "wm": self.optim_wm.state_dict()}
@@ -244,8 +295,9 @@ class Downstream:
 
 
 def save_downstream(path, downstream: Downstream, meta: dict) -> Path:
-    return save_checkpoint(path, downstream.state_dict(), {
-        "kind": KIND, "config": downstream.config.to_dict(), **meta})
+    return save_checkpoint(
+        path, downstream.state_dict(), {"kind": KIND, "config": downstream.config.to_dict(), **meta}
+    )
 
 
 def load_downstream(path, action_spec, **kwargs) -> tuple[Downstream, dict]:
@@ -260,32 +312,38 @@ def load_downstream(path, action_spec, **kwargs) -> tuple[Downstream, dict]:
 def check_latent_shape(downstream: Downstream, env, source: str = "the downstream") -> None:
     """Refuse an env whose perception writes latents of another shape than the downstream
     reads, naming both."""
-    written = tuple(env.observation_spec["z"].shape[-len(downstream.config.latent_shape):])
+    written = tuple(env.observation_spec["z"].shape[-len(downstream.config.latent_shape) :])
     if written != tuple(downstream.config.latent_shape):
-        raise ValueError(f"{source} reads {tuple(downstream.config.latent_shape)} latents but "
-                         f"the env's perception writes {tuple(env.observation_spec['z'].shape)}")
+        raise ValueError(
+            f"{source} reads {tuple(downstream.config.latent_shape)} latents but "
+            f"the env's perception writes {tuple(env.observation_spec['z'].shape)}"
+        )
 
 
 # ---------------------------------------------------------------------------- evaluation
-def evaluate_downstream(downstream: Downstream, env, route_seeds=EVAL_ROUTES,
-                        desc: str = "eval") -> dict:
+def evaluate_downstream(
+    downstream: Downstream, env, route_seeds=EVAL_ROUTES, desc: str = "eval"
+) -> dict:
     """Closed-loop driving score of the deterministic policy on ``route_seeds``."""
     results = evaluate_routes(env, downstream.policy(deterministic=True), route_seeds, desc)
     return driving_score(results)
 
 
 @torch.no_grad()
-def policy_outputs(downstream: Downstream, z: torch.Tensor, actions: torch.Tensor,
-                   episode_starts: list[int]) -> torch.Tensor:
+def policy_outputs(
+    downstream: Downstream, z: torch.Tensor, actions: torch.Tensor, episode_starts: list[int]
+) -> torch.Tensor:
     """Action probabilities (discrete) or mean actions (continuous) of the policy on a recorded
     sequence: ``z`` (T, *latent), ``actions`` (T, action) taken, ``episode_starts`` the first
     row of each episode. Contexts are rebuilt as ``CatFrames`` builds them (first step
     repeated at an episode start; the last action is zeros there)."""
     cfg = downstream.config
     if actions.shape[-1] != cfg.action_size:
-        raise ValueError(f"the recorded actions have {actions.shape[-1]} dimensions, the "
-                         f"{cfg.action} stack takes {cfg.action_size}: use a dataset collected "
-                         f"with action={cfg.action}")
+        raise ValueError(
+            f"the recorded actions have {actions.shape[-1]} dimensions, the "
+            f"{cfg.action} stack takes {cfg.action_size}: use a dataset collected "
+            f"with action={cfg.action}"
+        )
     t = z.shape[0]
     last = torch.zeros(t, cfg.action_size)
     starts = set(episode_starts)
@@ -312,15 +370,20 @@ def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) 
     if action == "discrete":
         tv = 0.5 * (native - tested).abs().sum(-1)
         disagree = (native.argmax(-1) != tested.argmax(-1)).float()
-        return {"total_variation": float(tv.mean()), "greedy_disagreement": float(
-            disagree.mean())}
+        return {"total_variation": float(tv.mean()), "greedy_disagreement": float(disagree.mean())}
     return {"l2": float((native - tested).norm(dim=-1).mean())}
 
 
-def pipeline_discrepancy(dataset: str | Path, native_encoder: str | Path, native_side: str,
-                         tested_encoder: str | Path, tested_side: str,
-                         stitcher: str | Path | None, native: Downstream,
-                         tested: Downstream) -> dict:
+def pipeline_discrepancy(
+    dataset: str | Path,
+    native_encoder: str | Path,
+    native_side: str,
+    tested_encoder: str | Path,
+    tested_side: str,
+    stitcher: str | Path | None,
+    native: Downstream,
+    tested: Downstream,
+) -> dict:
     """``d_A`` of a tested pipeline against the native one on the test split of a paired
     dataset: the native encoder reads its suite's side into the ``native`` downstream, the
     tested encoder its own side (through ``stitcher``, if any) into ``tested``; the contexts
@@ -333,8 +396,10 @@ def pipeline_discrepancy(dataset: str | Path, native_encoder: str | Path, native
             starts.append(offset)
             offset += episode["length"]
     latents = {}
-    for role, checkpoint, side in (("native", native_encoder, native_side),
-                                   ("tested", tested_encoder, tested_side)):
+    for role, checkpoint, side in (
+        ("native", native_encoder, native_side),
+        ("tested", tested_encoder, tested_side),
+    ):
         model, _ = load_perception(checkpoint)
         data = side_data(dataset, side, "test", model.config.sensor_keys)
         latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
@@ -344,16 +409,32 @@ def pipeline_discrepancy(dataset: str | Path, native_encoder: str | Path, native
     actions = rows["action"].float()
     native_out = policy_outputs(native, latents["native"], actions, starts)
     tested_out = policy_outputs(tested, latents["tested"], actions, starts)
-    return {**action_discrepancy(native_out, tested_out, tested.config.action),
-            "states": int(latents["native"].shape[0])}
+    return {
+        **action_discrepancy(native_out, tested_out, tested.config.action),
+        "states": int(latents["native"].shape[0]),
+    }
 
 
 # ---------------------------------------------------------------------------- training
-TRANSITION_KEYS = ("context", "z", "action", ("next", "context"), ("next", "z"),
-                   ("next", "reward"), ("next", "done"), ("next", "terminated"))
+TRANSITION_KEYS = (
+    "context",
+    "z",
+    "action",
+    ("next", "context"),
+    ("next", "z"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
 """What a replay buffer stores of a step: everything both losses read, nothing else."""
-RESUMABLE = ("total_frames", "eval_every_frames", "checkpoint_every_frames",
-             "collector_backend", "num_workers", "collector_sync")
+RESUMABLE = (
+    "total_frames",
+    "eval_every_frames",
+    "checkpoint_every_frames",
+    "collector_backend",
+    "num_workers",
+    "collector_sync",
+)
 """Settings a resumed run may change (a longer run, other bookkeeping); any other difference
 from the checkpoint's settings is a different run, and refused."""
 
@@ -414,10 +495,18 @@ def collect_demonstrations(env_factory, frames: int, seed: int) -> TensorDict:
     env = env_factory(privileged=True)
     torch.manual_seed(seed)
     env.set_seed(seed)
-    collector = Collector(env, ExpertPolicy.for_spec(env.action_spec),
-                          frames_per_batch=min(frames, 200), total_frames=frames)
-    parts = [data.reshape(-1).select(*TRANSITION_KEYS) for data in tqdm(
-        collector, desc="expert demonstrations", total=-(-frames // min(frames, 200)))]
+    collector = Collector(
+        env,
+        ExpertPolicy.for_spec(env.action_spec),
+        frames_per_batch=min(frames, 200),
+        total_frames=frames,
+    )
+    parts = [
+        data.reshape(-1).select(*TRANSITION_KEYS)
+        for data in tqdm(
+            collector, desc="expert demonstrations", total=-(-frames // min(frames, 200))
+        )
+    ]
     collector.shutdown()
     return torch.cat(parts)[:frames]
 
@@ -439,15 +528,23 @@ class _Checkpoints:
         found = self._complete()
         return found[-1] if found else None
 
-    def save(self, downstream: Downstream, rb: ReplayBuffer, record: dict, settings: dict,
-             meta: dict) -> Path:
+    def save(
+        self, downstream: Downstream, rb: ReplayBuffer, record: dict, settings: dict, meta: dict
+    ) -> Path:
         folder = self.run_dir / f"step-{record['frames']:09d}"
         if folder.exists():
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
         rb.dumps(folder / "buffer")
-        save_state(folder / "state.pt", {"optim": downstream.optim_state(), "record": record,
-                                          "rng": torch.get_rng_state(), "settings": settings})
+        save_state(
+            folder / "state.pt",
+            {
+                "optim": downstream.optim_state(),
+                "record": record,
+                "rng": torch.get_rng_state(),
+                "settings": settings,
+            },
+        )
         save_downstream(folder / "downstream", downstream, meta)
         (folder / "COMPLETE").write_text(f"{record['frames']}\n")
         for old in self.run_dir.glob("step-*"):
@@ -471,17 +568,28 @@ class _Checkpoints:
 
 def _check_resumable(saved: dict, now: dict, where: Path) -> None:
     """Refuse to resume a checkpoint made with other settings, naming each difference."""
-    differ = sorted(k for k in now.keys() | saved.keys()
-                    if k not in RESUMABLE and now.get(k) != saved.get(k))
+    differ = sorted(
+        k for k in now.keys() | saved.keys() if k not in RESUMABLE and now.get(k) != saved.get(k)
+    )
     if differ:
-        detail = ", ".join(f"{k}: {saved.get(k)!r} in the checkpoint, {now.get(k)!r} now"
-                           for k in differ)
-        raise ValueError(f"{where} holds a run made with other settings ({detail}); resume it "
-                         "with its own settings, or train into another folder")
+        detail = ", ".join(
+            f"{k}: {saved.get(k)!r} in the checkpoint, {now.get(k)!r} now" for k in differ
+        )
+        raise ValueError(
+            f"{where} holds a run made with other settings ({detail}); resume it "
+            "with its own settings, or train into another folder"
+        )
 
 
-def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str | Path,
-                     settings: TrainSettings, meta: dict, logger=None) -> dict:
+def train_downstream(
+    downstream: Downstream,
+    env_factory,
+    eval_env,
+    run_dir: str | Path,
+    settings: TrainSettings,
+    meta: dict,
+    logger=None,
+) -> dict:
     """Collect with the stochastic policy, update M and C, evaluate on the curve routes every
     ``eval_every_frames``; checkpoint every ``checkpoint_every_frames`` (atomically, see
     :class:`_Checkpoints`) and resume from the last checkpoint. Returns the training record.
@@ -494,11 +602,21 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
     fingerprint = {k: v for k, v in asdict(settings).items() if k != "target_ds"}
     capacity = min(settings.buffer_size, settings.total_frames)
     device = downstream.device
-    rb = ReplayBuffer(storage=LazyTensorStorage(capacity, device=device),
-                      batch_size=settings.batch_size)
-    record = {"frames": 0, "updates": 0, "curve": [], "frames_to_target": None,
-              "curve_routes": list(settings.curve_routes), "demo_frames": 0,
-              "collect_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "demo_s": 0.0}
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(capacity, device=device), batch_size=settings.batch_size
+    )
+    record = {
+        "frames": 0,
+        "updates": 0,
+        "curve": [],
+        "frames_to_target": None,
+        "curve_routes": list(settings.curve_routes),
+        "demo_frames": 0,
+        "collect_s": 0.0,
+        "train_s": 0.0,
+        "eval_s": 0.0,
+        "demo_s": 0.0,
+    }
 
     # -- resume: the last complete checkpoint, if its settings are these ------------------
     latest = checkpoints.latest()
@@ -506,8 +624,11 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
         state = load_state(latest / "state.pt")
         weights, saved_meta = load_checkpoint(latest / "downstream", kind=KIND)
         saved_meta = {k: v for k, v in saved_meta.items() if k != "kind"}
-        _check_resumable({**state["settings"], **saved_meta},
-                         {**fingerprint, **meta, "config": downstream.config.to_dict()}, latest)
+        _check_resumable(
+            {**state["settings"], **saved_meta},
+            {**fingerprint, **meta, "config": downstream.config.to_dict()},
+            latest,
+        )
         downstream.load_state_dict(weights)
         downstream.load_optim_state(state["optim"])
         record = state["record"]
@@ -557,8 +678,9 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
     )
     period = settings.eval_every_frames
     next_eval = (record["frames"] // period + 1) * period
-    next_ckpt = (record["frames"] // settings.checkpoint_every_frames + 1) * \
-        settings.checkpoint_every_frames
+    next_ckpt = (
+        record["frames"] // settings.checkpoint_every_frames + 1
+    ) * settings.checkpoint_every_frames
     bar = tqdm(total=settings.total_frames, initial=record["frames"], desc="sac", unit="frame")
     start = time.perf_counter()
     for data in collector:
@@ -578,8 +700,9 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
             if logger is not None:
                 for k, v in losses.items():
                     logger.log_scalar(f"train/{k}", float(v), step=record["frames"])
-            bar.set_postfix(q=f"{float(losses['loss_qvalue']):.3f}",
-                            alpha=f"{float(losses['alpha']):.3f}")
+            bar.set_postfix(
+                q=f"{float(losses['loss_qvalue']):.3f}", alpha=f"{float(losses['alpha']):.3f}"
+            )
         if not direct:
             collector.update_policy_weights_()
         record["train_s"] += time.perf_counter() - t0
@@ -588,14 +711,20 @@ def train_downstream(downstream: Downstream, env_factory, eval_env, run_dir: str
             t0 = time.perf_counter()
             score = evaluate_downstream(downstream, eval_env, settings.curve_routes, "eval")
             record["eval_s"] += time.perf_counter() - t0
-            point = {"frames": record["frames"], "ds": score["ds"]["mean"],
-                     "rc": score["rc"]["mean"]}
+            point = {
+                "frames": record["frames"],
+                "ds": score["ds"]["mean"],
+                "rc": score["rc"]["mean"],
+            }
             record["curve"].append(point)
             if logger is not None:
                 logger.log_scalar("eval/ds", point["ds"], step=record["frames"])
                 logger.log_scalar("eval/rc", point["rc"], step=record["frames"])
-            if (settings.target_ds is not None and record["frames_to_target"] is None
-                    and point["ds"] >= 0.9 * settings.target_ds):
+            if (
+                settings.target_ds is not None
+                and record["frames_to_target"] is None
+                and point["ds"] >= 0.9 * settings.target_ds
+            ):
                 record["frames_to_target"] = record["frames"]
             next_eval += period
         # checkpoint

@@ -72,8 +72,7 @@ def stitch_case(
     target.to(device)
     for meta, name in ((src_meta, case.source), (tgt_meta, case.target)):
         if meta["name"] != name:
-            raise ValueError(f"{case.name} needs {name}, but the checkpoint holds "
-                             f"{meta['name']}")
+            raise ValueError(f"{case.name} needs {name}, but the checkpoint holds {meta['name']}")
     src_keys, tgt_keys = source.config.sensor_keys, target.config.sensor_keys
     splits = {}
     for split in ("train", "test"):
@@ -91,13 +90,16 @@ def stitch_case(
     z_src, z_tgt, labels = train["z_src"][pick], train["z_tgt"][pick], train["labels"][pick]
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
-    stitcher = make_stitcher(kind, source.config.latent_shape, target.config.latent_shape,
-                             **options)
+    stitcher = make_stitcher(
+        kind, source.config.latent_shape, target.config.latent_shape, **options
+    )
     fit_kwargs = {}
     if kind == "conv":
-        fit_kwargs = {"decoder": target.decoder, "labels": labels,
-                      "task_loss": partial(_stitch_task_loss, supervision=supervision,
-                                           extent_m=extent)}
+        fit_kwargs = {
+            "decoder": target.decoder,
+            "labels": labels,
+            "task_loss": partial(_stitch_task_loss, supervision=supervision, extent_m=extent),
+        }
     start = time.perf_counter()
     stitcher.fit(z_src, z_tgt, **fit_kwargs)
     fit_time = time.perf_counter() - start
@@ -119,35 +121,48 @@ def stitch_case(
     }
     alignment = {
         "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
-        "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean()) if same_shape
-        else None,
+        "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean()) if same_shape else None,
         "cka_stitched": linear_cka(stitched, test["z_tgt"]),
         "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
     }
     n_params = stitcher.num_parameters()
     metrics = {
-        "case": case.name, "factor": case.factor, "source": case.source, "target": case.target,
-        "stitcher": kind, "options": stitcher.options, "n_pairs": int(len(pick)),
-        "n_pairs_requested": n_pairs, "test_pairs": int(test["z_src"].shape[0]),
-        "fit_time_s": fit_time, "peak_host_memory_gb": peak_host_memory_gb(),
+        "case": case.name,
+        "factor": case.factor,
+        "source": case.source,
+        "target": case.target,
+        "stitcher": kind,
+        "options": stitcher.options,
+        "n_pairs": int(len(pick)),
+        "n_pairs_requested": n_pairs,
+        "test_pairs": int(test["z_src"].shape[0]),
+        "fit_time_s": fit_time,
+        "peak_host_memory_gb": peak_host_memory_gb(),
         "stitcher_parameters": n_params,
         "downstream_parameters": downstream_parameters,
         "stitcher_parameters_pct_of_downstream": 100.0 * n_params / downstream_parameters
-        if downstream_parameters else None,
+        if downstream_parameters
+        else None,
         "decoder_metric": decoder_metric,
-        "alignment_table": {k: (v[decoder_metric] if v is not None else None)
-                            for k, v in table.items()},
-        "decoder_scores": table, "alignment": alignment,
+        "alignment_table": {
+            k: (v[decoder_metric] if v is not None else None) for k, v in table.items()
+        },
+        "decoder_scores": table,
+        "alignment": alignment,
         "loss_curve": getattr(stitcher, "loss_curve", None),
     }
-    save_stitcher(run_dir / "stitcher", stitcher, case=case.name,
-                  source_checkpoint=str(source_checkpoint),
-                  target_checkpoint=str(target_checkpoint),
-                  dataset={"path": str(dataset_path), "manifest_hash":
-                           manifest_hash(dataset_path)},
-                  n_pairs=int(len(pick)))
-    metrics["layerwise_cka"] = representation_figures(run_dir, case, source, target,
-                                                       dataset_path, seed)
+    save_stitcher(
+        run_dir / "stitcher",
+        stitcher,
+        case=case.name,
+        source_checkpoint=str(source_checkpoint),
+        target_checkpoint=str(target_checkpoint),
+        dataset={"path": str(dataset_path), "manifest_hash": manifest_hash(dataset_path)},
+        n_pairs=int(len(pick)),
+    )
+    metrics["layerwise_cka"] = representation_figures(
+        run_dir, case, source, target, dataset_path, seed
+    )
     write_json(run_dir / "metrics.json", metrics)
     comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     return metrics
@@ -157,27 +172,41 @@ ENCODER_LAYERS = ("camera_to_bev", "lidar_net", "fuse.0", "fuse.1", "fuse.2", "h
 """Encoder stages compared by the layer-wise CKA (those a modality lacks are skipped)."""
 
 
-def representation_figures(run_dir: Path, case: CaseSpec, source, target, dataset_path,
-                           seed: int, n: int = 256) -> dict:
+def representation_figures(
+    run_dir: Path, case: CaseSpec, source, target, dataset_path, seed: int, n: int = 256
+) -> dict:
     """The paper's CKA heat-map (layer by layer, source against target encoder on the same
     test states) and t-SNE of both latents with shared clusters: ``cka.png``, ``tsne.png``."""
     feats = {}
-    for role, model, side in (("source", source, case.source_side),
-                              ("target", target, case.target_side)):
+    for role, model, side in (
+        ("source", source, case.source_side),
+        ("target", target, case.target_side),
+    ):
         keys = model.config.sensor_keys
         data = side_data(dataset_path, side, "test", keys)[:n]
         modules = dict(model.encoder.named_modules())
         layers = [name for name in ENCODER_LAYERS if name in modules]
-        feats[role] = feature_maps(model.encoder.eval(), layers,
-                                   *[data["sensors", k] for k in keys])
+        feats[role] = feature_maps(
+            model.encoder.eval(), layers, *[data["sensors", k] for k in keys]
+        )
     names_a, names_b, matrix = layerwise_cka(feats["source"], feats["target"])
-    cka_heatmap(run_dir / "cka.png", names_a, names_b, matrix,
-                title=f"{case.name}: layer-wise CKA ({case.factor})",
-                label_a=f"source {case.source}", label_b=f"target {case.target}")
+    cka_heatmap(
+        run_dir / "cka.png",
+        names_a,
+        names_b,
+        matrix,
+        title=f"{case.name}: layer-wise CKA ({case.factor})",
+        label_a=f"source {case.source}",
+        label_b=f"target {case.target}",
+    )
     z_src, z_tgt = feats["source"]["head"], feats["target"]["head"]
-    tsne_figure(run_dir / "tsne.png", tsne_pair(z_src, z_tgt, seed=seed),
-                title_a=f"source {case.source}", title_b=f"target {case.target}",
-                title=f"{case.name} latents")
+    tsne_figure(
+        run_dir / "tsne.png",
+        tsne_pair(z_src, z_tgt, seed=seed),
+        title_a=f"source {case.source}",
+        title_b=f"target {case.target}",
+        title=f"{case.name} latents",
+    )
     return {"source_layers": names_a, "target_layers": names_b, "matrix": matrix.tolist()}
 
 
@@ -185,15 +214,18 @@ def _stitch_task_loss(decoder, z, labels, supervision, extent_m):
     return task_loss(decoder, z, labels, supervision, None, extent_m)
 
 
-def comparison_figure(path, case: CaseSpec, kind: str, source, target, test: dict,
-                      stitched: torch.Tensor, n: int = 4) -> Path:
+def comparison_figure(
+    path, case: CaseSpec, kind: str, source, target, test: dict, stitched: torch.Tensor, n: int = 4
+) -> Path:
     """The paper's visual comparison: ground truth / source native / target native / direct /
     stitched, on ``n`` test frames."""
     idx = torch.linspace(0, test["z_src"].shape[0] - 1, n).long()
     labels = test["labels"][idx]
     same_shape = source.config.latent_shape == target.config.latent_shape
-    latents = {f"source ({case.source})": (source.decoder, test["z_src"][idx]),
-               f"target ({case.target})": (target.decoder, test["z_tgt"][idx])}
+    latents = {
+        f"source ({case.source})": (source.decoder, test["z_src"][idx]),
+        f"target ({case.target})": (target.decoder, test["z_tgt"][idx]),
+    }
     if same_shape:
         latents["direct"] = (target.decoder, test["z_src"][idx])
     latents[kind] = (target.decoder, stitched[idx])
@@ -205,7 +237,7 @@ def comparison_figure(path, case: CaseSpec, kind: str, source, target, test: dic
         panels = {"ground truth": labels["bev"].numpy()}
         panels.update({name: out.argmax(1).numpy() for name, out in outputs.items()})
         return bev_comparison(path, panels, title=title)
-    panels = {name: [b for b, _ in decode_detections(out, extent)]
-              for name, out in outputs.items()}
-    return detection_comparison(path, labels["bev"].numpy(), ground_truth_boxes(labels, extent),
-                                panels, extent, title=title)
+    panels = {name: [b for b, _ in decode_detections(out, extent)] for name, out in outputs.items()}
+    return detection_comparison(
+        path, labels["bev"].numpy(), ground_truth_boxes(labels, extent), panels, extent, title=title
+    )
