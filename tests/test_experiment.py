@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_stitch.evaluation import read_gif
 from torchrl_stitch.experiment import NO_ACTION, alignment_table, build_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,6 +81,14 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     for path in results["figures"].values():
         assert (report / path).stat().st_size > 0
     assert "case1: learning curves of retraining and fine-tuning" in results["figures"]
+    # the pipelines on video, one above the other, each its own stage's recording
+    video = results["figures"][
+        "case1: native / no action / linear / conv on the same route, one above the other"
+    ]
+    side_by_side = read_gif(report / video)
+    alone = read_gif(root / "sac" / "m1_tiny_eval_direct_m2_s0" / "drive.gif")
+    assert side_by_side[0].shape[0] == 4 * alone[0].shape[0]
+    assert len(side_by_side) >= len(alone) > 1
 
 
 def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):

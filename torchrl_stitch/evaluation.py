@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageSequence
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -170,6 +170,12 @@ def write_gif(path: str | Path, clips: Sequence[Sequence[np.ndarray]], fps: floa
         optimize=True,
     )
     return path
+
+
+def read_gif(path: str | Path) -> list[np.ndarray]:
+    """The frames of an animated GIF (as :func:`write_gif` wrote them), RGB."""
+    with Image.open(path) as gif:
+        return [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
 
 
 def record_routes(

@@ -27,6 +27,12 @@ def blind_stage(target: str) -> str:
     return f"blind/{target}"
 
 
+def record_stage(target: str) -> str:
+    """The stage that drives ``target``'s native stack again on video (the side-by-side
+    recordings' reference)."""
+    return f"record/{target}"
+
+
 def stitch_stage(case: str, kind: str) -> str:
     """The stage that fits (and aligns) a ``kind`` stitcher for ``case``."""
     return f"stitch/{case}/{kind}"

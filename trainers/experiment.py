@@ -26,6 +26,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from torchrl_stitch.evaluation import read_gif, write_gif
 from torchrl_stitch.experiment import (
     NO_ACTION,
     blind_stage,
@@ -33,6 +34,7 @@ from torchrl_stitch.experiment import (
     driving_table,
     efficiency_table,
     native_stage,
+    record_stage,
     render_report,
     stage_names,
     stitch_stage,
@@ -76,23 +78,43 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
         for kind in case_stitchers(cfg, case.name)[0]
     ]
 
-    def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=()):
+    def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=(), video=()):
         return prerequisites.downstream_stage(
-            cfg, name, mode, transform, native, updated, stitcher, cfg.seed, cfg.action, needs
+            cfg,
+            name,
+            mode,
+            transform,
+            native,
+            updated,
+            stitcher,
+            seed=cfg.seed,
+            action=cfg.action,
+            needs=needs,
+            record_routes=video,
         )
+
+    video = list(cfg.record_routes)
 
     targets = dict.fromkeys(get_case(c).target for c in driven)
     for t in targets:
         stages.append(downstream(native_stage(t), "train", "native", t))
         if cfg.blind:
             stages.append(downstream(blind_stage(t), "eval", "blind", t, needs=[native_stage(t)]))
+        if video:
+            stages.append(
+                downstream(
+                    record_stage(t), "eval", "native", t, needs=[native_stage(t)], video=video
+                )
+            )
     for name in driven:
         case = get_case(name)
         s, t = case.source, case.target
         kinds = case_stitchers(cfg, name)[0]
         names = stage_names(name, kinds, cfg.baselines)
         native = [native_stage(t)]
-        stages.append(downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native))
+        stages.append(
+            downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native, video=video)
+        )
         for kind in kinds:
             stages.append(
                 downstream(
@@ -103,6 +125,7 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
                     s,
                     kind,
                     needs=[*native, stitch_stage(name, kind)],
+                    video=video,
                 )
             )
         for mode in cfg.baselines:
@@ -146,6 +169,15 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
             )
         if "driving" in entry:
             names = stage_names(case, kinds, cfg.baselines)
+            clips = {"native": record_stage(entry["target"]), NO_ACTION: names[NO_ACTION]}
+            clips.update({kind: names[kind] for kind in kinds})
+            videos = [stages[stage].output / "drive.gif" for stage in clips.values()]
+            if cfg.record_routes and all(v.exists() for v in videos):
+                name = f"{case}_drive.gif"
+                write_gif(figures_dir / name, [read_gif(v) for v in videos])
+                figures[f"{case}: {' / '.join(clips)} on the same route, one above the other"] = (
+                    f"figures/{name}"
+                )
             curves = {mode: metrics[names[mode]]["learning_curve"] for mode in cfg.baselines}
             native = results["native"][entry["target"]]
             if curves:

@@ -147,10 +147,12 @@ def downstream_stage(
     seed: int = 0,
     action: str = "discrete",
     needs: Sequence[str] = (),
+    record_routes: Sequence[int] = (),
 ) -> Stage:
     """A run of ``trainers/sac.py``: train / retrain / finetune / eval of a downstream stack.
     Its datasets and, for a learned perception, its perception models are needed; ``needs``
-    adds the stages it reads besides (the native stack, a stitcher)."""
+    adds the stages it reads besides (the native stack, a stitcher). With ``record_routes``
+    the run also writes ``drive.gif``, those routes driven again in highway-env's top view."""
     roots = roots_of(cfg)
     out = sac_dir(
         roots["sac_root"], native, cfg.preset.name, mode, transform, updated, stitcher, action, seed
@@ -177,6 +179,8 @@ def downstream_stage(
         config["updated"] = updated
     if stitcher is not None:
         config.update({"stitcher": stitcher, **stitcher_options(cfg, stitcher)})
+    if record_routes:
+        config.update({"record": True, "record_routes": list(record_routes)})
     return Stage(
         name,
         TRAINERS / "sac.py",

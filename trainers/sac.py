@@ -61,7 +61,7 @@ from torchrl_stitch.transforms import ORACLES
 import prerequisites  # trainers/prerequisites.py: the one build path
 
 RUNS = {
-    "native": ("train",),
+    "native": ("train", "eval"),
     "direct": ("eval", "retrain", "finetune"),
     "stitched": ("eval",),
     "blind": ("eval",),
@@ -359,7 +359,10 @@ def main(cfg: DictConfig) -> None:
             make_env_factory(cfg, "eval")[0](render=True),
             downstream.policy(deterministic=True),
             list(cfg.record_routes),
-            f"{cfg.mode} {cfg.env.transform}",
+            " ".join(
+                [cfg.mode, cfg.env.transform, updated_model(cfg) or cfg.native]
+                + ([cfg.stitcher] if cfg.env.transform == "stitched" else [])
+            ),
         )
         metrics["video"] = str(video)
     write_json(run_dir / "metrics.json", metrics)

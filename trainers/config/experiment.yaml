@@ -14,6 +14,8 @@ baselines: [retrain, finetune]  # downstream adaptations compared against (Table
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
 ridge: 0.0           # ridge term of linear / spatial_linear stitchers
+record_routes: [1000000]  # eval routes each case's native / no action / stitched pipelines
+                     # drive again on video (figures/<case>_drive.gif; []: no videos)
 seed: 0              # env seed of every downstream run, and the stitchers' pair sampling
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs

@@ -6,8 +6,9 @@ defaults:
   - _self_
 
 mode: null           # null: env.transform's own (native, privileged, bev_label: train; direct,
-                     # stitched, blind: eval); env.transform=direct also takes retrain (from
-                     # scratch on the updated encoder) or finetune (from the native stack)
+                     # stitched, blind: eval); env.transform=native also takes eval (the saved
+                     # native stack), env.transform=direct retrain (from scratch on the updated
+                     # encoder) or finetune (from the native stack)
 native: m1           # the perception model the downstream is trained with (registry id)
 updated: m6          # the updated perception model of direct / stitched (default: case 5)
 stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
