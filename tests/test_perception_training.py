@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from torchrl_stitch.envs import BEV_CLASSES
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import DATASETS, MODELS
 from torchrl_stitch.training.perception import train_perception
@@ -42,6 +43,11 @@ def test_every_preset_trains(name, datasets, tmp_path):
     model, meta = load_perception(tmp_path / "model")
     assert meta["latent_shape"] == list(MODELS[name].config.latent_shape)
     assert meta["dataset"]["side"] == MODELS[name].side and meta["dataset"]["manifest_hash"]
+    if MODELS[name].supervision == "bev":  # its loss's class weights, for stitchers trained on it
+        assert len(meta["class_weights"]) == len(BEV_CLASSES)
+        assert sum(meta["class_weights"]) / len(BEV_CLASSES) == pytest.approx(1.0)
+    else:
+        assert meta["class_weights"] is None
 
 
 class KillAfterFirstEpoch:

@@ -6,7 +6,9 @@ import pytest
 import torch
 
 from torchrl_stitch.layout import perception_dir
+from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASES, MODELS
+from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.training.perception import train_perception
 from torchrl_stitch.training.stitch import stitch_case
 from torchrl_stitch.transforms import StitchTransform
@@ -43,6 +45,7 @@ def checkpoint(root, name):
     [
         ("case1", "linear"),
         ("case1", "conv"),
+        ("case1", "conv_ls"),
         ("case5", "procrustes"),
         ("case7", "spatial_linear"),
         ("case7", "conv"),
@@ -54,7 +57,8 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
     dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
     run_dir = root / f"{case}_{kind}"
-    options = {"conv": {"epochs": 1, "batch_size": 8}, "linear": {"ridge": 1.0}}.get(kind, {})
+    conv = {"epochs": 1, "batch_size": 8}
+    options = {"conv": conv, "conv_ls": conv, "linear": {"ridge": 1.0}}.get(kind, {})
     metrics = stitch_case(
         spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64, downstream_parameters=1000
     )
@@ -68,6 +72,13 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     )
     assert -1.0 <= metrics["alignment"]["cka_stitched"] <= 1.0
     assert json.loads((run_dir / "metrics.json").read_text())["stitcher"] == kind
+    # trained through the target decoder with the loss it was trained on: its class weights
+    if stitcher_class(kind).through_decoder:
+        expected = load_perception(tgt)[1]["class_weights"]
+        assert metrics["task_loss_class_weights"] == expected
+        assert (expected is None) == (case == "case7")  # detection has no classes to weight
+    else:
+        assert metrics["task_loss_class_weights"] is None
     for figure in ("comparison.png", "cka.png", "tsne.png"):
         assert (run_dir / figure).stat().st_size > 0
     cka = metrics["layerwise_cka"]

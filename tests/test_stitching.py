@@ -9,6 +9,7 @@ from torch import nn
 
 from torchrl_stitch.stitching import (
     STITCHERS,
+    ConvLSStitcher,
     ConvStitcher,
     LinearStitcher,
     load_stitcher,
@@ -96,10 +97,29 @@ def test_conv_stitching_reduces_the_task_loss_through_a_frozen_decoder(depth):
     assert not any(p.requires_grad for p in decoder.parameters())
 
 
+def test_conv_starts_plain_and_conv_ls_from_least_squares():
+    z_src = latents(256)
+    z_tgt = torch.einsum("oc,nchw->nohw", torch.randn(8, 8), z_src) + 0.3
+    # one full-batch step at a vanishing lr: what each one starts from
+    options = {"lr": 1e-12, "batch_size": 256}
+    plain = ConvStitcher(SHAPE, SHAPE, **options).fit(z_src, z_tgt, progress=False)
+    warm = ConvLSStitcher(SHAPE, SHAPE, **options).fit(z_src, z_tgt, progress=False)
+    closed = make_stitcher("spatial_linear", SHAPE, SHAPE).fit(z_src, z_tgt)
+    torch.testing.assert_close(warm(z_src), closed(z_src), rtol=1e-2, atol=1e-2)
+    conv = plain.net[0]
+    torch.testing.assert_close(conv.weight[:, :, 0, 0], torch.eye(8), atol=1e-6, rtol=0)
+    assert (plain(z_src) - z_tgt).pow(2).mean() > 10 * (warm(z_src) - z_tgt).pow(2).mean()
+    # a 1x1 conv and BatchNorm's affine pair are fitted; its running statistics are measured
+    assert plain.num_parameters() == warm.num_parameters() == 8 * 8 + 8 + 2 * 8
+    assert "init" not in plain.options and plain.kind != warm.kind
+    with pytest.raises(ValueError, match="depth must be 1"):
+        ConvLSStitcher(SHAPE, SHAPE, depth=2)
+
+
 @pytest.mark.parametrize("kind", list(STITCHERS))
 def test_save_load_round_trip(kind, tmp_path):
     z_src, z_tgt = latents(64), latents(64, seed=1)
-    options = {"epochs": 1} if kind == "conv" else {}
+    options = {"epochs": 1} if STITCHERS[kind].through_decoder else {}
     stitcher = make_stitcher(kind, SHAPE, SHAPE, **options).fit(z_src, z_tgt, progress=False)
     save_stitcher(tmp_path / "s", stitcher, source="m2", target="m1")
     loaded, meta = load_stitcher(tmp_path / "s")

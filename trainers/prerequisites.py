@@ -26,6 +26,7 @@ from torchrl_stitch.layout import (
 )
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.stages import Stage, preset_overrides, run_stages
+from torchrl_stitch.stitching import stitcher_class
 
 TRAINERS = Path(__file__).resolve().parent
 
@@ -96,7 +97,7 @@ def perception_stage(cfg: DictConfig, model: str) -> Stage:
 def stitcher_options(cfg: DictConfig, kind: str) -> dict:
     """The overrides that define a ``kind`` stitcher: the conv group's options (one place:
     ``trainers/config/conv/``) or the closed forms' ridge."""
-    if kind == "conv":
+    if stitcher_class(kind).through_decoder:  # conv, conv_ls
         return {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
     if kind in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}

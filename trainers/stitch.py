@@ -16,6 +16,7 @@ from torchrl_stitch.devices import resolve_device
 from torchrl_stitch.layout import perception_dir, register_resolvers
 from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import make_logger, markdown_table
+from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
 
 import prerequisites  # trainers/prerequisites.py: the one build path
@@ -25,7 +26,7 @@ def make_options(cfg: DictConfig) -> dict:
     """The chosen stitcher's constructor options."""
     if cfg.stitcher in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}
-    if cfg.stitcher == "conv":
+    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls
         return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
     return {}
 
@@ -52,7 +53,8 @@ def main(cfg: DictConfig) -> None:
         for role, name in (("source", case.source), ("target", case.target))
     }
     dataset = case.dataset.path(cfg.data_root, p.name)
-    n_pairs = cfg.n_pairs or (None if cfg.stitcher == "conv" else CLOSED_FORM_PAIRS)
+    through_decoder = stitcher_class(cfg.stitcher).through_decoder  # an epoch over every pair
+    n_pairs = cfg.n_pairs or (None if through_decoder else CLOSED_FORM_PAIRS)
     metrics = stitch_case(
         case,
         cfg.stitcher,

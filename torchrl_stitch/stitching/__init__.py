@@ -3,6 +3,7 @@
 from .stitchers import (
     STITCHERS,
     ConstantStitcher,
+    ConvLSStitcher,
     ConvStitcher,
     DirectStitcher,
     LinearStitcher,
@@ -13,11 +14,13 @@ from .stitchers import (
     make_stitcher,
     not_applicable,
     save_stitcher,
+    stitcher_class,
 )
 
 __all__ = [
     "STITCHERS",
     "ConstantStitcher",
+    "ConvLSStitcher",
     "ConvStitcher",
     "DirectStitcher",
     "LinearStitcher",
@@ -28,4 +31,5 @@ __all__ = [
     "make_stitcher",
     "not_applicable",
     "save_stitcher",
+    "stitcher_class",
 ]

@@ -24,12 +24,17 @@ DENSE_MAX_VALUES = 4096
 """Largest latent (values per sample) a dense map (``linear``, ``procrustes``) is fitted on: the
 paper's linear stitcher does not apply to the 32x16x16 detection maps (a 67M-entry matrix
 from 2,048 pairs), where the position-shared maps do."""
+BATCHNORM_STATISTICS = ("running_mean", "running_var")
+"""State a BatchNorm measures rather than fits (not counted as parameters)."""
 
 
 class Stitcher(nn.Module):
     """Base class: a map from ``source_shape`` latents to ``target_shape`` latents."""
 
     kind: str = ""
+    through_decoder: bool = False
+    """Trained through the frozen target decoder (``fit`` takes ``decoder``, ``labels`` and
+    ``task_loss``), rather than fitted on the latent pairs alone."""
 
     def __init__(self, source_shape, target_shape):
         super().__init__()
@@ -70,8 +75,13 @@ class Stitcher(nn.Module):
         return out.reshape(*batch, *self.target_shape)
 
     def num_parameters(self) -> int:
-        """Numbers a stitcher holds (trainable or fitted in closed form)."""
-        return sum(t.numel() for t in self.state_dict().values() if t.is_floating_point())
+        """Numbers a stitcher fits (trained, or solved in closed form); BatchNorm's running
+        statistics are measured, not fitted, and do not count."""
+        return sum(
+            t.numel()
+            for name, t in self.state_dict().items()
+            if t.is_floating_point() and not name.endswith(BATCHNORM_STATISTICS)
+        )
 
     def extra_repr(self) -> str:
         return f"{self.source_shape} -> {self.target_shape}, fitted={self.fitted}"
@@ -215,12 +225,14 @@ class ConvStitcher(Stitcher):
     z_tgt||^2``. Without a decoder only the alignment term is trained. The source latents are
     precomputed: the source encoder is frozen, so this equals training through it.
 
-    ``init="closed_form"`` (beyond the paper, depth 1 only) starts from the spatial-linear least
-    squares solution, with BatchNorm set to reproduce it, so training refines a good map instead
-    of learning one from scratch in a single epoch; ``init="identity"`` starts at the identity.
+    The paper's recipe: a plain start (the identity where the channels match), 1 epoch, batch
+    16, Adam at lr 1e-3. :class:`ConvLSStitcher` (``conv_ls``) is the same map warm-started.
     """
 
     kind = "conv"
+    through_decoder = True
+    warm_start = False
+    """Start from the spatial-linear least-squares solution (:class:`ConvLSStitcher`)."""
 
     def __init__(
         self,
@@ -231,7 +243,6 @@ class ConvStitcher(Stitcher):
         batch_size: int = 16,
         lr: float = 1e-3,
         align_weight: float = 1.0,
-        init: str = "closed_form",
         seed: int = 0,
     ):
         super().__init__(source_shape, target_shape)
@@ -247,9 +258,11 @@ class ConvStitcher(Stitcher):
                 raise ValueError(f"{name} must be positive, got {value}")
         if align_weight < 0:
             raise ValueError(f"align_weight must be >= 0, got {align_weight}")
-        if init not in ("closed_form", "identity"):
-            raise ValueError(f"init must be 'closed_form' or 'identity', got {init!r}")
-        self.init = init if depth == 1 else "identity"
+        if self.warm_start and depth != 1:
+            raise ValueError(
+                f"{self.kind} warm-starts one conv + BN from least squares: depth must be 1, "
+                f"got {depth} (use conv for depth 2)"
+            )
         self.depth, self.epochs, self.batch_size = int(depth), int(epochs), int(batch_size)
         self.lr, self.align_weight, self.seed = float(lr), float(align_weight), int(seed)
         c_in, c_out = self.source_shape[0], self.target_shape[0]
@@ -274,7 +287,6 @@ class ConvStitcher(Stitcher):
             "batch_size": self.batch_size,
             "lr": self.lr,
             "align_weight": self.align_weight,
-            "init": self.init,
             "seed": self.seed,
         }
 
@@ -308,7 +320,7 @@ class ConvStitcher(Stitcher):
             raise ValueError("give decoder, labels and task_loss together, or none of them")
         if decoder is not None:
             decoder.eval().requires_grad_(False)
-        if self.init == "closed_form":
+        if self.warm_start:
             self._init_closed_form(z_src, z_tgt)
         # trained where the decoder is (a GPU, say); the fitted map comes back to the pairs'
         device = next(decoder.parameters()).device if decoder is not None else z_src.device
@@ -343,6 +355,15 @@ class ConvStitcher(Stitcher):
         return self.net(z)
 
 
+class ConvLSStitcher(ConvStitcher):
+    """Beyond the paper: the conv stitcher (depth 1) started from the spatial-linear least
+    squares solution, with BatchNorm set to reproduce it, so its epoch refines a good map
+    instead of learning one from the identity."""
+
+    kind = "conv_ls"
+    warm_start = True
+
+
 STITCHERS: dict[str, type[Stitcher]] = {
     cls.kind: cls
     for cls in (
@@ -352,16 +373,23 @@ STITCHERS: dict[str, type[Stitcher]] = {
         ProcrustesStitcher,
         SpatialLinearStitcher,
         ConvStitcher,
+        ConvLSStitcher,
     )
 }
 """Stitcher classes by kind."""
 
 
+def stitcher_class(kind: str) -> type[Stitcher]:
+    """The stitcher class of ``kind``; an unknown kind is refused, naming the valid ones."""
+    if kind not in STITCHERS:
+        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
+    return STITCHERS[kind]
+
+
 def not_applicable(kind: str, source_shape, target_shape) -> str | None:
     """Why a ``kind`` stitcher does not apply between these latent shapes (``None`` if it
     does)."""
-    if kind not in STITCHERS:
-        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
+    stitcher_class(kind)
     n, k = _numel(source_shape), _numel(target_shape)
     if kind in ("linear", "procrustes") and max(n, k) > DENSE_MAX_VALUES:
         return (
@@ -375,10 +403,8 @@ def not_applicable(kind: str, source_shape, target_shape) -> str | None:
 
 def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
     """A stitcher by name: ``direct``, ``constant`` (blind control), ``linear``, ``procrustes``,
-    ``spatial_linear``, ``conv``."""
-    if kind not in STITCHERS:
-        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
-    return STITCHERS[kind](source_shape, target_shape, **options)
+    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started)."""
+    return stitcher_class(kind)(source_shape, target_shape, **options)
 
 
 def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:

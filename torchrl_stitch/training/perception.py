@@ -201,6 +201,8 @@ def train_perception(
             "manifest_hash": manifest_hash(dataset_path),
         },
         "training": {"epochs": epochs, "batch_size": batch_size, "lr": lr},
+        # the decoder's own class weights: a stitcher trained through it uses them too
+        "class_weights": None if weights is None else weights.tolist(),
     }
     history, epoch, train_time = [], 0, 0.0
     last = run_dir / "last"

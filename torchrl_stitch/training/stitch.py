@@ -93,12 +93,18 @@ def stitch_case(
     stitcher = make_stitcher(
         kind, source.config.latent_shape, target.config.latent_shape, **options
     )
-    fit_kwargs = {}
-    if kind == "conv":
+    fit_kwargs, weights = {}, None
+    if stitcher.through_decoder:  # the decoder's loss as it was trained: its class weights
+        weights = tgt_meta.get("class_weights")
         fit_kwargs = {
             "decoder": target.decoder,
             "labels": labels,
-            "task_loss": partial(_stitch_task_loss, supervision=supervision, extent_m=extent),
+            "task_loss": partial(
+                task_loss,
+                supervision=supervision,
+                class_weights=None if weights is None else torch.tensor(weights, device=device),
+                extent_m=extent,
+            ),
         }
     start = time.perf_counter()
     stitcher.fit(z_src, z_tgt, **fit_kwargs)
@@ -150,6 +156,7 @@ def stitch_case(
         "decoder_scores": table,
         "alignment": alignment,
         "loss_curve": getattr(stitcher, "loss_curve", None),
+        "task_loss_class_weights": weights,
     }
     save_stitcher(
         run_dir / "stitcher",
@@ -208,10 +215,6 @@ def representation_figures(
         title=f"{case.name} latents",
     )
     return {"source_layers": names_a, "target_layers": names_b, "matrix": matrix.tolist()}
-
-
-def _stitch_task_loss(decoder, z, labels, supervision, extent_m):
-    return task_loss(decoder, z, labels, supervision, None, extent_m)
 
 
 def comparison_figure(

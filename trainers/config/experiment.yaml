@@ -9,7 +9,8 @@ alignment_cases: null  # cases whose alignment row (Table 3) is also measured, w
                        # (null: the driven cases; e.g. [case1,case2,case3,case4,case5,case6,case7])
 stitchers: [linear, conv]  # the paper's stitchers: fitted, aligned and driven for every case
                      # (n/a where one does not apply: linear on case7's detection maps)
-extra_stitchers: [spatial_linear]  # more stitchers, measured the same way (procrustes, ...)
+extra_stitchers: [conv_ls, spatial_linear]  # beyond the paper, measured the same way
+                     # (conv_ls: conv warm-started by least squares; procrustes, ...)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
