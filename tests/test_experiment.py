@@ -67,6 +67,26 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
         assert 0 < efficiency[kind]["parameters_trained"]
         assert efficiency[kind]["runtime_s_pct_of_retrain"] > 0
     assert efficiency[NO_ACTION]["parameters_trained"] == 0
+    # end to end, from the stages' own parts
+    retrain = json.loads(
+        (root / "sac" / "m1_tiny_retrain_direct_m2_s0" / "metrics.json").read_text()
+    )
+    assert efficiency["retrain"]["end_to_end"]["total_s"] == retrain["wall_time_s"]
+    assert efficiency["retrain"]["end_to_end"]["total_s"] > efficiency["retrain"]["runtime_s"]
+    assert efficiency["retrain"]["end_to_end_pct_of_retrain"] == 100.0
+    manifest = json.loads((root / "data" / "sim_tiny" / "manifest.json").read_text())
+    for kind in ("linear", "conv"):
+        fit = json.loads((root / "stitch" / f"case1_{kind}_tiny" / "metrics.json").read_text())
+        e2e = efficiency[kind]["end_to_end"]
+        pairs = fit["n_pairs"]
+        assert efficiency[kind]["expert_steps"] == pairs <= manifest["written"]
+        assert e2e["collect_s"] == pytest.approx(
+            manifest["collect_s"] * pairs / manifest["written"]
+        )
+        assert e2e["encode_s"] == fit["encode_s"] > 0 and e2e["fit_s"] == fit["fit_time_s"]
+        assert e2e["total_s"] == pytest.approx(e2e["collect_s"] + e2e["encode_s"] + e2e["fit_s"])
+        assert 0 < efficiency[kind]["end_to_end_pct_of_retrain"] < 100
+        assert efficiency[kind]["peak_host_memory_gb"] == fit["fit_peak_host_memory_gb"] >= 0
 
     alignment = case["alignment"]
     assert alignment["metric"] == "miou"

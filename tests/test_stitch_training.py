@@ -10,7 +10,7 @@ from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASES, MODELS
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.training.perception import train_perception
-from torchrl_stitch.training.stitch import stitch_case
+from torchrl_stitch.training.stitch import HostMemoryPeak, stitch_case
 from torchrl_stitch.transforms import StitchTransform
 
 TINY = {"steps": 90, "epochs": 1, "batch_size": 16, "lr": 2e-3}
@@ -93,3 +93,12 @@ def test_wrong_checkpoint_for_the_case_is_refused(root):
     dataset = CASES["case1"].dataset.collect(root / "data", "tiny", TINY["steps"])
     with pytest.raises(ValueError, match="case1 needs m1, but the checkpoint holds m2"):
         stitch_case(CASES["case1"], "linear", {}, src, src, dataset, root / "bad")
+
+
+def test_host_memory_peak_is_what_the_block_adds():
+    held = torch.ones(8_000_000)  # 32 MB before the block: not the block's
+    with HostMemoryPeak() as peak:
+        block = torch.ones(50_000_000)  # 200 MB
+        block += 1
+    del block, held
+    assert 0.17 < peak.peak_gb < 0.5

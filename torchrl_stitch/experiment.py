@@ -153,7 +153,9 @@ def _efficiency(
             "peak_host_memory_gb": None,
             "peak_cuda_memory_gb": None,
             "runtime_s": 0.0,
+            "end_to_end": {"total_s": 0.0},
             "interaction_steps": 0,
+            "expert_steps": 0,
         }
     }
     for method, stage in methods.items():
@@ -166,26 +168,41 @@ def _efficiency(
             "peak_host_memory_gb": m["peak_host_memory_gb"],
             "peak_cuda_memory_gb": m["peak_cuda_memory_gb"],
             "runtime_s": m["training_time_s"],
+            # the whole run: demonstrations, collection, updates, evaluations, d_A
+            "end_to_end": {"total_s": m["wall_time_s"]},
             "interaction_steps": m["interaction_steps"],
+            "expert_steps": m.get("expert_demo_steps", 0),
             "steps_to_90pct_native": m["frames_to_90pct_native"],
         }
     for kind in stitchers:
         fit = metrics[stitch_stage(case, kind)]
+        parts = {
+            "collect_s": fit["pairs_cost"]["collect_s"],
+            "encode_s": fit["encode_s"],
+            "fit_s": fit["fit_time_s"],
+        }
+        known = None not in parts.values()  # a dataset collected before its time was kept
         rows[kind] = {
             "parameters_trained": fit["stitcher_parameters"],
             "parameters_pct_of_downstream": 100.0 * fit["stitcher_parameters"] / downstream,
-            "peak_host_memory_gb": fit["peak_host_memory_gb"],
+            "peak_host_memory_gb": fit["fit_peak_host_memory_gb"],  # the fit's own
             "peak_cuda_memory_gb": fit.get("peak_cuda_memory_gb"),
             "runtime_s": fit["fit_time_s"],
+            "end_to_end": {**parts, "total_s": sum(parts.values()) if known else None},
             "interaction_steps": 0,
+            "expert_steps": fit["pairs_cost"]["expert_steps"],
         }
     reference = rows.get("retrain")
+
+    def share(row, ref):
+        return 100.0 * row / ref if ref and row is not None else None
+
     for row in rows.values():
         for key in ("peak_host_memory_gb", "runtime_s"):
-            ref = reference[key] if reference else None
-            row[f"{key}_pct_of_retrain"] = (
-                100.0 * row[key] / ref if ref and row[key] is not None else None
-            )
+            row[f"{key}_pct_of_retrain"] = share(row[key], reference and reference[key])
+        row["end_to_end_pct_of_retrain"] = share(
+            row["end_to_end"]["total_s"], reference and reference["end_to_end"]["total_s"]
+        )
     return rows
 
 
@@ -267,7 +284,10 @@ def efficiency_table(results: Mapping) -> str:
                     _fmt(e["peak_cuda_memory_gb"], 2),
                     _fmt(e["runtime_s"], 2),
                     _fmt(e["runtime_s_pct_of_retrain"], 3, " %"),
+                    _fmt(e["end_to_end"]["total_s"], 1),
+                    _fmt(e["end_to_end_pct_of_retrain"], 2, " %"),
                     _fmt(e["interaction_steps"]),
+                    _fmt(e["expert_steps"]),
                     _fmt(e["steps_to_90pct_native"])
                     if e["steps_to_90pct_native"] is not None
                     else "not reached",
@@ -282,9 +302,12 @@ def efficiency_table(results: Mapping) -> str:
             "peak host GB",
             "% of retrain",
             "peak GPU GB",
-            "runtime s",
+            "fit / training s",
             "% of retrain",
-            "interaction steps",
+            "end to end s",
+            "% of retrain",
+            "policy interaction steps",
+            "expert steps (offline)",
             "steps to 90% native DS",
         ],
         rows,
@@ -371,10 +394,16 @@ def render_report(
         "",
         "## Table 2: update efficiency",
         "",
-        "Runtime is the training time of retrain / finetune and the fitting time of a "
-        "stitcher, on this machine. Steps to 90 % native DS: the first evaluation during "
-        "training (on the first `eval_routes` routes) at or above 90 % of the native stack's "
-        "final DS; for a method without interaction, 0 if its final DS reaches that line.",
+        "Fit / training s: the training time of retrain / finetune (collection, updates, "
+        "evaluations during training) and a stitcher's fit, on this machine. End to end: a "
+        "retrain / finetune run's whole wall time (expert demonstrations, training, the final "
+        "evaluation); for a stitcher, collecting its pairs (the expert drives them offline: "
+        "their share of the dataset's collection time), encoding them with both encoders and "
+        "the fit. Peak host memory: the run's peak for retrain / finetune, the fit's own for a "
+        "stitcher (above the loaded dataset). Steps to 90 % native DS: the first evaluation "
+        "during training (the `eval_routes` curve routes) at or above 90 % of the native "
+        "stack's final DS on the same routes; for a method without interaction, 0 if its final "
+        "DS reaches that line.",
         "",
         efficiency_table(results),
         "",

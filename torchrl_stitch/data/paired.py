@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import time
 from collections.abc import Callable
 from dataclasses import asdict
 from functools import partial
@@ -164,6 +165,7 @@ def collect(
             "episodes": [],
             "complete": False,
             "versions": _versions(),
+            "collect_s": 0.0,
         }
         data = None
     else:
@@ -172,6 +174,7 @@ def collect(
     torch.manual_seed(seed)
     bar = tqdm(total=int(steps), initial=manifest["written"], desc="collect", unit="step")
     while manifest["written"] < steps:
+        tic = time.perf_counter()
         episode = len(manifest["episodes"])
         route_seed = routes[episode]
         torch.manual_seed(seed * 1_000_003 + episode)
@@ -199,6 +202,8 @@ def collect(
         )
         manifest["written"] = begin + int(rows.shape[0])
         manifest["complete"] = manifest["written"] >= steps
+        # seconds of driving and rendering, summed over resumes (a stitcher's pairs' cost)
+        manifest["collect_s"] = manifest.get("collect_s", 0.0) + time.perf_counter() - tic
         write_json(path / MANIFEST, manifest)
         bar.update(rows.shape[0])
     bar.close()

@@ -8,7 +8,9 @@ target-native, direct and stitched latents.
 
 from __future__ import annotations
 
+import os
 import resource
+import threading
 import time
 from functools import partial
 from pathlib import Path
@@ -23,6 +25,7 @@ from torchrl_stitch.analysis import (
     tsne_figure,
     tsne_pair,
 )
+from torchrl_stitch.data import load_manifest
 from torchrl_stitch.figures import bev_comparison, detection_comparison
 from torchrl_stitch.models import decode_detections
 from torchrl_stitch.models.perception import load_perception
@@ -45,6 +48,50 @@ CLOSED_FORM_PAIRS = 2048
 def peak_host_memory_gb() -> float:
     """Peak resident memory of this process so far (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def _resident_gb() -> float:
+    """Resident memory of this process now (Linux: ``/proc/self/statm``)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**30
+
+
+class HostMemoryPeak:
+    """The host memory a block adds at its peak, above what the process held when it began
+    (sampled every ``interval_s`` on a thread): a fit's own memory, not its dataset's."""
+
+    def __init__(self, interval_s: float = 0.002):
+        self.interval_s, self.peak_gb = interval_s, 0.0
+        self._stop = threading.Event()
+
+    def _sample(self) -> None:
+        while not self._stop.is_set():
+            self.peak_gb = max(self.peak_gb, _resident_gb() - self._start)
+            self._stop.wait(self.interval_s)
+
+    def __enter__(self) -> HostMemoryPeak:
+        self._start = _resident_gb()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_gb = max(self.peak_gb, _resident_gb() - self._start)
+
+
+def pairs_cost(dataset_path: str | Path, pairs: int) -> dict:
+    """What collecting ``pairs`` rows of the dataset cost: expert env steps (offline
+    interaction, not the policy's) and their share of the collection's seconds (``None`` for
+    a dataset collected before its manifest kept the time)."""
+    manifest = load_manifest(dataset_path)
+    seconds = manifest.get("collect_s")
+    return {
+        "expert_steps": pairs,
+        "dataset_rows": manifest["written"],
+        "collect_s": None if seconds is None else seconds * pairs / manifest["written"],
+    }
 
 
 def stitch_case(
@@ -74,8 +121,9 @@ def stitch_case(
         if meta["name"] != name:
             raise ValueError(f"{case.name} needs {name}, but the checkpoint holds {meta['name']}")
     src_keys, tgt_keys = source.config.sensor_keys, target.config.sensor_keys
-    splits = {}
+    splits, encode_s = {}, {}
     for split in ("train", "test"):
+        tic = time.perf_counter()
         src = side_data(dataset_path, case.source_side, split, src_keys)
         tgt = side_data(dataset_path, case.target_side, split, tgt_keys)
         splits[split] = {
@@ -83,6 +131,7 @@ def stitch_case(
             "z_tgt": encode(target.encoder, tgt["sensors"], tgt_keys),
             "labels": tgt["labels"],
         }
+        encode_s[split] = time.perf_counter() - tic
     train, test = splits["train"], splits["test"]
     available = train["z_src"].shape[0]
     pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
@@ -107,7 +156,8 @@ def stitch_case(
             ),
         }
     start = time.perf_counter()
-    stitcher.fit(z_src, z_tgt, **fit_kwargs)
+    with HostMemoryPeak() as fit_memory:
+        stitcher.fit(z_src, z_tgt, **fit_kwargs)
     fit_time = time.perf_counter() - start
     stitcher.eval()
 
@@ -143,7 +193,11 @@ def stitch_case(
         "n_pairs_requested": n_pairs,
         "test_pairs": int(test["z_src"].shape[0]),
         "fit_time_s": fit_time,
+        "fit_peak_host_memory_gb": fit_memory.peak_gb,
         "peak_host_memory_gb": peak_host_memory_gb(),
+        # end to end: the pairs (driven by the expert, offline), both encoders on them, the fit
+        "pairs_cost": pairs_cost(dataset_path, int(len(pick))),
+        "encode_s": encode_s["train"],
         "stitcher_parameters": n_params,
         "downstream_parameters": downstream_parameters,
         "stitcher_parameters_pct_of_downstream": 100.0 * n_params / downstream_parameters
