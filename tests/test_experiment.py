@@ -8,7 +8,15 @@ from pathlib import Path
 import pytest
 
 from torchrl_stitch.evaluation import read_gif
-from torchrl_stitch.experiment import NO_ACTION, alignment_table, build_results
+from torchrl_stitch.experiment import (
+    NO_ACTION,
+    alignment_table,
+    build_results,
+    driving_table,
+    native_stage,
+    stage_names,
+    stitch_stage,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 # tiny datasets have fewer pairs than a latent has inputs: the closed forms need a ridge
@@ -52,7 +60,9 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     evals = json.loads(
         (root / "sac" / "m1_tiny_eval_stitched_m2_conv_s0" / "metrics.json").read_text()
     )
-    assert case["driving"]["conv"]["ds"] == evals["driving"]["ds"]
+    pooled, own = case["driving"]["conv"]["ds"], evals["driving"]["ds"]
+    assert (pooled["mean"], pooled["n"]) == (own["mean"], own["n"])
+    assert pooled["std"] == pytest.approx(own["std"])
 
     efficiency = case["efficiency"]
     assert efficiency["retrain"]["parameters_pct_of_downstream"] == 100.0
@@ -76,7 +86,7 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     assert efficiency["retrain"]["end_to_end_pct_of_retrain"] == 100.0
     manifest = json.loads((root / "data" / "sim_tiny" / "manifest.json").read_text())
     for kind in ("linear", "conv"):
-        fit = json.loads((root / "stitch" / f"case1_{kind}_tiny" / "metrics.json").read_text())
+        fit = json.loads((root / "stitch" / f"case1_{kind}_tiny_s0" / "metrics.json").read_text())
         e2e = efficiency[kind]["end_to_end"]
         pairs = fit["n_pairs"]
         assert efficiency[kind]["expert_steps"] == pairs <= manifest["written"]
@@ -164,3 +174,98 @@ def test_alignment_only_case_reports_stitchers_that_do_not_apply():
     assert "driving" not in case and case["not_applicable"] == {"linear": "too large"}
     row = alignment_table(results, ["linear", "conv"]).splitlines()[-1]
     assert row.split(" | ")[4:9] == ["0.050", "0.500", "0.000", "n/a", "0.300"]
+
+
+def drive(seed: int, ds: list[float], d_a: float | None = 0.5) -> dict:
+    """A downstream stage's metrics.json, as much as the tables read, on routes 0, 1, ..."""
+    routes = [{"route_seed": r, "ds": v, "rc": v} for r, v in enumerate(ds)]
+    per_km = {"collision": 1.0 + seed, "timeout": 0.0}
+    return {
+        "config": {"env": {"seed": seed}},
+        "driving": {"routes": routes, "infractions_per_km": per_km},
+        "d_A": None if d_a is None else {"total_variation": d_a},
+        "interaction_steps": 100,
+        "training_time_s": 10.0 + seed,
+        "wall_time_s": 20.0 + seed,
+        "learning_curve": [],
+        "parameters_updated": 1000,
+        "parameters_updated_pct": 100.0,
+        "peak_host_memory_gb": 1.0,
+        "peak_cuda_memory_gb": None,
+        "frames_to_90pct_native": None,
+        "downstream_parameters": 1000,
+        "expert_demo_steps": 50,
+    }
+
+
+def fitted(seed: int, miou: float) -> dict:
+    return {
+        "decoder_metric": "miou",
+        "alignment_table": {
+            "source_native": 0.9,
+            "target_native": 0.9,
+            "direct": 0.2,
+            "stitched": miou,
+        },
+        "alignment": {"cka_source_target": 0.8, "cka_stitched": 0.9},
+        "stitcher_parameters": 10,
+        "fit_peak_host_memory_gb": 0.1,
+        "fit_time_s": 1.0 + seed,
+        "encode_s": 2.0,
+        "pairs_cost": {"expert_steps": 64, "collect_s": 3.0},
+    }
+
+
+def test_seeds_pool_into_the_tables_as_computed_by_hand():
+    per_seed = {  # no shift and linear on 2 seeds x 3 routes
+        0: {"no shift": [80, 90, 100], "no action": [20, 30, 40], "linear": [70, 90, 100]},
+        1: {"no shift": [60, 90, 90], "no action": [10, 30, 20], "linear": [60, 60, 90]},
+    }
+    metrics = {}
+    for seed, scores in per_seed.items():
+        for method, stage in stage_names("case1", ["linear"], [], seed).items():
+            d_a = 0.0 if method == "no shift" else 0.2 + seed / 10
+            metrics[stage] = drive(seed, scores[method], d_a)
+        metrics[stitch_stage("case1", "linear", seed)] = fitted(seed, 0.8 + seed / 10)
+    results = build_results(
+        metrics, ["case1"], ["case1"], {"case1": ["linear"]}, {}, [], False, seeds=[0, 1]
+    )
+    linear = results["cases"]["case1"]["driving"]["linear"]
+    assert linear["ds"]["mean"] == pytest.approx(470 / 6) and linear["ds"]["n"] == 6
+    assert linear["ds_by_seed"] == {"0": pytest.approx(260 / 3), "1": pytest.approx(70.0)}
+    assert linear["ds"]["ci"]["seeds"] == 2 and linear["ds"]["ci"]["routes"] == 3
+    assert linear["d_A"] == pytest.approx(0.25)  # mean of 0.2 and 0.3
+    # paired on (seed, route): -10, 0, 0, 0, -30, 0 -> -40 / 6
+    assert linear["ds_minus_no_shift"]["mean"] == pytest.approx(-40 / 6)
+    assert results["cases"]["case1"]["alignment"]["linear"] == pytest.approx(0.85)
+    cost = results["cases"]["case1"]["efficiency"]["linear"]
+    assert cost["runtime_s"] == pytest.approx(1.5)  # fits of 1 s and 2 s
+    assert cost["end_to_end"]["total_s"] == pytest.approx(3.0 + 2.0 + 1.5)
+    assert cost["parameters_trained"] == 10
+    assert results["native"]["m1"]["ds"]["mean"] == pytest.approx(510 / 6)
+    assert results["native"]["m1"]["training_time_s"] == pytest.approx(10.5)
+    assert "| case1 | linear |" in driving_table(results)
+
+
+def test_every_seed_gets_its_own_stages(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(ROOT / "trainers"))
+    import experiment as runner  # trainers/experiment.py
+
+    overrides = ["preset=tiny", "cases=[case1]", "seeds=[0,1]", f"root={tmp_path}"]
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=overrides)
+    stages = {s.name: s for s in runner.make_stages(cfg, ["case1"], ["case1"])}
+    kinds = runner.case_stitchers(cfg, "case1")[0]
+    for seed in (0, 1):
+        names = stage_names("case1", kinds, cfg.baselines, seed)
+        fit = stages[stitch_stage("case1", "linear", seed)]
+        assert fit.config["seed"] == seed
+        for method, name in names.items():
+            assert stages[name].config["env.seed"] == seed, method
+        assert fit.name in stages[names["linear"]].needs
+        assert native_stage("m1", seed) in stages[names["retrain"]].needs
+        assert ("record" in stages[names["linear"]].config) == (seed == 0)  # videos: one seed
+    outputs = [s.output for s in stages.values()]
+    assert len(set(outputs)) == len(outputs)  # no two stages share a folder

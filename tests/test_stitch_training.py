@@ -77,8 +77,16 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
         expected = load_perception(tgt)[1]["class_weights"]
         assert metrics["task_loss_class_weights"] == expected
         assert (expected is None) == (case == "case7")  # detection has no classes to weight
+        # the target metric against optimiser steps: 0, 1, 2, 4, ... up to the last step
+        steps = [p["step"] for p in metrics["fit_curve"]]
+        assert (
+            steps == [0] + [2**i for i in range(len(steps) - 1)]
+            and steps[-1] <= metrics["fit_steps"]
+        )
+        assert metrics["fit_steps"] == 64 // 8 and len(steps) == 5  # 0, 1, 2, 4, 8
+        assert all(0.0 <= p[metrics["decoder_metric"]] <= 1.0 for p in metrics["fit_curve"])
     else:
-        assert metrics["task_loss_class_weights"] is None
+        assert metrics["task_loss_class_weights"] is None and metrics["fit_curve"] == []
     for figure in ("comparison.png", "cka.png", "tsne.png"):
         assert (run_dir / figure).stat().st_size > 0
     cka = metrics["layerwise_cka"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-from torchrl_stitch.metrics import paired_difference
+from torchrl_stitch.metrics import bootstrap_mean, paired_difference
 from torchrl_stitch.registry import CASES
 from torchrl_stitch.reporting import markdown_table, mean_std
 
@@ -17,47 +17,95 @@ NO_ACTION = "no action"
 """The method that plugs the updated encoder in as it is (``env.transform=direct``)."""
 
 
-def native_stage(target: str) -> str:
+def seeded(name: str, seed: int) -> str:
+    """A stage name for env seed ``seed`` (seed 0 keeps the plain name)."""
+    return name if seed == 0 else f"{name}/s{seed}"
+
+
+def native_stage(target: str, seed: int = 0) -> str:
     """The stage that trains the native stack on ``target``'s encoder."""
-    return f"native/{target}"
+    return seeded(f"native/{target}", seed)
 
 
-def blind_stage(target: str) -> str:
+def blind_stage(target: str, seed: int = 0) -> str:
     """The stage that drives ``target``'s native stack on a constant latent."""
-    return f"blind/{target}"
+    return seeded(f"blind/{target}", seed)
 
 
-def record_stage(target: str) -> str:
+def record_stage(target: str, seed: int = 0) -> str:
     """The stage that drives ``target``'s native stack again on video (the side-by-side
     recordings' reference)."""
-    return f"record/{target}"
+    return seeded(f"record/{target}", seed)
 
 
-def stitch_stage(case: str, kind: str) -> str:
-    """The stage that fits (and aligns) a ``kind`` stitcher for ``case``."""
-    return f"stitch/{case}/{kind}"
+def stitch_stage(case: str, kind: str, seed: int = 0) -> str:
+    """The stage that fits (and aligns) a ``kind`` stitcher for ``case`` (on the pairs that
+    ``seed`` samples)."""
+    return seeded(f"stitch/{case}/{kind}", seed)
 
 
-def stage_names(case: str, stitchers: Sequence[str], baselines: Sequence[str]) -> dict:
-    """Method -> the stage that drives it, for one case (the native stack under ``no shift``)."""
+def stage_names(
+    case: str, stitchers: Sequence[str], baselines: Sequence[str], seed: int = 0
+) -> dict:
+    """Method -> the stage that drives it, for one case and seed (the native stack under
+    ``no shift``)."""
     return {
-        "no shift": native_stage(CASES[case].target),
-        NO_ACTION: f"eval/{case}/direct",
-        **{b: f"{b}/{case}" for b in baselines},
-        **{k: f"eval/{case}/{k}" for k in stitchers},
+        "no shift": native_stage(CASES[case].target, seed),
+        NO_ACTION: seeded(f"eval/{case}/direct", seed),
+        **{b: seeded(f"{b}/{case}", seed) for b in baselines},
+        **{k: seeded(f"eval/{case}/{k}", seed) for k in stitchers},
     }
 
 
-def _driving(metrics: Mapping) -> dict:
-    d_a = metrics.get("d_A") or {}
-    seed = metrics["config"]["env"]["seed"]
-    return {
-        "rc": metrics["driving"]["rc"],
-        "ds": metrics["driving"]["ds"],
-        "infractions_per_km": metrics["driving"]["infractions_per_km"],
-        "d_A": d_a.get("total_variation", d_a.get("l2")),
-        "ds_by_route": {f"{seed}/{r['route_seed']}": r["ds"] for r in metrics["driving"]["routes"]},
+def _driving(runs: Sequence[Mapping]) -> dict:
+    """RC and DS of one pipeline over seeds x routes (one ``metrics.json`` per seed): mean,
+    std over all (seed, route) units, the two-level bootstrap 95 % interval of the mean DS,
+    each seed's mean, and the per-unit scores the paired differences are computed from."""
+    units = {
+        (m["config"]["env"]["seed"], r["route_seed"]): r
+        for m in runs
+        for r in m["driving"]["routes"]
     }
+    seeds = sorted({s for s, _ in units})
+    routes = sorted({r for _, r in units})
+    grid = [[units[s, r]["ds"] for r in routes] for s in seeds]
+    d_as = [(m.get("d_A") or {}) for m in runs]
+    d_as = [d.get("total_variation", d.get("l2")) for d in d_as]
+    return {
+        "rc": _stat([u["rc"] for u in units.values()]),
+        "ds": {**_stat([u["ds"] for u in units.values()]), "ci": bootstrap_mean(grid)},
+        "ds_by_seed": {str(s): sum(row) / len(row) for s, row in zip(seeds, grid, strict=True)},
+        "infractions_per_km": {
+            k: sum(m["driving"]["infractions_per_km"][k] for m in runs) / len(runs)
+            for k in runs[0]["driving"]["infractions_per_km"]
+        },
+        "d_A": None if None in d_as else sum(d_as) / len(d_as),
+        "ds_by_route": {f"{s}/{r}": u["ds"] for (s, r), u in units.items()},
+    }
+
+
+def _stat(values: Sequence[float]) -> dict:
+    n = len(values)
+    mean = sum(values) / n
+    std = (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5 if n > 1 else None
+    return {"mean": mean, "std": std, "n": n}
+
+
+def _mean_over_seeds(rows: Sequence[Mapping]) -> dict:
+    """Field by field mean of per-seed rows (nested dicts too): a figure all seeds share stays
+    as it is, one a seed lacks (``None``) is ``None``."""
+    out = {}
+    for key, first in rows[0].items():
+        values = [r[key] for r in rows]
+        if isinstance(first, Mapping):
+            out[key] = _mean_over_seeds(values)
+        elif all(v == first for v in values):
+            out[key] = first
+        elif any(v is None or isinstance(v, (bool, str)) for v in values):
+            out[key] = None
+        else:
+            out[key] = sum(values) / len(values)
+    return out
 
 
 def _units(by_route: Mapping[str, float]) -> dict[tuple[int, int], float]:
@@ -82,10 +130,12 @@ def build_results(
     not_applicable: Mapping[str, Mapping[str, str]],
     baselines: Sequence[str],
     blind: bool,
+    seeds: Sequence[int] = (0,),
 ) -> dict:
-    """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``);
-    ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why the others
-    were not."""
+    """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``) of
+    every seed; ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why
+    the others were not. Driving figures pool the seeds x routes; costs and alignment are
+    means over seeds."""
     cases = {}
     for name in (c for c in CASES if c in {*driven, *aligned}):
         case, kinds = CASES[name], stitchers[name]
@@ -93,40 +143,50 @@ def build_results(
             "factor": case.factor,
             "source": case.source,
             "target": case.target,
-            "alignment": _alignment(metrics, name, kinds),
+            "alignment": _mean_over_seeds([_alignment(metrics, name, kinds, s) for s in seeds]),
             "not_applicable": dict(not_applicable.get(name, {})),
         }
         if name in driven:
-            methods = stage_names(name, kinds, baselines)
-            entry["driving"] = {m: _driving(metrics[s]) for m, s in methods.items()}
+            methods = {s: stage_names(name, kinds, baselines, s) for s in seeds}
+            entry["driving"] = {
+                m: _driving([metrics[methods[s][m]] for s in seeds]) for m in methods[seeds[0]]
+            }
             for method, diff in paired_to_no_shift(entry["driving"]).items():
                 entry["driving"][method]["ds_minus_no_shift"] = diff
-            entry["efficiency"] = _efficiency(metrics, name, methods, kinds)
+            entry["efficiency"] = _mean_over_seeds(
+                [_efficiency(metrics, name, methods[s], kinds, s) for s in seeds]
+            )
             native_ds = entry["driving"]["no shift"]["ds"]["mean"]
             for method in (NO_ACTION, *kinds):  # no interaction: recovered or not at all
                 recovered = entry["driving"][method]["ds"]["mean"] >= 0.9 * native_ds
                 entry["efficiency"][method]["steps_to_90pct_native"] = 0 if recovered else None
         cases[name] = entry
     targets = sorted({CASES[c].target for c in driven})
-    natives = {t: metrics[native_stage(t)] for t in targets}
+    natives = {t: [metrics[native_stage(t, s)] for s in seeds] for t in targets}
     return {
         "native": {
             t: {
-                **_driving(m),
-                "interaction_steps": m["interaction_steps"],
-                "training_time_s": m["training_time_s"],
-                "learning_curve": m["learning_curve"],
+                **_driving(runs),
+                "interaction_steps": runs[0]["interaction_steps"],
+                "training_time_s": sum(m["training_time_s"] for m in runs) / len(runs),
+                "learning_curve": runs[0]["learning_curve"],
+                "learning_curves": {
+                    str(s): m["learning_curve"] for s, m in zip(seeds, runs, strict=True)
+                },
             }
-            for t, m in natives.items()
+            for t, runs in natives.items()
         },
-        "blind": {t: _driving(metrics[blind_stage(t)]) for t in targets} if blind else {},
+        "blind": {t: _driving([metrics[blind_stage(t, s)] for s in seeds]) for t in targets}
+        if blind
+        else {},
         "cases": cases,
+        "seeds": list(seeds),
     }
 
 
-def _alignment(metrics: Mapping, case: str, stitchers: Sequence[str]) -> dict:
+def _alignment(metrics: Mapping, case: str, stitchers: Sequence[str], seed: int = 0) -> dict:
     """Target-decoder metric of source native, target native, direct and each stitcher."""
-    fitted = {k: metrics[stitch_stage(case, k)] for k in stitchers}
+    fitted = {k: metrics[stitch_stage(case, k, seed)] for k in stitchers}
     first = next(iter(fitted.values()))
     table = first["alignment_table"]
     return {
@@ -141,7 +201,7 @@ def _alignment(metrics: Mapping, case: str, stitchers: Sequence[str]) -> dict:
 
 
 def _efficiency(
-    metrics: Mapping, case: str, methods: Mapping[str, str], stitchers: Sequence[str]
+    metrics: Mapping, case: str, methods: Mapping[str, str], stitchers: Sequence[str], seed: int = 0
 ) -> dict:
     """What each method costs: parameters trained, memory, runtime, interaction steps."""
     native = metrics[methods["no shift"]]
@@ -175,7 +235,7 @@ def _efficiency(
             "steps_to_90pct_native": m["frames_to_90pct_native"],
         }
     for kind in stitchers:
-        fit = metrics[stitch_stage(case, kind)]
+        fit = metrics[stitch_stage(case, kind, seed)]
         parts = {
             "collect_s": fit["pairs_cost"]["collect_s"],
             "encode_s": fit["encode_s"],
@@ -214,15 +274,35 @@ def _fmt(value, digits: int = 1, suffix: str = "") -> str:
     return f"{value:.{digits}f}{suffix}"
 
 
+def _interval(ci: Mapping) -> str:
+    return f"[{ci['ci_low']:.1f}, {ci['ci_high']:.1f}]"
+
+
 def _paired(diff: Mapping | None) -> str:
     if diff is None:
         return "-"
     return f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]"
 
 
+def _driving_cells(d: Mapping) -> list:
+    """RC, DS, its interval, each seed's DS and the units they pool."""
+    ci = d["ds"]["ci"]
+    return [
+        mean_std(d["rc"]),
+        mean_std(d["ds"]),
+        _interval(ci),
+        ", ".join(f"{v:.1f}" for v in d["ds_by_seed"].values()),
+        f"{ci['seeds']} x {ci['routes']}",
+    ]
+
+
+DRIVING_HEADERS = ["RC", "DS", "DS 95% CI", "DS per seed", "seeds x routes"]
+
+
 def driving_table(results: Mapping) -> str:
-    """Table 1: RC and DS (mean ± std over routes, 95 % CI of DS), the paired difference to no
-    shift on the same routes (bootstrap 95 % interval) and ``d_A`` per method."""
+    """Table 1: RC and DS (mean ± std over seeds x routes, the two-level bootstrap 95 %
+    interval of DS, each seed's DS), the paired difference to no shift on the same seeds and
+    routes (bootstrap 95 % interval) and ``d_A`` per method."""
     rows = []
     for name, case in results["cases"].items():
         for method, d in case.get("driving", {}).items():
@@ -230,11 +310,8 @@ def driving_table(results: Mapping) -> str:
                 [
                     name,
                     method,
-                    mean_std(d["rc"]),
-                    mean_std(d["ds"]),
-                    _fmt(d["ds"]["ci95"]),
+                    *_driving_cells(d),
                     _paired(d.get("ds_minus_no_shift")),
-                    d["ds"]["n"],
                     _fmt(d["d_A"], 3),
                 ]
             )
@@ -245,11 +322,8 @@ def driving_table(results: Mapping) -> str:
             [
                 f"blind ({target})",
                 "constant latent",
-                mean_std(d["rc"]),
-                mean_std(d["ds"]),
-                _fmt(d["ds"]["ci95"]),
+                *_driving_cells(d),
                 _paired(diff),
-                d["ds"]["n"],
                 _fmt(d["d_A"], 3),
             ]
         )
@@ -257,11 +331,8 @@ def driving_table(results: Mapping) -> str:
         [
             "case",
             "method",
-            "RC",
-            "DS",
-            "DS 95% CI ±",
+            *DRIVING_HEADERS,
             "DS - no shift (paired, 95% CI)",
-            "routes",
             "d_A (action TV)",
         ],
         rows,
@@ -356,7 +427,7 @@ def render_report(
         "# torchrl-stitch experiment report",
         "",
         f"Preset `{meta['preset']}`, {meta['action']} actions, cases "
-        f"{', '.join(meta['cases'])}; seed {meta['seed']}. "
+        f"{', '.join(meta['cases'])}; env seeds {', '.join(map(str, meta['seeds']))}. "
         f"Wall time {meta['wall_time_s'] / 60:.1f} min ({meta['stages_ran']} stages ran, "
         f"{meta['stages_cached']} cached). Finished {meta['finished']} on {meta['machine']}.",
         "",
@@ -369,14 +440,11 @@ def render_report(
         "## Native stacks",
         "",
         markdown_table(
-            ["native", "RC", "DS", "DS 95% CI ±", "routes", "interaction steps", "training s"],
+            ["native", *DRIVING_HEADERS, "interaction steps", "training s (mean)"],
             [
                 [
                     t,
-                    mean_std(n["rc"]),
-                    mean_std(n["ds"]),
-                    _fmt(n["ds"]["ci95"]),
-                    n["ds"]["n"],
+                    *_driving_cells(n),
                     _fmt(n["interaction_steps"]),
                     _fmt(n["training_time_s"], 0),
                 ]

@@ -18,9 +18,10 @@ def perception_dir(root: str | Path, model: str, preset: str) -> Path:
     return Path(root) / f"{model}_{preset}"
 
 
-def stitch_dir(root: str | Path, case: str, kind: str, preset: str) -> Path:
-    """A ``kind`` stitcher fitted for ``case``."""
-    return Path(root) / f"{case}_{kind}_{preset}"
+def stitch_dir(root: str | Path, case: str, kind: str, preset: str, seed: int = 0) -> Path:
+    """A ``kind`` stitcher fitted for ``case`` on the pairs ``seed`` samples (the stitcher of
+    the native stack with that env seed)."""
+    return Path(root) / f"{case}_{kind}_{preset}_s{seed}"
 
 
 ORACLE_TRANSFORMS = ("privileged", "bev_label")

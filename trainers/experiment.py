@@ -70,15 +70,27 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
 
 
 def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
-    """Every stage the cases need (:mod:`prerequisites`), each naming the stages it reads."""
+    """Every stage the cases need for every seed (:mod:`prerequisites`), each naming the stages
+    it reads: per env seed a native stack, its blind control, a stitcher fitted on the pairs
+    that seed samples, and every driven pipeline and baseline."""
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
     stages = [
-        prerequisites.stitch_stage(cfg, case.name, kind, seed=cfg.seed)
+        prerequisites.stitch_stage(cfg, case.name, kind, seed=seed)
+        for seed in cfg.seeds
         for case in cases
         for kind in case_stitchers(cfg, case.name)[0]
     ]
+    for seed in cfg.seeds:
+        stages += seed_stages(cfg, driven, seed, video=seed == cfg.seeds[0])
+    return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
-    def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=(), video=()):
+
+def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> list[Stage]:
+    """The downstream runs of one env seed (with the videos of ``record_routes`` if
+    ``video``)."""
+    routes = list(cfg.record_routes) if video else []
+
+    def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=(), rec=()):
         return prerequisites.downstream_stage(
             cfg,
             name,
@@ -87,50 +99,39 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
             native,
             updated,
             stitcher,
-            seed=cfg.seed,
+            seed=seed,
             action=cfg.action,
             needs=needs,
-            record_routes=video,
+            record_routes=rec,
         )
 
-    video = list(cfg.record_routes)
-
-    targets = dict.fromkeys(get_case(c).target for c in driven)
-    for t in targets:
-        stages.append(downstream(native_stage(t), "train", "native", t))
+    stages = []
+    for t in dict.fromkeys(get_case(c).target for c in driven):
+        native = [native_stage(t, seed)]
+        stages.append(downstream(native[0], "train", "native", t))
         if cfg.blind:
-            stages.append(downstream(blind_stage(t), "eval", "blind", t, needs=[native_stage(t)]))
-        if video:
+            stages.append(downstream(blind_stage(t, seed), "eval", "blind", t, needs=native))
+        if routes:
             stages.append(
-                downstream(
-                    record_stage(t), "eval", "native", t, needs=[native_stage(t)], video=video
-                )
+                downstream(record_stage(t, seed), "eval", "native", t, needs=native, rec=routes)
             )
     for name in driven:
         case = get_case(name)
         s, t = case.source, case.target
         kinds = case_stitchers(cfg, name)[0]
-        names = stage_names(name, kinds, cfg.baselines)
-        native = [native_stage(t)]
+        names = stage_names(name, kinds, cfg.baselines, seed)
+        native = [native_stage(t, seed)]
         stages.append(
-            downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native, video=video)
+            downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native, rec=routes)
         )
         for kind in kinds:
+            needs = [*native, stitch_stage(name, kind, seed)]
             stages.append(
-                downstream(
-                    names[kind],
-                    "eval",
-                    "stitched",
-                    t,
-                    s,
-                    kind,
-                    needs=[*native, stitch_stage(name, kind)],
-                    video=video,
-                )
+                downstream(names[kind], "eval", "stitched", t, s, kind, needs=needs, rec=routes)
             )
         for mode in cfg.baselines:
             stages.append(downstream(names[mode], mode, "direct", t, s, needs=native))
-    return prerequisites.with_prerequisites(cfg, stages, cfg.action)
+    return stages
 
 
 def check_cfg(cfg: DictConfig) -> None:
@@ -138,6 +139,8 @@ def check_cfg(cfg: DictConfig) -> None:
         kinds, skipped = case_stitchers(cfg, name)
         if not kinds:
             raise ValueError(f"no configured stitcher applies to {name}: {skipped}")
+    if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
+        raise ValueError(f"seeds must list distinct env seeds, e.g. [0,1,2]; got {list(cfg.seeds)}")
     if not cfg.stitchers:
         raise ValueError("stitchers must name at least one stitcher (e.g. [linear, conv])")
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
@@ -158,18 +161,19 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
 
     for case, entry in results["cases"].items():
         kinds = case_stitchers(cfg, case)[0]
-        fitted = stages[stitch_stage(case, kinds[0])].output
+        seed = cfg.seeds[0]  # figures of the first seed
+        fitted = stages[stitch_stage(case, kinds[0], seed)].output
         take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
         take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
         for kind in kinds:
             take(
                 f"{case}: decoded BEV / detections, {kind}",
-                stages[stitch_stage(case, kind)].output / "comparison.png",
+                stages[stitch_stage(case, kind, seed)].output / "comparison.png",
                 f"{case}_{kind}_comparison.png",
             )
         if "driving" in entry:
-            names = stage_names(case, kinds, cfg.baselines)
-            clips = {"native": record_stage(entry["target"]), NO_ACTION: names[NO_ACTION]}
+            names = stage_names(case, kinds, cfg.baselines, seed)
+            clips = {"native": record_stage(entry["target"], seed), NO_ACTION: names[NO_ACTION]}
             clips.update({kind: names[kind] for kind in kinds})
             videos = [stages[stage].output / "drive.gif" for stage in clips.values()]
             if cfg.record_routes and all(v.exists() for v in videos):
@@ -240,12 +244,14 @@ def main(cfg: DictConfig) -> None:
         {c: a[1] for c, a in applicable.items() if a[1]},
         list(cfg.baselines),
         cfg.blind,
+        list(cfg.seeds),
     )
+    roots = prerequisites.roots_of(cfg)
     meta = {
         "preset": cfg.preset.name,
         "cases": driven,
         "alignment_cases": aligned,
-        "seed": cfg.seed,
+        "seeds": list(cfg.seeds),
         "machine": machine(),
         "wall_time_s": time.perf_counter() - start,
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -255,15 +261,10 @@ def main(cfg: DictConfig) -> None:
         "stages": [vars(o) for o in outcomes],
         "action": cfg.action,
         "native_runs": {
-            t: str(
-                native_downstream_dir(
-                    prerequisites.roots_of(cfg)["sac_root"],
-                    t,
-                    cfg.preset.name,
-                    cfg.action,
-                    cfg.seed,
-                )
-            )
+            t: [
+                str(native_downstream_dir(roots["sac_root"], t, cfg.preset.name, cfg.action, seed))
+                for seed in cfg.seeds
+            ]
             for t in results["native"]
         },
         "config": OmegaConf.to_container(cfg, resolve=True),

@@ -17,6 +17,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_stitch.experiment import native_stage as native_name
+from torchrl_stitch.experiment import stitch_stage as stitch_name
 from torchrl_stitch.layout import (
     dataset_dir,
     native_downstream_dir,
@@ -104,16 +106,12 @@ def stitcher_options(cfg: DictConfig, kind: str) -> dict:
     return {}
 
 
-def stitch_name(case: str, kind: str) -> str:
-    return f"stitch/{case}/{kind}"
-
-
 def stitch_stage(cfg: DictConfig, case: str, kind: str, seed: int = 0) -> Stage:
     """A ``kind`` stitcher fitted for ``case`` on the case's paired dataset."""
     roots, spec = roots_of(cfg), get_case(case)
-    out = stitch_dir(roots["stitch_root"], case, kind, cfg.preset.name)
+    out = stitch_dir(roots["stitch_root"], case, kind, cfg.preset.name, seed)
     return Stage(
-        stitch_name(case, kind),
+        stitch_name(case, kind, seed),
         TRAINERS / "stitch.py",
         {
             "case": case,
@@ -190,10 +188,6 @@ def downstream_stage(
         paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector, **_logger(cfg)},
         needs=[*datasets, *dict.fromkeys(models), *needs],
     )
-
-
-def native_name(native: str, seed: int = 0) -> str:
-    return f"native/{native}" + ("" if seed == 0 else f"/s{seed}")
 
 
 def native_stage(cfg: DictConfig, native: str, seed: int = 0, action: str = "discrete") -> Stage:

@@ -138,7 +138,9 @@ def prerequisite_stages(cfg: DictConfig) -> list:
     models = [cfg.native] if transform in ("native", "blind") else [cfg.native, cfg.updated]
     stages += [prerequisites.perception_stage(cfg, m) for m in dict.fromkeys(models)]
     if transform == "stitched":
-        stages.append(prerequisites.stitch_stage(cfg, make_case(cfg).name, cfg.stitcher))
+        stages.append(
+            prerequisites.stitch_stage(cfg, make_case(cfg).name, cfg.stitcher, cfg.env.seed)
+        )
     if cfg.mode != "train" and cfg.downstream is None:
         stages.append(prerequisites.native_stage(cfg, cfg.native, cfg.env.seed, action))
     return prerequisites.with_prerequisites(cfg, stages, action)
@@ -177,7 +179,13 @@ def make_env_factory(cfg: DictConfig, routes: str):
         encoder = perception_checkpoint(cfg, cfg.updated)
         if transform == "stitched":
             stitcher = (
-                stitch_dir(cfg.stitch_root, make_case(cfg).name, cfg.stitcher, cfg.preset.name)
+                stitch_dir(
+                    cfg.stitch_root,
+                    make_case(cfg).name,
+                    cfg.stitcher,
+                    cfg.preset.name,
+                    cfg.env.seed,
+                )
                 / "stitcher"
             )
     return partial(

@@ -311,10 +311,13 @@ class ConvStitcher(Stitcher):
         labels=None,
         task_loss: Callable | None = None,
         progress: bool = True,
+        on_step: Callable[[int, ConvStitcher], None] | None = None,
         **kwargs,
     ) -> ConvStitcher:
         """Train for ``epochs`` over the pairs. ``task_loss(decoder, z, labels_batch)`` is the
-        target decoder's supervision loss; ``labels`` is indexable like the latents."""
+        target decoder's supervision loss; ``labels`` is indexable like the latents.
+        ``on_step(step, self)`` is called before the first optimiser step (step 0) and after
+        every one, in eval mode (for a curve of the fit against steps)."""
         self._check_fit_inputs(z_src, z_tgt)
         if (decoder is None) != (task_loss is None) or (decoder is None) != (labels is None):
             raise ValueError("give decoder, labels and task_loss together, or none of them")
@@ -331,6 +334,8 @@ class ConvStitcher(Stitcher):
         m = z_src.shape[0]
         steps = self.epochs * ((m + self.batch_size - 1) // self.batch_size)
         bar = tqdm(total=steps, desc="conv stitch", unit="batch", disable=not progress)
+        step = 0
+        self._observe(on_step, step)
         for _ in range(self.epochs):
             order = torch.randperm(m, generator=generator)
             for i in range(0, m, self.batch_size):
@@ -346,6 +351,8 @@ class ConvStitcher(Stitcher):
                 optimizer.step()
                 self.loss_curve.append(loss.item())
                 bar.update(1)
+                step += 1
+                self._observe(on_step, step)
         bar.close()
         self.to(z_src.device).eval()
         self.fitted = True
@@ -353,6 +360,16 @@ class ConvStitcher(Stitcher):
 
     def _map(self, z):
         return self.net(z)
+
+    def _observe(self, on_step: Callable | None, step: int) -> None:
+        if on_step is None:
+            return
+        self.eval()
+        self.fitted = True  # callable as a map while it trains
+        with torch.no_grad():
+            on_step(step, self)
+        self.fitted = False
+        self.train()
 
 
 class ConvLSStitcher(ConvStitcher):

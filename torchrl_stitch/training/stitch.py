@@ -139,6 +139,8 @@ def stitch_case(
     z_src, z_tgt, labels = train["z_src"][pick], train["z_tgt"][pick], train["labels"][pick]
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
+    decoder_metric = "miou" if supervision == "bev" else "map50"
+    same_shape = source.config.latent_shape == target.config.latent_shape
     stitcher = make_stitcher(
         kind, source.config.latent_shape, target.config.latent_shape, **options
     )
@@ -155,16 +157,32 @@ def stitch_case(
                 extent_m=extent,
             ),
         }
+    curve, curve_s = [], 0.0
+    if stitcher.through_decoder:  # the target metric against optimiser steps (1, 2, 4, ...)
+
+        def observe(step, fitting):
+            nonlocal curve_s
+            if step & (step - 1) == 0:  # 0 and the powers of two
+                tic = time.perf_counter()
+                value = evaluate_latents(
+                    target.decoder,
+                    fitting(test["z_src"].to(device)),
+                    test["labels"],
+                    supervision,
+                    extent,
+                )[decoder_metric]
+                curve.append({"step": step, decoder_metric: value})
+                curve_s += time.perf_counter() - tic
+
+        fit_kwargs["on_step"] = observe
     start = time.perf_counter()
     with HostMemoryPeak() as fit_memory:
         stitcher.fit(z_src, z_tgt, **fit_kwargs)
-    fit_time = time.perf_counter() - start
+    fit_time = time.perf_counter() - start - curve_s  # the curve's evaluations are not the fit
     stitcher.eval()
 
     with torch.no_grad():
         stitched = stitcher(test["z_src"])
-    same_shape = source.config.latent_shape == target.config.latent_shape
-    decoder_metric = "miou" if supervision == "bev" else "map50"
 
     def score(decoder, latents, sup):
         return evaluate_latents(decoder, latents, test["labels"], sup, extent)
@@ -211,6 +229,8 @@ def stitch_case(
         "alignment": alignment,
         "loss_curve": getattr(stitcher, "loss_curve", None),
         "task_loss_class_weights": weights,
+        "fit_curve": curve,  # trained stitchers: the test metric at steps 0, 1, 2, 4, ...
+        "fit_steps": len(getattr(stitcher, "loss_curve", None) or []),
     }
     save_stitcher(
         run_dir / "stitcher",

@@ -17,7 +17,8 @@ blind: true          # drive each native stack blind (a constant latent): the pe
 ridge: 0.0           # ridge term of linear / spatial_linear stitchers
 record_routes: [1000000]  # eval routes each case's native / no action / stitched pipelines
                      # drive again on video (figures/<case>_drive.gif; []: no videos)
-seed: 0              # env seed of every downstream run, and the stitchers' pair sampling
+seeds: [0]           # env seeds: per seed a native stack, its stitchers (pairs sampled
+                     # by the seed), every driven pipeline and baseline; tables pool them
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
 device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)

@@ -13,7 +13,7 @@ device: cpu          # where the encoders run and conv trains: cpu | cuda | cuda
 data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
 build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)
-run_dir: ${stitch_dir:runs/stitch,${case},${stitcher},${preset.name}}  # stitcher checkpoint and metrics.json
+run_dir: ${stitch_dir:runs/stitch,${case},${stitcher},${preset.name},${seed}}  # stitcher checkpoint and metrics.json
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group
