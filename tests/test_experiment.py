@@ -111,6 +111,10 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     for path in results["figures"].values():
         assert (report / path).stat().st_size > 0
     assert "case1: learning curves of retraining and fine-tuning" in results["figures"]
+    assert (
+        "case1: target decoder metric against the stitchers' optimiser steps" in results["figures"]
+    )
+    assert list(case["fit_curves"]) == ["conv"] and case["fit_curves"]["conv"]["0"][0]["step"] == 0
     # the pipelines on video, one above the other, each its own stage's recording
     video = results["figures"][
         "case1: native / no action / linear / conv on the same route, one above the other"

@@ -144,6 +144,11 @@ def build_results(
             "source": case.source,
             "target": case.target,
             "alignment": _mean_over_seeds([_alignment(metrics, name, kinds, s) for s in seeds]),
+            "fit_curves": {  # trained stitchers: the target metric against optimiser steps
+                k: {str(s): metrics[stitch_stage(name, k, s)]["fit_curve"] for s in seeds}
+                for k in kinds
+                if metrics[stitch_stage(name, k, seeds[0])].get("fit_curve")
+            },
             "not_applicable": dict(not_applicable.get(name, {})),
         }
         if name in driven:

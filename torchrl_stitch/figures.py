@@ -150,3 +150,25 @@ def seed_curves(
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     return save_figure(fig, path, dpi=100)
+
+
+def fit_curves(
+    path: str | Path, curves: Mapping[str, Sequence[Mapping]], metric: str, title: str = ""
+) -> Path:
+    """A trained stitcher's target-decoder metric against optimiser steps (log scale; step 0,
+    the start, drawn at 0.5), one line per stitcher."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for label, curve in curves.items():
+        ax.plot(
+            [max(p["step"], 0.5) for p in curve],
+            [p[metric] for p in curve],
+            "o-",
+            ms=3,
+            label=label,
+        )
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("optimiser steps (0 drawn at 0.5)")
+    ax.set_ylabel(f"target decoder {metric} (test pairs)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path, dpi=100)

@@ -39,7 +39,7 @@ from torchrl_stitch.experiment import (
     stage_names,
     stitch_stage,
 )
-from torchrl_stitch.figures import adaptation_curves
+from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import (
     native_downstream_dir,
     register_resolvers,
@@ -170,6 +170,17 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                 f"{case}: decoded BEV / detections, {kind}",
                 stages[stitch_stage(case, kind, seed)].output / "comparison.png",
                 f"{case}_{kind}_comparison.png",
+            )
+        if entry["fit_curves"]:
+            name = f"{case}_fit_steps.png"
+            fit_curves(
+                figures_dir / name,
+                {k: by_seed[str(seed)] for k, by_seed in entry["fit_curves"].items()},
+                entry["alignment"]["metric"],
+                title=f"{case}: trained stitchers against optimiser steps (seed {seed})",
+            )
+            figures[f"{case}: target decoder metric against the stitchers' optimiser steps"] = (
+                f"figures/{name}"
             )
         if "driving" in entry:
             names = stage_names(case, kinds, cfg.baselines, seed)
