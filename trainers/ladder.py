@@ -167,16 +167,15 @@ def main(cfg: DictConfig) -> None:
     start = time.perf_counter()
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
-    bar = tqdm(total=len(stages), desc="ladder", unit="stage")
+    everything = prerequisites.with_prerequisites(cfg, stages.values(), cfg.action)
+    bar = tqdm(total=len(everything), desc="ladder", unit="stage")
 
     def progress(stage, status):
         bar.set_postfix_str(f"{stage.name}: {status}")
         if status != "running":
             bar.update(1)
 
-    outcomes = run_stages(
-        prerequisites.with_prerequisites(cfg, stages.values(), cfg.action), out / "logs", progress
-    )
+    outcomes = run_stages(everything, out / "logs", progress)
     bar.close()
     runs = {
         rung: {
