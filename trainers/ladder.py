@@ -193,13 +193,8 @@ def main(cfg: DictConfig) -> None:
         f"seeds x routes; the 95 % intervals are two-level bootstraps (seeds and routes "
         f"resampled together), the difference paired on the same seeds and routes."
     )
-    command = "python trainers/ladder.py " + " ".join(
-        f"{k}={v}"
-        for k, v in [
-            ("preset", cfg.preset.name),
-            ("seeds", "[" + ",".join(map(str, cfg.seeds)) + "]"),
-        ]
-    )
+    seeds = ",".join(map(str, cfg.seeds))
+    command = f'python trainers/ladder.py preset={cfg.preset.name} "seeds=[{seeds}]"'
     (out / "ladder.md").write_text(
         f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\nMade by `{command}`.\n"
     )
