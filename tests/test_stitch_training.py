@@ -57,7 +57,7 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
     dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
     run_dir = root / f"{case}_{kind}"
-    conv = {"epochs": 1, "batch_size": 8}
+    conv = {"epochs": 1, "batch_size": 6}
     options = {"conv": conv, "conv_ls": conv, "linear": {"ridge": 1.0}}.get(kind, {})
     metrics = stitch_case(
         spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64, downstream_parameters=1000
@@ -77,13 +77,10 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
         expected = load_perception(tgt)[1]["class_weights"]
         assert metrics["task_loss_class_weights"] == expected
         assert (expected is None) == (case == "case7")  # detection has no classes to weight
-        # the target metric against optimiser steps: 0, 1, 2, 4, ... up to the last step
-        steps = [p["step"] for p in metrics["fit_curve"]]
-        assert (
-            steps == [0] + [2**i for i in range(len(steps) - 1)]
-            and steps[-1] <= metrics["fit_steps"]
-        )
-        assert metrics["fit_steps"] == 64 // 8 and len(steps) == 5  # 0, 1, 2, 4, 8
+        # the target metric against optimiser steps: 0, 1, 2, 4, 8 and the last, 11
+        assert [p["step"] for p in metrics["fit_curve"]] == [0, 1, 2, 4, 8, 11]
+        assert metrics["fit_steps"] == 11  # 64 pairs in batches of 6
+        assert metrics["fit_curve"][-1][metrics["decoder_metric"]] == table["stitched"]
         assert all(0.0 <= p[metrics["decoder_metric"]] <= 1.0 for p in metrics["fit_curve"])
     else:
         assert metrics["task_loss_class_weights"] is None and metrics["fit_curve"] == []

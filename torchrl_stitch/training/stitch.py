@@ -200,6 +200,9 @@ def stitch_case(
         "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
     }
     n_params = stitcher.num_parameters()
+    fit_steps = len(getattr(stitcher, "loss_curve", None) or [])
+    if curve and curve[-1]["step"] != fit_steps:
+        curve.append({"step": fit_steps, decoder_metric: table["stitched"][decoder_metric]})
     metrics = {
         "case": case.name,
         "factor": case.factor,
@@ -229,8 +232,9 @@ def stitch_case(
         "alignment": alignment,
         "loss_curve": getattr(stitcher, "loss_curve", None),
         "task_loss_class_weights": weights,
-        "fit_curve": curve,  # trained stitchers: the test metric at steps 0, 1, 2, 4, ...
-        "fit_steps": len(getattr(stitcher, "loss_curve", None) or []),
+        # trained stitchers: the test metric at steps 0, 1, 2, 4, ... and after the last step
+        "fit_curve": curve,
+        "fit_steps": fit_steps,
     }
     save_stitcher(
         run_dir / "stitcher",
