@@ -24,6 +24,10 @@ def stitch_dir(root: str | Path, case: str, kind: str, preset: str, seed: int = 
     return Path(root) / f"{case}_{kind}_{preset}_s{seed}"
 
 
+HEADLINE_SCENARIO = "merge"
+"""The scenario every result is measured on: its runs carry no scenario in their folder names
+or stage keys (another scenario's do)."""
+
 ORACLE_TRANSFORMS = ("privileged", "bev_label")
 """``env.transform`` values that feed the truth in place of a latent (the perception ladder;
 the transforms are :data:`torchrl_stitch.transforms.ORACLES`)."""
@@ -47,21 +51,31 @@ def sac_dir(
     stitcher: str | None = None,
     action: str = "discrete",
     seed: int = 0,
+    scenario: str = "merge",
 ) -> Path:
     """A downstream run: ``<native>_<preset>_<mode>_<run_tag>_s<seed>``, ``_continuous``
-    appended for continuous control. A rung of the perception ladder reads no perception
-    model: ``oracle_<preset>_train_<privileged|bev_label>_s<seed>``."""
+    appended for continuous control and ``_<scenario>`` for a scenario other than
+    :data:`HEADLINE_SCENARIO`. A rung of the perception ladder reads no perception model:
+    ``oracle_<preset>_train_<privileged|bev_label>_s<seed>``."""
     suffix = "" if action == "discrete" else f"_{action}"
+    suffix += "" if scenario == HEADLINE_SCENARIO else f"_{scenario}"
     owner = "oracle" if transform in ORACLE_TRANSFORMS else native
     tag = run_tag(transform, updated, stitcher)
     return Path(root) / f"{owner}_{preset}_{mode}_{tag}_s{int(seed)}{suffix}"
 
 
 def native_downstream_dir(
-    root: str | Path, native: str, preset: str, action: str = "discrete", seed: int = 0
+    root: str | Path,
+    native: str,
+    preset: str,
+    action: str = "discrete",
+    seed: int = 0,
+    scenario: str = "merge",
 ) -> Path:
     """The native stack's training run of ``seed`` (its checkpoint is ``downstream`` inside)."""
-    return sac_dir(root, native, preset, "train", "native", action=action, seed=seed)
+    return sac_dir(
+        root, native, preset, "train", "native", action=action, seed=seed, scenario=scenario
+    )
 
 
 def register_resolvers() -> None:

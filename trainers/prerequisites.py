@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_stitch.experiment import native_stage as native_name
 from torchrl_stitch.experiment import stitch_stage as stitch_name
 from torchrl_stitch.layout import (
+    HEADLINE_SCENARIO,
     dataset_dir,
     native_downstream_dir,
     perception_dir,
@@ -49,6 +50,11 @@ def roots_of(cfg: DictConfig) -> dict[str, Path]:
         for k in ("data_root", "perception_root", "stitch_root", "sac_root")
         if k in cfg
     }
+
+
+def scenario_of(cfg: DictConfig) -> str:
+    """The scenario a trainer's downstream runs drive (the runners drive the headline one)."""
+    return cfg.env.scenario if "env" in cfg else HEADLINE_SCENARIO
 
 
 def _logger(cfg: DictConfig) -> dict:
@@ -152,9 +158,18 @@ def downstream_stage(
     Its datasets and, for a learned perception, its perception models are needed; ``needs``
     adds the stages it reads besides (the native stack, a stitcher). With ``record_routes``
     the run also writes ``drive.gif``, those routes driven again in highway-env's top view."""
-    roots = roots_of(cfg)
+    roots, scenario = roots_of(cfg), scenario_of(cfg)
     out = sac_dir(
-        roots["sac_root"], native, cfg.preset.name, mode, transform, updated, stitcher, action, seed
+        roots["sac_root"],
+        native,
+        cfg.preset.name,
+        mode,
+        transform,
+        updated,
+        stitcher,
+        action,
+        seed,
+        scenario,
     )
     datasets = [
         dataset_name(CASE_DOMAIN),
@@ -178,6 +193,8 @@ def downstream_stage(
         config["updated"] = updated
     if stitcher is not None:
         config.update({"stitcher": stitcher, **stitcher_options(cfg, stitcher)})
+    if scenario != HEADLINE_SCENARIO:
+        config["env.scenario"] = scenario
     if record_routes:
         config.update({"record": True, "record_routes": list(record_routes)})
     return Stage(
@@ -199,7 +216,9 @@ def native_stage(cfg: DictConfig, native: str, seed: int = 0, action: str = "dis
 
 def native_checkpoint(cfg: DictConfig, native: str, seed: int, action: str) -> Path:
     return (
-        native_downstream_dir(roots_of(cfg)["sac_root"], native, cfg.preset.name, action, seed)
+        native_downstream_dir(
+            roots_of(cfg)["sac_root"], native, cfg.preset.name, action, seed, scenario_of(cfg)
+        )
         / "downstream"
     )
 

@@ -27,9 +27,9 @@ threads: 1           # torch threads of the trainer and of each collector worker
 data_root: runs/data
 perception_root: runs/perception
 stitch_root: runs/stitch
-sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>_s<seed>
+sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>_s<seed>[_continuous][_highway]
 build_logs: ${sac_root}/../logs  # logs of the prerequisites this run builds (one per stage)
-run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${updated},${stitcher},${env.action},${env.seed}}
+run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${updated},${stitcher},${env.action},${env.seed},${env.scenario}}
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group

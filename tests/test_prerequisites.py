@@ -1,0 +1,35 @@
+"""The one build path: what a trainer's run needs, keyed so nothing stale is reused."""
+
+import sys
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+
+from torchrl_stitch.stages import stage_key
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "trainers"))
+import sac as script  # noqa: E402  (trainers/sac.py)
+
+import prerequisites  # noqa: E402  (trainers/prerequisites.py)
+
+
+def sac_config(*overrides):
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        return compose("sac", overrides=list(overrides))
+
+
+def test_another_scenario_is_another_native_stack_and_another_folder():
+    merge = sac_config("env.transform=stitched")
+    highway = sac_config("env.transform=stitched", "env.scenario=highway")
+    stacks = [prerequisites.native_stage(c, "m1") for c in (merge, highway)]
+    assert "env.scenario" not in stacks[0].config  # the headline scenario keeps its keys
+    assert stacks[1].config["env.scenario"] == "highway"
+    upstream = {name: "same inputs" for name in stacks[0].needs}
+    assert stage_key(stacks[0], upstream) != stage_key(stacks[1], upstream)
+    assert stacks[0].output != stacks[1].output
+    assert stacks[1].output.name == "m1_quick_train_native_s0_highway"
+    assert merge.run_dir.endswith("m1_quick_eval_stitched_m6_linear_s0")
+    assert highway.run_dir.endswith("m1_quick_eval_stitched_m6_linear_s0_highway")
+    # the stack a stitched run evaluates is the native stack of its own scenario
+    assert script.native_path(highway).parent == stacks[1].output
