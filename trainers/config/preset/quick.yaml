@@ -7,13 +7,14 @@ perception:
   batch_size: 32
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 2000  # environment steps of the native train run
-  retrain_frames: 1000  # environment steps of a retrain run (from scratch, updated encoder)
+  total_frames: 4000  # environment steps of the native train run (2,000 learnt to stand still)
+  retrain_frames: 1000  # environment steps of a retrain run (from scratch, updated encoder;
+                     # shorter than native here to keep the demo to minutes)
   finetune_frames: 500  # environment steps of a finetune run (from the native stack)
   init_random_frames: 200
   frames_per_batch: 50
   batch_size: 64
-  demo_frames: 500   # expert demonstration steps (RLPD: a buffer of their own), before training
+  demo_frames: 1000  # expert demonstration steps (RLPD: a buffer of their own), before training
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
   eval_every_frames: 500
