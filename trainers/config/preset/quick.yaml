@@ -27,3 +27,10 @@ sac:                 # downstream (world model + SAC)
   layer_norm: true   # LayerNorm in the critic MLPs (keeps them sane off the demonstrations)
   lr: 3.0e-4
   alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)
+  wm_lr: 3.0e-4      # Adam learning rate of the world model
+  gamma: 0.95        # discount of the SAC value targets
+  target_eps: 0.995  # Polyak factor of the target critics (SoftUpdate's eps)
+  target_entropy_weight: 0.3  # discrete SAC's target entropy, as a share of the uniform policy's
+  buffer_size: 100000  # replay capacity (capped at the run's budget)
+  heads: 4           # world-model attention heads per layer
+  hidden: 256        # width of the SAC actor and critic MLPs and of the world-model heads

@@ -1,0 +1,45 @@
+"""The presets hold every downstream setting, each read by exactly one of the settings."""
+
+import inspect
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from torchrl_stitch.models.downstream import DownstreamConfig
+from torchrl_stitch.training.sac import Downstream, TrainSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "trainers"))
+import sac as script  # noqa: E402  (trainers/sac.py)
+
+FROM_THE_RUN = {
+    "total_frames",  # the mode's budget (total_frames, retrain_frames or finetune_frames)
+    "collector_backend",  # collector.*
+    "num_workers",
+    "collector_sync",
+    "target_ds",  # the native stack's DS on the curve routes
+    "seed",  # env.seed
+    "latent_shape",  # what the env's perception writes
+    "action",  # env.action
+}
+"""Settings a run takes from its mode, its env and its collector, not from the preset."""
+
+
+@pytest.mark.parametrize("preset", ["tiny", "quick", "full"])
+def test_every_downstream_setting_is_in_every_preset(preset):
+    values = OmegaConf.load(ROOT / "trainers" / "config" / "preset" / f"{preset}.yaml").sac
+    schedule, architecture, learning = script.split_preset(values)
+    assert set(schedule) == {f.name for f in fields(TrainSettings)} - FROM_THE_RUN
+    assert set(architecture) == {f.name for f in fields(DownstreamConfig)} - FROM_THE_RUN
+    signature = set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"}
+    assert set(learning) == signature
+
+
+def test_a_key_no_setting_reads_is_refused():
+    values = OmegaConf.load(ROOT / "trainers" / "config" / "preset" / "tiny.yaml").sac
+    values.polyak = 0.99
+    with pytest.raises(ValueError, match=r"keys no setting reads: \['polyak'\]"):
+        script.split_preset(values)
