@@ -164,7 +164,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=FULL.batch_size)
     parser.add_argument("--d-model", type=int, default=FULL.d_model)
     parser.add_argument("--layers", type=int, default=FULL.layers)
-    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--hidden", type=int, default=FULL.hidden)
     parser.add_argument("--updates", type=int, default=20, help="updates per timing round")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
@@ -185,12 +185,21 @@ def main() -> None:
         d_model=args.d_model,
         layers=args.layers,
         hidden=args.hidden,
+        heads=FULL.heads,
+        layer_norm=FULL.layer_norm,
     )
     torch.manual_seed(0)
-    downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.lr)
+    learning = {k: FULL[k] for k in ("gamma", "target_eps", "alpha_init", "target_entropy_weight")}
+    downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.wm_lr, **learning)
     batch = env.rollout(args.batch, downstream.policy(False), break_when_any_done=False)
     batch = batch.select(*TRANSITION_KEYS)
-    plain = PlainUpdate(downstream, lr=FULL.lr)
+    plain = PlainUpdate(
+        downstream,
+        lr=FULL.lr,
+        gamma=FULL.gamma,
+        tau=1.0 - FULL.target_eps,
+        target_entropy_weight=FULL.target_entropy_weight,
+    )
     rows = []
     t = timings(
         {"torchrl": lambda: downstream.update(batch), "plain": lambda: plain(as_plain(batch))},
