@@ -192,7 +192,9 @@ def main() -> None:
     learning = {k: FULL[k] for k in ("gamma", "target_eps", "alpha_init", "target_entropy_weight")}
     downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.wm_lr, **learning)
     batch = env.rollout(args.batch, downstream.policy(False), break_when_any_done=False)
-    batch = batch.select(*TRANSITION_KEYS)
+    # dense, as the replay buffer samples it (env.rollout stacks lazily: each read would
+    # gather from 128 step TensorDicts and time TensorDict bookkeeping, not the update)
+    batch = batch.select(*TRANSITION_KEYS).contiguous()
     plain = PlainUpdate(
         downstream,
         lr=FULL.lr,
