@@ -159,9 +159,9 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
             shutil.copyfile(src, figures_dir / name)
             figures[label] = f"figures/{name}"
 
+    seed = cfg.seeds[0]  # the figures show the first seed's runs
     for case, entry in results["cases"].items():
         kinds = case_stitchers(cfg, case)[0]
-        seed = cfg.seeds[0]  # figures of the first seed
         fitted = stages[stitch_stage(case, kinds[0], seed)].output
         take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
         take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
