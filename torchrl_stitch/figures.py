@@ -99,17 +99,27 @@ def detection_comparison(
     return save_figure(fig, path)
 
 
+def _finish_plot(
+    fig, ax, path, xlabel: str, ylabel: str, title: str, score_axis: bool = False
+) -> Path:
+    """Label, title and legend a curve plot (``score_axis``: a 0-100 score on y), then save it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if score_axis:
+        ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path, dpi=100)
+
+
 def learning_curve(path: str | Path, curve: Sequence[Mapping], title: str = "") -> Path:
     """DS and RC of the evaluations during training, against environment steps."""
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label="DS")
     ax.plot([p["frames"] for p in curve], [p["rc"] for p in curve], "s--", label="RC")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("score (eval routes)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=9)
-    ax.legend()
-    return save_figure(fig, path, dpi=100)
+    return _finish_plot(
+        fig, ax, path, "environment steps", "score (eval routes)", title, score_axis=True
+    )
 
 
 def adaptation_curves(
@@ -122,12 +132,9 @@ def adaptation_curves(
         ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label=label)
     ax.axhline(native_ds, color="k", lw=0.8, label="native DS")
     ax.axhline(0.9 * native_ds, color="k", lw=0.8, ls=":", label="90 % of native")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("DS (eval routes)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path, dpi=100)
+    return _finish_plot(
+        fig, ax, path, "environment steps", "DS (eval routes)", title, score_axis=True
+    )
 
 
 def seed_curves(
@@ -144,12 +151,9 @@ def seed_curves(
         ds = np.array([[p["ds"] for p in c[: len(frames)]] for c in runs])
         (line,) = ax.plot(frames, ds.mean(0), "o-", ms=3, label=f"{label} ({len(runs)} seeds)")
         ax.fill_between(frames, ds.min(0), ds.max(0), color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("DS (curve routes)")
-    ax.set_ylim(0, 105)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path, dpi=100)
+    return _finish_plot(
+        fig, ax, path, "environment steps", "DS (curve routes)", title, score_axis=True
+    )
 
 
 def fit_curves(
@@ -167,8 +171,11 @@ def fit_curves(
             label=label,
         )
     ax.set_xscale("log", base=2)
-    ax.set_xlabel("optimiser steps (0 drawn at 0.5)")
-    ax.set_ylabel(f"target decoder {metric} (test pairs)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path, dpi=100)
+    return _finish_plot(
+        fig,
+        ax,
+        path,
+        "optimiser steps (0 drawn at 0.5)",
+        f"target decoder {metric} (test pairs)",
+        title,
+    )
