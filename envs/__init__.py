@@ -15,6 +15,7 @@ _NAMES = {
         "INFO_DTYPES",
         "ROUTE_KEY",
         "DrivingEnv",
+        "action_spec_for",
         "make_env",
         "route_state",
     ),

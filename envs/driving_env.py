@@ -88,6 +88,15 @@ INFO_DTYPES = {
 """The ``("info", ...)`` entries of every step: route bookkeeping for the driving score."""
 
 
+def action_spec_for(action: str, device: str | torch.device = "cpu"):
+    """The action spec of the ``action`` interface: highway-env's five meta-actions (one-hot)
+    or (acceleration, steering) in [-1, 1]."""
+    _check("action", action, ACTIONS)
+    if action == "discrete":
+        return OneHot(5, device=device)
+    return Bounded(-1.0, 1.0, shape=(2,), device=device)
+
+
 def route_state(route_seed: int | Sequence[int]) -> TensorDict:
     """The reset input that picks a route (a list of seeds for a batched env):
     ``env.reset(route_state(r), set_state=True)``."""
@@ -200,10 +209,7 @@ class DrivingEnv(EnvBase):
             }
         )
         self.observation_spec = obs.to(self.device)
-        if self.action_kind == "discrete":
-            self.action_spec = OneHot(5, device=self.device)
-        else:
-            self.action_spec = Bounded(-1.0, 1.0, shape=(2,), device=self.device)
+        self.action_spec = action_spec_for(self.action_kind, self.device)
         self.state_spec = Composite(
             info=Composite(route_seed=Unbounded(shape=(), dtype=torch.int64)), device=self.device
         )

@@ -38,6 +38,21 @@ def checkpoint_exists(path: str | Path) -> bool:
     )
 
 
+def read_description(path: str | Path, kind: str | None = None) -> dict:
+    """The JSON description of the checkpoint at ``path`` (no weights are read); ``kind``
+    checks what it holds."""
+    path = Path(path)
+    if path.suffix in (".safetensors", ".json"):
+        path = path.with_suffix("")
+    description = path.with_name(path.name + ".json")
+    if not description.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}: expected {description}")
+    meta = json.loads(description.read_text())
+    if kind is not None and meta.get("kind") != kind:
+        raise ValueError(f"{path} holds a {meta.get('kind')!r} checkpoint, expected {kind!r}")
+    return meta
+
+
 def load_checkpoint(path: str | Path, kind: str | None = None) -> tuple[dict, dict]:
     """``(state_dict, meta)`` of the checkpoint at ``path`` (with or without extension).
 

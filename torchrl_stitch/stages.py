@@ -41,6 +41,9 @@ class Stage:
     the cache valid)."""
     needs: Sequence[str] = ()
     """Names of the stages whose outputs this one reads."""
+    files: Sequence[str | Path] = ()
+    """Files outside the graph that it reads (a user's checkpoint): their contents join its
+    key, so a changed file makes the stage stale."""
 
     def command(self) -> list[str]:
         overrides = {**self.config, **self.paths}
@@ -79,13 +82,24 @@ def _override(value) -> str:
 
 
 def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
-    """The hash of what a stage computes: its script's name, config and inputs' keys."""
+    """The hash of what a stage computes: its script's name, config, inputs' keys and the
+    contents of its outside files."""
     payload = {
         "script": Path(stage.script).name,
         "config": {k: _override(v) for k, v in sorted(stage.config.items())},
         "needs": {name: upstream[name] for name in sorted(stage.needs)},
     }
+    if stage.files:  # (a stage without files keeps the key it always had)
+        payload["files"] = sorted(_file_hash(f) for f in stage.files)
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _file_hash(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
 
 
 def read_record(stage: Stage) -> dict | None:

@@ -30,6 +30,7 @@ from torchrl_stitch.layout import (
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.stages import Stage, preset_overrides, run_stages
 from torchrl_stitch.stitching import stitcher_class
+from torchrl_stitch.updates import case_update, resolve_update
 
 TRAINERS = Path(__file__).resolve().parent
 
@@ -103,41 +104,74 @@ def perception_stage(cfg: DictConfig, model: str) -> Stage:
 
 
 def stitcher_options(cfg: DictConfig, kind: str) -> dict:
-    """The overrides that define a ``kind`` stitcher: the conv group's options (one place:
-    ``trainers/config/conv/``) or the closed forms' ridge."""
+    """The overrides that define a ``kind`` stitcher: the conv or policy group's options (one
+    place each: ``trainers/config/conv/``, ``trainers/config/policy/``) or the closed forms'
+    ridge."""
     if stitcher_class(kind).through_decoder:  # conv, conv_ls
         return {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
+    if stitcher_class(kind).through_policy:  # policy, policy_conv
+        return {f"policy.{k}": v for k, v in OmegaConf.to_container(cfg.policy).items()}
     if kind in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}
     return {}
 
 
-def stitch_stage(cfg: DictConfig, case: str, kind: str, seed: int = 0) -> Stage:
-    """A ``kind`` stitcher fitted for ``case`` on the case's paired dataset."""
-    roots, spec = roots_of(cfg), get_case(case)
-    out = stitch_dir(roots["stitch_root"], case, kind, cfg.preset.name, seed)
+def stitch_stage(
+    cfg: DictConfig,
+    case: str | None,
+    kind: str,
+    seed: int = 0,
+    source: str | None = None,
+    target: str | None = None,
+    n_pairs: int | None = None,
+    overrides: dict | None = None,
+    name: str | None = None,
+    output: Path | None = None,
+) -> Stage:
+    """A ``kind`` stitcher fitted on the pairs of ``case``, or of ``source`` -> ``target``
+    (registry ids or perception checkpoints: :func:`~torchrl_stitch.updates.resolve_update`),
+    on ``n_pairs`` pairs (``None``: the trainer's default) with ``overrides`` of its options;
+    ``name`` and ``output`` replace its stage name and folder (a sweep's points).
+    A policy stitcher also reads the target's native stack of ``seed``."""
+    roots = roots_of(cfg)
+    if source is None and target is None:
+        update = case_update(case)
+        config = {"case": case}
+    else:
+        spec = get_case(case) if case is not None else None
+        update = resolve_update(source or spec.source, target or spec.target)
+        config = {"source": source or spec.source, "target": target or spec.target}
+    refs = (update.source_ref, update.target_ref)
+    out = output or stitch_dir(roots["stitch_root"], update.name, kind, cfg.preset.name, seed)
+    config.update({"stitcher": kind, "seed": seed, **stitcher_options(cfg, kind)})
+    if n_pairs is not None:
+        config["n_pairs"] = n_pairs
+    config.update(overrides or {})
+    config.update(preset_overrides(cfg, "data", "perception"))
+    needs = [perception_name(r.model) for r in refs if r.model is not None]
+    files = [r.path.with_name(r.path.name + ".safetensors") for r in refs if r.model is None]
+    paths = {
+        "data_root": roots["data_root"],
+        "perception_root": roots["perception_root"],
+        "run_dir": out,
+        **_logger(cfg),
+    }
+    if stitcher_class(kind).through_policy:  # fitted through the target's native stack
+        if update.target_ref.model is None:
+            raise ValueError(
+                f"a {kind} stitcher onto the checkpoint {update.target} needs its downstream: "
+                "run trainers/stitch.py with downstream=<its native stack checkpoint>"
+            )
+        needs.append(native_name(update.target_ref.model, seed))
+        paths["sac_root"] = roots["sac_root"]
     return Stage(
-        stitch_name(case, kind, seed),
+        name or stitch_name(update.name, kind, seed),
         TRAINERS / "stitch.py",
-        {
-            "case": case,
-            "stitcher": kind,
-            "seed": seed,
-            **stitcher_options(cfg, kind),
-            **preset_overrides(cfg, "data", "perception"),
-        },
+        config,
         out,
-        paths={
-            "data_root": roots["data_root"],
-            "perception_root": roots["perception_root"],
-            "run_dir": out,
-            **_logger(cfg),
-        },
-        needs=[
-            perception_name(spec.source),
-            perception_name(spec.target),
-            dataset_name(CASE_DOMAIN),
-        ],
+        paths=paths,
+        needs=[*dict.fromkeys(needs), dataset_name(CASE_DOMAIN)],
+        files=files,
     )
 
 
@@ -153,13 +187,17 @@ def downstream_stage(
     action: str = "discrete",
     needs: Sequence[str] = (),
     record_routes: Sequence[int] = (),
+    stitcher_checkpoint: str | Path | Sequence[str | Path] | None = None,
+    output: Path | None = None,
 ) -> Stage:
     """A run of ``trainers/sac.py``: train / retrain / finetune / eval of a downstream stack.
     Its datasets and, for a learned perception, its perception models are needed; ``needs``
     adds the stages it reads besides (the native stack, a stitcher). With ``record_routes``
-    the run also writes ``drive.gif``, those routes driven again in highway-env's top view."""
+    the run also writes ``drive.gif``, those routes driven again in highway-env's top view.
+    ``stitcher_checkpoint`` (one, or a chain) is the stitcher to drive with, made by a stage
+    in ``needs`` (its key stands for it), and ``output`` replaces the run's usual folder."""
     roots, scenario = roots_of(cfg), scenario_of(cfg)
-    out = sac_dir(
+    out = output or sac_dir(
         roots["sac_root"],
         native,
         cfg.preset.name,
@@ -180,7 +218,10 @@ def downstream_stage(
         if transform in ("privileged", "bev_label")
         else [perception_name(native), *([perception_name(updated)] if updated else [])]
     )
-    collector = {f"collector.{k}": v for k, v in OmegaConf.to_container(cfg.collector).items()}
+    collector = {  # (a stitch trainer building a native stack has no collector group)
+        f"collector.{k}": v
+        for k, v in (OmegaConf.to_container(cfg.collector) if "collector" in cfg else {}).items()
+    }
     config = {
         "mode": mode,
         "env.transform": transform,
@@ -197,12 +238,19 @@ def downstream_stage(
         config["env.scenario"] = scenario
     if record_routes:
         config.update({"record": True, "record_routes": list(record_routes)})
+    paths = {**{k: v for k, v in roots.items()}, "run_dir": out, **collector, **_logger(cfg)}
+    if stitcher_checkpoint is not None:
+        paths["stitcher_checkpoint"] = (
+            str(stitcher_checkpoint)
+            if isinstance(stitcher_checkpoint, (str, Path))
+            else [str(p) for p in stitcher_checkpoint]
+        )
     return Stage(
         name,
         TRAINERS / "sac.py",
         config,
         out,
-        paths={**{k: v for k, v in roots.items()}, "run_dir": out, **collector, **_logger(cfg)},
+        paths=paths,
         needs=[*datasets, *dict.fromkeys(models), *needs],
     )
 

@@ -7,6 +7,8 @@
     python trainers/sac.py env.transform=blind                      # perception-blind control
     python trainers/sac.py env.transform=direct mode=retrain        # or mode=finetune
     python trainers/sac.py env.transform=privileged                 # a rung of the ladder
+    python trainers/sac.py env.transform=stitched updated=path/to/my_encoder/model
+    python trainers/sac.py env.transform=stitched updated=m3 "stitcher_checkpoint=[a,b]"  # a chain
 
 ``env.transform`` says what perceives for the downstream; ``mode`` follows from it (``RUNS``:
 the native stack and the ladder's oracles train, the other pipelines evaluate the frozen native
@@ -36,7 +38,7 @@ from torchrl_stitch.devices import peak_cuda_memory_gb, resolve_device
 from torchrl_stitch.envs import EVAL_ROUTES
 from torchrl_stitch.evaluation import record_routes
 from torchrl_stitch.figures import learning_curve
-from torchrl_stitch.layout import perception_dir, register_resolvers, stitch_dir
+from torchrl_stitch.layout import register_resolvers, stitch_dir
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASE_DOMAIN, CASES, DATASETS, MODELS, get_model
@@ -57,6 +59,7 @@ from torchrl_stitch.training.sac import (
 )
 from torchrl_stitch.training.stitch import peak_host_memory_gb
 from torchrl_stitch.transforms import ORACLES
+from torchrl_stitch.updates import is_checkpoint_ref, perception_ref, resolve_update
 
 import prerequisites  # trainers/prerequisites.py: the one build path
 
@@ -117,15 +120,10 @@ def updated_model(cfg: DictConfig) -> str | None:
 
 
 # ---------------------------------------------------------------------------- prerequisites
-def make_case(cfg: DictConfig):
-    """The registry case whose source is ``updated`` and target ``native``."""
-    for case in CASES.values():
-        if (case.source, case.target) == (cfg.updated, cfg.native):
-            return case
-    valid = [(c.source, c.target) for c in CASES.values()]
-    raise ValueError(
-        f"no case updates {cfg.native} with {cfg.updated}; valid (updated, native) pairs: {valid}"
-    )
+def make_update(cfg: DictConfig):
+    """The update ``updated`` -> ``native`` (``updated`` a registry id or a perception
+    checkpoint): a registry case when one pairs them."""
+    return resolve_update(cfg.updated, cfg.native)
 
 
 def prerequisite_stages(cfg: DictConfig) -> list:
@@ -136,18 +134,25 @@ def prerequisite_stages(cfg: DictConfig) -> list:
     if transform in ORACLES:
         return stages
     models = [cfg.native] if transform in ("native", "blind") else [cfg.native, cfg.updated]
+    models = [m for m in models if not is_checkpoint_ref(m)]  # a user's own is there already
     stages += [prerequisites.perception_stage(cfg, m) for m in dict.fromkeys(models)]
-    if transform == "stitched":
-        stages.append(
-            prerequisites.stitch_stage(cfg, make_case(cfg).name, cfg.stitcher, cfg.env.seed)
-        )
+    if transform == "stitched" and cfg.stitcher_checkpoint is None:
+        update = make_update(cfg)
+        if update.name in CASES:  # the very stage the experiment runner builds
+            stitch = prerequisites.stitch_stage(cfg, update.name, cfg.stitcher, cfg.env.seed)
+        else:
+            stitch = prerequisites.stitch_stage(
+                cfg, None, cfg.stitcher, cfg.env.seed, source=cfg.updated, target=cfg.native
+            )
+        stages.append(stitch)
     if cfg.mode != "train" and cfg.downstream is None:
         stages.append(prerequisites.native_stage(cfg, cfg.native, cfg.env.seed, action))
     return prerequisites.with_prerequisites(cfg, stages, action)
 
 
 def perception_checkpoint(cfg: DictConfig, name: str) -> Path:
-    return perception_dir(cfg.perception_root, name, cfg.preset.name) / "model"
+    """A registry model's checkpoint at this preset, or the checkpoint ``name`` is."""
+    return perception_ref(name).checkpoint(cfg.perception_root, cfg.preset.name)
 
 
 def make_blind_checkpoint(cfg: DictConfig) -> Path:
@@ -177,15 +182,14 @@ def make_env_factory(cfg: DictConfig, routes: str):
             stitcher = make_blind_checkpoint(cfg)
     else:
         encoder = perception_checkpoint(cfg, cfg.updated)
-        if transform == "stitched":
+        if transform == "stitched" and cfg.stitcher_checkpoint is not None:
+            stitcher = cfg.stitcher_checkpoint
+            if not isinstance(stitcher, str):  # a chain, applied in order
+                stitcher = [str(p) for p in stitcher]
+        elif transform == "stitched":
+            name = make_update(cfg).name
             stitcher = (
-                stitch_dir(
-                    cfg.stitch_root,
-                    make_case(cfg).name,
-                    cfg.stitcher,
-                    cfg.preset.name,
-                    cfg.env.seed,
-                )
+                stitch_dir(cfg.stitch_root, name, cfg.stitcher, cfg.preset.name, cfg.env.seed)
                 / "stitcher"
             )
     return partial(
@@ -198,7 +202,11 @@ def make_env_factory(cfg: DictConfig, routes: str):
         routes=routes,
         seed=cfg.env.seed,
         device=cfg.env.device,
-    ), {"encoder": str(encoder), "stitcher": None if stitcher is None else str(stitcher)}
+    ), {
+        "encoder": str(encoder),
+        "stitcher": None if stitcher is None or isinstance(stitcher, list) else str(stitcher),
+        **({"stitchers": stitcher} if isinstance(stitcher, list) else {}),
+    }
 
 
 def native_path(cfg: DictConfig) -> Path:
@@ -242,8 +250,8 @@ def d_a(
         perception_checkpoint(cfg, cfg.native),
         spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
         perception_checkpoint(cfg, tested),
-        spec.side(MODELS[tested].suite, CASE_DOMAIN),
-        pipeline["stitcher"],
+        spec.side(perception_ref(tested).suite, CASE_DOMAIN),
+        pipeline.get("stitchers", pipeline["stitcher"]),  # one stitcher, or a chain
         native_downstream,
         downstream,
     )

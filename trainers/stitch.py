@@ -1,10 +1,15 @@
-"""Fit a stitcher for one of the paper's cases and measure its alignment.
+"""Fit a stitcher for a perception update and measure its alignment.
 
     python trainers/stitch.py case=case5 stitcher=conv preset=full
+    python trainers/stitch.py source=m3 target=m2 stitcher=linear       # any two registry models
+    python trainers/stitch.py source=runs/perception/mine/model target=m1   # a user's checkpoint
+    python trainers/stitch.py case=case5 stitcher=policy                # through the downstream
 
-Builds the case's paired dataset and perception models first, when missing or stale, through
-the stage graph of :mod:`prerequisites`. Writes ``stitcher.safetensors`` + ``stitcher.json``,
-``metrics.json`` and ``comparison.png``.
+``source`` / ``target`` are registry ids or perception checkpoints (default: the case's); the
+pairs come from the paired dataset whose sides show both suites. Builds the dataset, the
+registry perception models and (for a policy stitcher) the target's native stack first, when
+missing or stale, through the stage graph of :mod:`prerequisites`. Writes
+``stitcher.safetensors`` + ``stitcher.json``, ``metrics.json`` and the figures.
 """
 
 from __future__ import annotations
@@ -13,11 +18,12 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_stitch.devices import resolve_device
-from torchrl_stitch.layout import perception_dir, register_resolvers
+from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import make_logger, markdown_table
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
+from torchrl_stitch.updates import resolve_update
 
 import prerequisites  # trainers/prerequisites.py: the one build path
 
@@ -28,7 +34,16 @@ def make_options(cfg: DictConfig) -> dict:
         return {"ridge": cfg.ridge}
     if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls
         return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
+    if stitcher_class(cfg.stitcher).through_policy:  # policy, policy_conv (null: its default)
+        options = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if v is not None}
+        return {**options, "seed": cfg.seed}
     return {}
+
+
+def make_update(cfg: DictConfig):
+    """The update to repair: ``source`` -> ``target``, each defaulting to the case's."""
+    case = get_case(cfg.case)
+    return resolve_update(cfg.source or case.source, cfg.target or case.target)
 
 
 register_resolvers()
@@ -36,27 +51,33 @@ register_resolvers()
 
 @hydra.main(config_path="config", config_name="stitch", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    case = get_case(cfg.case)
+    update = make_update(cfg)
     p = cfg.preset
-    prerequisites.build(
-        prerequisites.with_prerequisites(
-            cfg,
-            [
-                prerequisites.perception_stage(cfg, m)
-                for m in dict.fromkeys((case.source, case.target))
-            ],
-        ),
-        cfg.build_logs,
-    )
+    policy = stitcher_class(cfg.stitcher).through_policy
+    downstream = cfg.downstream
+    stages = [prerequisites.perception_stage(cfg, r.model) for r in _registry_refs(update)]
+    if policy and downstream is None:  # the target's native stack, this seed's
+        if update.target_ref.model is None:
+            raise ValueError(
+                f"stitcher={cfg.stitcher} onto the checkpoint {update.target} needs its "
+                "downstream: pass downstream=<its native stack checkpoint>"
+            )
+        stages.append(prerequisites.native_stage(cfg, update.target_ref.model, cfg.seed))
+        downstream = prerequisites.native_checkpoint(
+            cfg, update.target_ref.model, cfg.seed, "discrete"
+        )
+    prerequisites.build(prerequisites.with_prerequisites(cfg, stages), cfg.build_logs)
     checkpoints = {
-        role: perception_dir(cfg.perception_root, name, p.name) / "model"
-        for role, name in (("source", case.source), ("target", case.target))
+        "source": update.source_ref.checkpoint(cfg.perception_root, p.name),
+        "target": update.target_ref.checkpoint(cfg.perception_root, p.name),
     }
-    dataset = case.dataset.path(cfg.data_root, p.name)
-    through_decoder = stitcher_class(cfg.stitcher).through_decoder  # an epoch over every pair
-    n_pairs = cfg.n_pairs or (None if through_decoder else CLOSED_FORM_PAIRS)
+    dataset = update.dataset.path(cfg.data_root, p.name)
+    kind = stitcher_class(cfg.stitcher)
+    n_pairs = cfg.n_pairs or (
+        None if kind.through_decoder or kind.through_policy else CLOSED_FORM_PAIRS
+    )  # conv: an epoch over every pair (the paper); policy: every recorded episode
     metrics = stitch_case(
-        case,
+        update,
         cfg.stitcher,
         make_options(cfg),
         checkpoints["source"],
@@ -66,8 +87,12 @@ def main(cfg: DictConfig) -> None:
         n_pairs=n_pairs,
         seed=cfg.seed,
         device=resolve_device(cfg.device),
+        downstream_checkpoint=downstream,
+        figures=cfg.figures,
     )
-    logger = make_logger(cfg.logger.backend, cfg.run_dir, f"stitch_{case.name}", cfg.logger.project)
+    logger = make_logger(
+        cfg.logger.backend, cfg.run_dir, f"stitch_{update.name}", cfg.logger.project
+    )
     table = metrics["alignment_table"]
     if logger is not None:
         logger.log_scalar("stitch/fit_time_s", metrics["fit_time_s"])
@@ -79,7 +104,7 @@ def main(cfg: DictConfig) -> None:
         return "-" if value is None else f"{value:.3f}"
 
     print(
-        f"\n{case.name} ({case.factor}): {case.source} -> {case.target}, {cfg.stitcher} "
+        f"\n{update.name} ({update.factor}): {update.source} -> {update.target}, {cfg.stitcher} "
         f"stitcher fitted on {metrics['n_pairs']} pairs in {metrics['fit_time_s']:.3f} s\n"
     )
     print(
@@ -106,6 +131,11 @@ def main(cfg: DictConfig) -> None:
             ],
         )
     )
+
+
+def _registry_refs(update) -> list:
+    refs = (update.source_ref, update.target_ref)
+    return [r for r in dict.fromkeys(refs) if r.model is not None]
 
 
 if __name__ == "__main__":

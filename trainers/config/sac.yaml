@@ -3,6 +3,7 @@ defaults:
   - env: default
   - preset: quick
   - conv: default    # the conv stitcher's options, for env.transform=stitched stitcher=conv
+  - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
   - _self_
 
 mode: null           # null: env.transform's own (native, privileged, bev_label: train; direct,
@@ -10,8 +11,11 @@ mode: null           # null: env.transform's own (native, privileged, bev_label:
                      # native stack), env.transform=direct retrain (from scratch on the updated
                      # encoder) or finetune (from the native stack)
 native: m1           # the perception model the downstream is trained with (registry id)
-updated: m6          # the updated perception model of direct / stitched (default: case 5)
+updated: m6          # the updated perception model of direct / stitched: a registry id (default:
+                     # case 5) or a perception checkpoint path
 stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
+stitcher_checkpoint: null  # a fitted stitcher to use instead (trainers/stitch.py's
+                     # <run_dir>/stitcher), or a list of them applied in order (a chain)
 ridge: 0.0           # ridge of a linear / spatial_linear stitcher fitted here
 downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
 collector:
@@ -29,7 +33,7 @@ perception_root: runs/perception
 stitch_root: runs/stitch
 sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>_s<seed>[_continuous][_highway]
 build_logs: ${sac_root}/../logs  # logs of the prerequisites this run builds (one per stage)
-run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${updated},${stitcher},${env.action},${env.seed},${env.scenario}}
+run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${perception_label:${updated}},${stitcher},${env.action},${env.seed},${env.scenario}}
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group

@@ -1,19 +1,32 @@
 # python trainers/stitch.py case=case1 stitcher=linear
+# python trainers/stitch.py source=m3 target=m2 stitcher=linear          # any two registry models
+# python trainers/stitch.py source=path/to/my_encoder/model target=m1     # a user's checkpoint
 defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
+  - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
   - _self_
 
 case: case1          # case1 ... case7 (the paper's Table 4): which update to repair
-stitcher: linear     # direct | linear | procrustes | spatial_linear | conv
+source: null         # the updated encoder, a registry id (m1 ... m9) or a perception checkpoint
+                     # path (null: the case's source)
+target: null         # the model whose decoder and downstream stay frozen, an id or a checkpoint
+                     # (null: the case's target)
+stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | conv_ls | policy |
+                     # policy_conv (policy*: fitted through the frozen downstream)
+downstream: null     # the native stack a policy stitcher is fitted through (null: the target's
+                     # native run at this preset and seed, trained when missing)
 n_pairs: null        # training pairs to fit on; null: 2048 for closed forms, all for conv (the paper)
 ridge: 0.0           # ridge term of linear / spatial_linear (needed when pairs < latent size + 1)
 seed: 0              # pair sampling and conv training
 device: cpu          # where the encoders run and conv trains: cpu | cuda | cuda:N
 data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
+stitch_root: runs/stitch  # stitchers: <case or source_to_target>_<stitcher>_<preset>_s<seed>
+sac_root: runs/sac   # downstream runs (a policy stitcher's native stack)
+figures: true        # also write comparison.png, cka.png and tsne.png (layer-wise CKA, t-SNE)
 build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)
-run_dir: ${stitch_dir:runs/stitch,${case},${stitcher},${preset.name},${seed}}  # stitcher checkpoint and metrics.json
+run_dir: ${stitch_dir:${stitch_root},${update_name:${case},${source},${target}},${stitcher},${preset.name},${seed}}  # stitcher checkpoint and metrics.json
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group
