@@ -107,3 +107,122 @@ def test_host_memory_peak_is_what_the_block_adds():
         block += 1
     del block, held
     assert 0.17 < peak.peak_gb < 0.5
+
+
+def tiny_downstream(latent_shape, action="discrete"):
+    from torchrl_stitch.envs import action_spec_for
+    from torchrl_stitch.models.downstream import DownstreamConfig
+    from torchrl_stitch.training.sac import Downstream
+
+    torch.manual_seed(0)
+    config = DownstreamConfig(tuple(latent_shape), action, d_model=16, layers=1, hidden=32)
+    downstream = Downstream(config, action_spec_for(action))
+    with torch.no_grad():  # a policy that reads its input (fresh heads barely do)
+        for p in downstream.actor.parameters():
+            p.mul_(3.0)
+    return downstream
+
+
+@pytest.mark.parametrize("kind", ["policy", "policy_conv"])
+def test_policy_stitcher_lowers_the_action_divergence_and_leaves_the_downstream(kind):
+    from torchrl_stitch.stitching import make_stitcher
+    from torchrl_stitch.training.sac import parameter_hash
+    from torchrl_stitch.training.stitch import PolicyObjective
+
+    g = torch.Generator().manual_seed(0)
+    shape = (4, 2, 2)
+    z_tgt = torch.randn(120, *shape, generator=g)
+    actions = torch.nn.functional.one_hot(torch.randint(5, (120,), generator=g), 5).float()
+    mix = torch.randn(4, 4, generator=g)
+    z_src = torch.einsum("oc,nchw->nohw", mix, z_tgt) + 0.02 * torch.randn(120, *shape, generator=g)
+    downstream = tiny_downstream(shape)
+    before = parameter_hash(downstream)
+    objective = PolicyObjective(downstream, z_tgt, actions, [0, 40, 80], summary_weight=0.0)
+    assert objective.contexts.shape == (120, 4)
+    assert objective.contexts[41].tolist() == [40, 40, 40, 41]  # an episode starts at 40
+    # a start made poor by a large ridge, for the fit to improve on
+    stitcher = make_stitcher(kind, shape, shape, epochs=10, batch_size=16, lr=1e-2, ridge=100.0)
+    start = objective.evaluate(stitcher.closed_form_start(z_src, z_tgt), z_src)
+    stitcher.fit(z_src, z_tgt, objective=objective, progress=False)
+    end = objective.evaluate(stitcher, z_src)
+    assert end["divergence"] < 0.5 * start["divergence"]
+    assert parameter_hash(downstream) == before  # the downstream stays frozen
+    assert len(stitcher.loss_curve) == 10 * 8
+
+
+def test_policy_stitcher_needs_the_objective():
+    from torchrl_stitch.stitching import make_stitcher
+
+    z = torch.randn(10, 8)
+    with pytest.raises(ValueError, match="fitted through the frozen downstream: pass objective"):
+        make_stitcher("policy", (8,), (8,)).fit(z, z)
+
+
+def test_stitch_case_fits_a_policy_stitcher_on_whole_episodes(root):
+    from torchrl_stitch.training.sac import save_downstream
+
+    spec = CASES["case1"]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
+    path = save_downstream(
+        root / "native" / "downstream", tiny_downstream(MODELS["m1"].config.latent_shape), {}
+    )
+    options = {"epochs": 1, "batch_size": 8, "lr": 1e-3, "ridge": 1.0}
+    metrics = stitch_case(
+        spec,
+        "policy",
+        options,
+        src,
+        tgt,
+        dataset,
+        root / "policy",
+        n_pairs=30,
+        downstream_checkpoint=path,
+        figures=False,
+    )
+    assert metrics["n_pairs"] == 30 and metrics["stitcher_parameters"] == 512 * 513
+    for split in ("train", "test"):
+        terms = metrics["policy_objective"][split]
+        assert set(terms) == {"start", "end"} and terms["end"]["divergence"] >= 0
+    assert not (root / "policy" / "tsne.png").exists()  # figures=False
+    with pytest.raises(ValueError, match="give the native stack of m1"):
+        stitch_case(spec, "policy", options, src, tgt, dataset, root / "nope", n_pairs=30)
+
+
+def test_episode_pick_takes_whole_episodes_in_order():
+    from torchrl_stitch.training.stitch import episode_pick
+
+    rows, starts = episode_pick([3, 4, 5], 8, seed=0)
+    assert len(rows) == 8
+    # each picked episode's rows are consecutive, starting where ``starts`` says
+    for a, b in zip(starts, [*starts[1:], len(rows)], strict=True):
+        assert rows[a:b].tolist() == list(range(int(rows[a]), int(rows[a]) + b - a))
+    assert episode_pick([3, 4, 5], None, seed=1)[0].sort().values.tolist() == list(range(12))
+
+
+def test_stitch_case_takes_user_checkpoints_on_both_sides(root):
+    import shutil
+
+    from torchrl_stitch.updates import resolve_update
+
+    src, tgt = checkpoint(root, "m6"), checkpoint(root, "m1")
+    mine = root / "user" / "encoder"
+    mine.parent.mkdir(exist_ok=True)
+    for ext in (".safetensors", ".json"):  # a model of the user's, under their own name
+        shutil.copy(src.with_name(src.name + ext), mine.with_name(mine.name + ext))
+    update = resolve_update(str(mine), str(tgt))
+    assert update.name == "user_encoder_to_m1_tiny_model"  # named by both checkpoints' folders
+    assert (update.source_side, update.target_side) == ("b", "a")  # suite2 and suite1 of sim
+    dataset = update.dataset.collect(root / "data", "tiny", TINY["steps"])
+    metrics = stitch_case(
+        update,
+        "linear",
+        {"ridge": 1.0},
+        mine,
+        tgt,
+        dataset,
+        root / "user_fit",
+        n_pairs=64,
+        figures=False,
+    )
+    assert metrics["case"] == update.name and metrics["alignment_table"]["stitched"] is not None

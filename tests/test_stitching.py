@@ -9,6 +9,7 @@ from torch import nn
 
 from torchrl_stitch.stitching import (
     STITCHERS,
+    ChainStitcher,
     ConvLSStitcher,
     ConvStitcher,
     LinearStitcher,
@@ -116,15 +117,54 @@ def test_conv_starts_plain_and_conv_ls_from_least_squares():
         ConvLSStitcher(SHAPE, SHAPE, depth=2)
 
 
+class LatentObjective:
+    """A stand-in for the downstream's objective: contexts of one step, the latent MSE."""
+
+    device = torch.device("cpu")
+
+    def __init__(self, z_tgt):
+        self.z_tgt, self.contexts = z_tgt, torch.arange(len(z_tgt))[:, None]
+
+    def __call__(self, mapped, rows):
+        return (mapped[:, -1] - self.z_tgt[rows]).pow(2).mean()
+
+
 @pytest.mark.parametrize("kind", list(STITCHERS))
 def test_save_load_round_trip(kind, tmp_path):
     z_src, z_tgt = latents(64), latents(64, seed=1)
     options = {"epochs": 1} if STITCHERS[kind].through_decoder else {}
-    stitcher = make_stitcher(kind, SHAPE, SHAPE, **options).fit(z_src, z_tgt, progress=False)
+    if STITCHERS[kind].through_policy:
+        options = {"objective": LatentObjective(z_tgt)}
+    stitcher = make_stitcher(kind, SHAPE, SHAPE, **({"epochs": 1} if options else {}))
+    stitcher = stitcher.fit(z_src, z_tgt, progress=False, **options)
     save_stitcher(tmp_path / "s", stitcher, source="m2", target="m1")
     loaded, meta = load_stitcher(tmp_path / "s")
     assert meta["stitcher"] == kind and meta["source"] == "m2"
     torch.testing.assert_close(loaded(z_src), stitcher.eval()(z_src))
+
+
+def test_a_chain_equals_its_links_in_turn_and_refuses_shapes_that_do_not_chain(tmp_path):
+    z3, z2, z1 = latents(64, (4, 2, 2)), latents(64, seed=1), latents(64, (6, 2, 2), seed=2)
+    t32 = LinearStitcher((4, 2, 2), SHAPE).fit(z3, z2)
+    t21 = make_stitcher("spatial_linear", SHAPE, (6, 2, 2)).fit(z2, z1)
+    chain = ChainStitcher([t32, t21])
+    assert (chain.source_shape, chain.target_shape) == ((4, 2, 2), (6, 2, 2))
+    torch.testing.assert_close(chain(z3), t21(t32(z3)))
+    assert chain(z3.view(2, 32, 4, 2, 2)).shape == (2, 32, 6, 2, 2)
+    with pytest.raises(ValueError, match=r"do not chain: the first maps to \(6, 2, 2\)"):
+        ChainStitcher([t21, t32])
+    with pytest.raises(ValueError, match="not fitted"):
+        ChainStitcher([t32, make_stitcher("linear", SHAPE, SHAPE)])
+    with pytest.raises(ValueError, match="save each link"):
+        save_stitcher(tmp_path / "chain", chain)
+    # composed at load time, from the links' checkpoints
+    paths = [save_stitcher(tmp_path / n, t) for n, t in (("t32", t32), ("t21", t21))]
+    loaded, meta = load_stitcher(paths)
+    assert meta["stitcher"] == "chain" and [m["stitcher"] for m in meta["links"]] == [
+        "linear",
+        "spatial_linear",
+    ]
+    torch.testing.assert_close(loaded(z3), chain(z3))
 
 
 def test_batch_dimensions_are_kept():

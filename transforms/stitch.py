@@ -1,6 +1,7 @@
 """``StitchTransform``: a frozen stitcher as a TorchRL transform (latent -> latent).
 
-The repair of a perception update is inserting this transform after the updated encoder::
+The repair of a perception update is inserting this transform after the updated encoder (a
+sequence of stitchers, one per update in a chain, composes into one transform)::
 
     env = TransformedEnv(make_env(suite="suite2"), Compose(
         EncoderTransform.from_checkpoint(updated_encoder),
@@ -51,8 +52,10 @@ class StitchTransform(Transform):
         self.stitcher = stitcher.eval().requires_grad_(False)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, **kwargs) -> StitchTransform:
-        """The stitcher saved by ``trainers/stitch.py`` (see :func:`save_stitcher`)."""
+    def from_checkpoint(cls, path: str | Path | Sequence[str | Path], **kwargs) -> StitchTransform:
+        """The stitcher saved by ``trainers/stitch.py`` (see :func:`save_stitcher`); a sequence
+        of checkpoints composes them, applied in order (a :class:`ChainStitcher`, refused
+        when one link's output shape is not the next one's input)."""
         stitcher, _ = load_stitcher(path)
         return cls(stitcher, **kwargs)
 

@@ -2,11 +2,14 @@
 
 from .stitchers import (
     STITCHERS,
+    ChainStitcher,
     ConstantStitcher,
     ConvLSStitcher,
     ConvStitcher,
     DirectStitcher,
     LinearStitcher,
+    PolicyConvStitcher,
+    PolicyStitcher,
     ProcrustesStitcher,
     SpatialLinearStitcher,
     Stitcher,
@@ -19,11 +22,14 @@ from .stitchers import (
 
 __all__ = [
     "STITCHERS",
+    "ChainStitcher",
     "ConstantStitcher",
     "ConvLSStitcher",
     "ConvStitcher",
     "DirectStitcher",
     "LinearStitcher",
+    "PolicyConvStitcher",
+    "PolicyStitcher",
     "ProcrustesStitcher",
     "SpatialLinearStitcher",
     "Stitcher",

@@ -123,3 +123,21 @@ def _event_dims(z: torch.Tensor, n: int) -> int:
         if size == n:
             return k
     raise ValueError(f"latents of shape {tuple(z.shape)} do not end in {n} values")
+
+
+def categorical_kl(logits_p: torch.Tensor, logits_q: torch.Tensor) -> torch.Tensor:
+    """``KL(p || q) = sum_a p(a) (log p(a) - log q(a))`` of categoricals given by logits, over
+    the last dimension (one value per leading index)."""
+    log_p, log_q = logits_p.log_softmax(-1), logits_q.log_softmax(-1)
+    return (log_p.exp() * (log_p - log_q)).sum(-1)
+
+
+def gaussian_kl(
+    loc_p: torch.Tensor, scale_p: torch.Tensor, loc_q: torch.Tensor, scale_q: torch.Tensor
+) -> torch.Tensor:
+    """``KL(p || q)`` of diagonal Gaussians, summed over the last dimension:
+    ``log(s_q / s_p) + (s_p^2 + (m_p - m_q)^2) / (2 s_q^2) - 1/2`` per dimension. A tanh-squashed
+    policy has the KL of its Gaussian (the KL is invariant under an invertible map)."""
+    var_p, var_q = scale_p.pow(2), scale_q.pow(2)
+    kl = (scale_q / scale_p).log() + (var_p + (loc_p - loc_q).pow(2)) / (2 * var_q) - 0.5
+    return kl.sum(-1)

@@ -8,7 +8,7 @@ The closed forms live in :mod:`torchrl_stitch.stitching.functional`.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -35,6 +35,9 @@ class Stitcher(nn.Module):
     through_decoder: bool = False
     """Trained through the frozen target decoder (``fit`` takes ``decoder``, ``labels`` and
     ``task_loss``), rather than fitted on the latent pairs alone."""
+    through_policy: bool = False
+    """Fitted through the frozen downstream (``fit`` takes ``objective``), on recorded
+    sequences of pairs."""
 
     def __init__(self, source_shape, target_shape):
         super().__init__()
@@ -290,19 +293,6 @@ class ConvStitcher(Stitcher):
             "seed": self.seed,
         }
 
-    @torch.no_grad()
-    def _init_closed_form(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
-        conv, norm = self.net[0], self.net[1]
-        weight, bias = F.fit_spatial_affine(z_src, z_tgt, ridge=1e-6)
-        conv.weight.copy_(weight[:, :, None, None])
-        conv.bias.copy_(bias)
-        out = conv(z_src)
-        mean, var = out.mean((0, 2, 3)), out.var((0, 2, 3), unbiased=False)
-        norm.running_mean.copy_(mean)
-        norm.running_var.copy_(var)
-        norm.weight.copy_((var + norm.eps).sqrt())
-        norm.bias.copy_(mean)
-
     def fit(
         self,
         z_src,
@@ -324,7 +314,7 @@ class ConvStitcher(Stitcher):
         if decoder is not None:
             decoder.eval().requires_grad_(False)
         if self.warm_start:
-            self._init_closed_form(z_src, z_tgt)
+            _conv_bn_from_least_squares(self.net[0], self.net[1], z_src, z_tgt)
         # trained where the decoder is (a GPU, say); the fitted map comes back to the pairs'
         device = next(decoder.parameters()).device if decoder is not None else z_src.device
         self.to(device)
@@ -381,6 +371,216 @@ class ConvLSStitcher(ConvStitcher):
     warm_start = True
 
 
+@torch.no_grad()
+def _conv_bn_from_least_squares(
+    conv: nn.Conv2d, norm: nn.BatchNorm2d, z_src, z_tgt, ridge: float = 1e-6
+) -> None:
+    """Set ``BN(conv(z))`` to the spatial-linear least-squares map (with ``ridge``): the conv
+    solves it, the BatchNorm's statistics are the conv outputs' and its affine undoes them."""
+    weight, bias = F.fit_spatial_affine(z_src, z_tgt, ridge=ridge)
+    conv.weight.copy_(weight[:, :, None, None])
+    conv.bias.copy_(bias)
+    out = conv(z_src)
+    mean, var = out.mean((0, 2, 3)), out.var((0, 2, 3), unbiased=False)
+    norm.running_mean.copy_(mean)
+    norm.running_var.copy_(var)
+    norm.weight.copy_((var + norm.eps).sqrt())
+    norm.bias.copy_(mean)
+
+
+class PolicyStitcher(Stitcher):
+    """Beyond the paper: a map fitted through the frozen *downstream*, on the policy's own
+    objective ``pi(T(z_new)) ~ pi(z_old)``, where conv is fitted through the decoder.
+
+    Loss on a batch of recorded states, each read with its context of ``C`` steps:
+    ``objective(T(z_src[contexts]), rows)`` (the action divergence to the native pipeline plus
+    ``summary_weight`` times the world-model summary's MSE, see
+    :class:`torchrl_stitch.training.stitch.PolicyObjective`) ``+ latent_weight *
+    ||T(z_src) - z_tgt||^2``. The map starts at the closed-form least squares (``linear``
+    for the dense affine map, ``spatial_linear`` for the 1x1 conv + BN of ``policy_conv``), then
+    Adam runs ``epochs`` over the pairs in batches of ``batch_size``. No environment
+    interaction; the downstream's weights are not touched.
+    """
+
+    kind = "policy"
+    through_policy = True
+    """Fitted through the frozen downstream (``fit`` takes a ``PolicyObjective``)."""
+    conv_map = False
+    """The 1x1 conv + BatchNorm map (``policy_conv``) instead of the dense affine one."""
+    default_epochs, default_lr = 8, 1e-5
+    """Measured on the quick case 1 pairs (test KL 0.026 -> 0.022; at 4 epochs, or at lr 1e-4,
+    the held-out divergence rose): the dense map's 262k weights need small Adam steps."""
+
+    def __init__(
+        self,
+        source_shape,
+        target_shape,
+        epochs: int | None = None,
+        batch_size: int = 32,
+        lr: float | None = None,
+        summary_weight: float = 1.0,
+        latent_weight: float = 0.0,
+        ridge: float = 10.0,
+        seed: int = 0,
+    ):
+        super().__init__(source_shape, target_shape)
+        epochs = self.default_epochs if epochs is None else epochs
+        lr = self.default_lr if lr is None else lr
+        for name, value in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr)):
+            if value <= 0:
+                raise ValueError(f"{name} must be positive, got {value}")
+        for name, value in (
+            ("summary_weight", summary_weight),
+            ("latent_weight", latent_weight),
+            ("ridge", ridge),
+        ):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        self.epochs, self.batch_size, self.lr = int(epochs), int(batch_size), float(lr)
+        self.summary_weight, self.latent_weight = float(summary_weight), float(latent_weight)
+        self.ridge, self.seed = float(ridge), int(seed)
+        if self.conv_map:
+            if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
+                raise ValueError(
+                    f"{self.kind} needs (C, H, W) latents of one spatial size, got "
+                    f"{self.source_shape} and {self.target_shape}"
+                )
+            c_in, c_out = self.source_shape[0], self.target_shape[0]
+            self.net = nn.Sequential(nn.Conv2d(c_in, c_out, 1), nn.BatchNorm2d(c_out))
+        else:
+            self.net = nn.Linear(_numel(self.source_shape), _numel(self.target_shape))
+        self.loss_curve: list[float] = []
+
+    @property
+    def options(self) -> dict:
+        return {
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "lr": self.lr,
+            "summary_weight": self.summary_weight,
+            "latent_weight": self.latent_weight,
+            "ridge": self.ridge,
+            "seed": self.seed,
+        }
+
+    @torch.no_grad()
+    def _init_closed_form(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
+        if self.conv_map:
+            ridge = max(self.ridge, 1e-6)
+            _conv_bn_from_least_squares(self.net[0], self.net[1], z_src, z_tgt, ridge)
+            return
+        a, b = F.fit_affine(z_src, z_tgt, self.ridge)
+        self.net.weight.copy_(a)
+        self.net.bias.copy_(b)
+
+    def closed_form_start(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> PolicyStitcher:
+        """The map a fit on these pairs starts from, alone (fitted, not trained further)."""
+        start = type(self)(self.source_shape, self.target_shape, **self.options)
+        start._init_closed_form(z_src, z_tgt)
+        start.fitted = True
+        return start.eval()
+
+    def fit(self, z_src, z_tgt, objective=None, progress: bool = True, **kwargs) -> PolicyStitcher:
+        """Fit on the recorded sequence ``z_src`` / ``z_tgt`` (T, ...), in its order:
+        ``objective.contexts`` (T, C) says which rows make up each row's context,
+        ``objective(mapped_contexts, rows)`` is the downstream's loss on them."""
+        self._check_fit_inputs(z_src, z_tgt)
+        if objective is None:
+            raise ValueError(
+                f"{self.kind} is fitted through the frozen downstream: pass objective= "
+                "(torchrl_stitch.training.stitch.PolicyObjective)"
+            )
+        contexts = objective.contexts
+        if contexts.shape[0] != z_src.shape[0]:
+            raise ValueError(
+                f"the objective has contexts for {contexts.shape[0]} steps, the pairs "
+                f"have {z_src.shape[0]}"
+            )
+        self._init_closed_form(z_src, z_tgt)
+        home, device = z_src.device, objective.device
+        self.to(device)
+        z_src, z_tgt = z_src.to(device), z_tgt.to(device)
+        generator = torch.Generator().manual_seed(self.seed)
+        optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        self.train()
+        m, c = z_src.shape[0], contexts.shape[1]
+        steps = self.epochs * ((m + self.batch_size - 1) // self.batch_size)
+        bar = tqdm(total=steps, desc=f"{self.kind} stitch", unit="batch", disable=not progress)
+        for _ in range(self.epochs):
+            order = torch.randperm(m, generator=generator)
+            for i in range(0, m, self.batch_size):
+                rows = order[i : i + self.batch_size]
+                if len(rows) < 2:  # BatchNorm needs two samples
+                    continue
+                batch = z_src[contexts[rows].to(device)].flatten(0, 1)
+                mapped = self._map(batch).reshape(len(rows), c, *self.target_shape)
+                loss = objective(mapped, rows)
+                if self.latent_weight > 0:
+                    loss = loss + self.latent_weight * (mapped[:, -1] - z_tgt[rows]).pow(2).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                self.loss_curve.append(loss.item())
+                bar.update(1)
+        bar.close()
+        self.to(home).eval()
+        self.fitted = True
+        return self
+
+    def _map(self, z):
+        if self.conv_map:
+            return self.net(z)
+        return self.net(z.flatten(1))
+
+
+class PolicyConvStitcher(PolicyStitcher):
+    """:class:`PolicyStitcher` with the paper's conv map: a 1x1 conv + BatchNorm, started at
+    the spatial-linear least squares."""
+
+    kind = "policy_conv"
+    conv_map = True
+    default_epochs, default_lr = 4, 1e-4
+    """Measured on the quick case 5 pairs: test KL 0.095 -> 0.052 (at lr 1e-5 it rose)."""
+
+
+class ChainStitcher(Stitcher):
+    """Fitted stitchers applied in turn: ``T_1`` first, then ``T_2``, ... (an update repaired
+    in steps, m3 -> m2 -> m1, as ``ChainStitcher([T_32, T_21])``). Nothing is fitted here;
+    each link's target shape must be the next link's source shape."""
+
+    kind = "chain"
+
+    def __init__(self, stitchers: Sequence[Stitcher]):
+        stitchers = list(stitchers)
+        if not stitchers:
+            raise ValueError("a chain needs at least one stitcher")
+        for i, (a, b) in enumerate(zip(stitchers, stitchers[1:], strict=False)):
+            if a.target_shape != b.source_shape:
+                raise ValueError(
+                    f"stitchers {i} ({a.kind}) and {i + 1} ({b.kind}) do not chain: the "
+                    f"first maps to {a.target_shape} latents, the second reads {b.source_shape}"
+                )
+        for i, link in enumerate(stitchers):
+            if not link.fitted:
+                raise ValueError(f"stitcher {i} ({link.kind}) of the chain is not fitted")
+        super().__init__(stitchers[0].source_shape, stitchers[-1].target_shape)
+        self.links = nn.ModuleList(stitchers)
+        self.fitted = True
+
+    def fit(self, z_src, z_tgt, **kwargs) -> ChainStitcher:
+        raise TypeError("a chain is composed of fitted stitchers: fit each link instead")
+
+    def _map(self, z):
+        for link in self.links:
+            z = link(z)
+        return z
+
+    def extra_repr(self) -> str:
+        return " -> ".join(str(link.source_shape) for link in self.links) + (
+            f" -> {self.target_shape}"
+        )
+
+
 STITCHERS: dict[str, type[Stitcher]] = {
     cls.kind: cls
     for cls in (
@@ -391,6 +591,8 @@ STITCHERS: dict[str, type[Stitcher]] = {
         SpatialLinearStitcher,
         ConvStitcher,
         ConvLSStitcher,
+        PolicyStitcher,
+        PolicyConvStitcher,
     )
 }
 """Stitcher classes by kind."""
@@ -408,7 +610,7 @@ def not_applicable(kind: str, source_shape, target_shape) -> str | None:
     does)."""
     stitcher_class(kind)
     n, k = _numel(source_shape), _numel(target_shape)
-    if kind in ("linear", "procrustes") and max(n, k) > DENSE_MAX_VALUES:
+    if kind in ("linear", "procrustes", "policy") and max(n, k) > DENSE_MAX_VALUES:
         return (
             f"{kind} is a dense map: {n} -> {k} latent values exceed the "
             f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)"
@@ -420,7 +622,8 @@ def not_applicable(kind: str, source_shape, target_shape) -> str | None:
 
 def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
     """A stitcher by name: ``direct``, ``constant`` (blind control), ``linear``, ``procrustes``,
-    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started)."""
+    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started), ``policy`` and
+    ``policy_conv`` (fitted through the frozen downstream)."""
     return stitcher_class(kind)(source_shape, target_shape, **options)
 
 
@@ -429,6 +632,8 @@ def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
     checkpoints)."""
     if not stitcher.fitted:
         raise RuntimeError("refusing to save an unfitted stitcher")
+    if isinstance(stitcher, ChainStitcher):
+        raise ValueError("save each link of a chain; load_stitcher([...]) composes them again")
     meta = {
         "kind": KIND,
         "stitcher": stitcher.kind,
@@ -441,8 +646,13 @@ def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
     return save_checkpoint(path, stitcher.state_dict(), meta)
 
 
-def load_stitcher(path: str | Path) -> tuple[Stitcher, dict]:
-    """A fitted stitcher (eval mode) and its checkpoint description."""
+def load_stitcher(path: str | Path | Sequence[str | Path]) -> tuple[Stitcher, dict]:
+    """A fitted stitcher (eval mode) and its checkpoint description; a sequence of checkpoints
+    loads as their :class:`ChainStitcher` (applied in order), described by ``links``."""
+    if not isinstance(path, (str, Path)):
+        loaded = [load_stitcher(p) for p in path]
+        chain = ChainStitcher([stitcher for stitcher, _ in loaded])
+        return chain.eval(), {"stitcher": "chain", "links": [meta for _, meta in loaded]}
     state, meta = load_checkpoint(path, kind=KIND)
     stitcher = make_stitcher(
         meta["stitcher"], meta["source_shape"], meta["target_shape"], **meta["options"]

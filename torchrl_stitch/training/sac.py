@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -45,7 +46,7 @@ from torchrl_stitch.checkpoints import (
     save_state,
 )
 from torchrl_stitch.data import load_dataset, load_manifest
-from torchrl_stitch.envs import EVAL_ROUTES, make_env
+from torchrl_stitch.envs import EVAL_ROUTES, action_spec_for, make_env
 from torchrl_stitch.envs.experts import ExpertPolicy
 from torchrl_stitch.evaluation import evaluate_routes
 from torchrl_stitch.metrics import driving_score
@@ -100,7 +101,7 @@ def make_pipeline(
 
 def make_driving_env(
     encoder: str | Path,
-    stitcher_checkpoint: str | Path | None,
+    stitcher_checkpoint: str | Path | Sequence[str | Path] | None,
     context: int,
     scenario: str = "merge",
     action: str = "discrete",
@@ -113,9 +114,10 @@ def make_driving_env(
     """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
 
     ``encoder`` is a perception checkpoint, or the name of an oracle of the perception ladder
-    (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent).
-    ``privileged`` adds the true state (for the expert's demonstrations); ``render`` makes the
-    base env render highway-env's top view (for videos)."""
+    (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent); a
+    sequence of stitcher checkpoints is applied in order. ``privileged`` adds the true state
+    (for the expert's demonstrations); ``render`` makes the base env render highway-env's top
+    view (for videos)."""
     stitcher = (
         StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
         if stitcher_checkpoint is not None
@@ -300,10 +302,14 @@ def save_downstream(path, downstream: Downstream, meta: dict) -> Path:
     )
 
 
-def load_downstream(path, action_spec, **kwargs) -> tuple[Downstream, dict]:
+def load_downstream(path, action_spec=None, **kwargs) -> tuple[Downstream, dict]:
+    """A saved downstream and its description; ``action_spec`` defaults to the spec of the
+    action interface it was trained on (for use without an env)."""
     state, meta = load_checkpoint(path, kind=KIND)
     cfg = dict(meta["config"])
     cfg["latent_shape"] = tuple(cfg["latent_shape"])
+    if action_spec is None:
+        action_spec = action_spec_for(cfg["action"])
     downstream = Downstream(DownstreamConfig(**cfg), action_spec, **kwargs)
     downstream.load_state_dict({k: v.to(downstream.device) for k, v in state.items()})
     return downstream, meta
@@ -330,13 +336,55 @@ def evaluate_downstream(
 
 
 @torch.no_grad()
+def context_rows(
+    actions: torch.Tensor, episode_starts: Sequence[int], context: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """How ``CatFrames`` builds the contexts of a recorded sequence: ``(index, last)``, where
+    ``index[t]`` (T, ``context``) are the rows whose steps make up step t's context (the
+    episode's first row repeated at its start) and ``last[t]`` the action taken before step t
+    (zeros at an episode start). ``actions`` (T, action) are the actions taken."""
+    t = actions.shape[0]
+    last = torch.zeros(t, actions.shape[-1])
+    starts = set(int(s) for s in episode_starts)
+    first = torch.zeros(t, dtype=torch.long)
+    for i in range(t):
+        if i in starts or i == 0:
+            first[i] = i
+        else:
+            first[i] = first[i - 1]
+            last[i] = actions[i - 1].float()
+    offsets = torch.arange(-context + 1, 1)
+    index = torch.maximum(torch.arange(t)[:, None] + offsets, first[:, None])
+    return index, last
+
+
+def policy_heads(downstream: Downstream, z_context: torch.Tensor, last: torch.Tensor) -> TensorDict:
+    """The policy's distribution parameters (``logits``, or ``loc`` and ``scale``) and the world
+    model's summary ``wm_state`` on contexts of latents ``z_context`` (B, context, *latent)
+    and last actions ``last`` (B, context, action); differentiable in the latents."""
+    b, c = z_context.shape[:2]
+    td = TensorDict(
+        {"context": torch.cat([z_context.reshape(b, c, -1), last], -1), "z": z_context[:, -1]},
+        [b],
+    )
+    return downstream.acting_policy.get_dist_params(td.to(downstream.device))
+
+
 def policy_outputs(
     downstream: Downstream, z: torch.Tensor, actions: torch.Tensor, episode_starts: list[int]
 ) -> torch.Tensor:
     """Action probabilities (discrete) or mean actions (continuous) of the policy on a recorded
     sequence: ``z`` (T, *latent), ``actions`` (T, action) taken, ``episode_starts`` the first
-    row of each episode. Contexts are rebuilt as ``CatFrames`` builds them (first step
-    repeated at an episode start; the last action is zeros there)."""
+    row of each episode (contexts as :func:`context_rows` rebuilds them)."""
+    check_recorded_actions(downstream, actions)
+    index, last = context_rows(actions, episode_starts, downstream.config.context)
+    out = policy_heads(downstream, z[index], last[index])
+    if downstream.config.action == "discrete":
+        return out["logits"].softmax(-1).cpu()
+    return torch.tanh(out["loc"]).cpu()
+
+
+def check_recorded_actions(downstream: Downstream, actions: torch.Tensor) -> None:
     cfg = downstream.config
     if actions.shape[-1] != cfg.action_size:
         raise ValueError(
@@ -344,23 +392,6 @@ def policy_outputs(
             f"{cfg.action} stack takes {cfg.action_size}: use a dataset collected "
             f"with action={cfg.action}"
         )
-    t = z.shape[0]
-    last = torch.zeros(t, cfg.action_size)
-    starts = set(episode_starts)
-    for i in range(1, t):
-        if i not in starts:
-            last[i] = actions[i - 1].float()
-    steps = torch.cat([z.reshape(t, -1), last], -1)
-    first = torch.zeros(t, dtype=torch.long)
-    for i in range(t):
-        first[i] = i if i in starts else first[i - 1]
-    offsets = torch.arange(-cfg.context + 1, 1)
-    index = torch.maximum(torch.arange(t)[:, None] + offsets, first[:, None])
-    td = TensorDict({"context": steps[index], "z": z}, [t]).to(downstream.device)
-    out = downstream.acting_policy.get_dist_params(td)  # distribution parameters only
-    if cfg.action == "discrete":
-        return out["logits"].softmax(-1).cpu()
-    return torch.tanh(out["loc"]).cpu()
 
 
 def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) -> dict:
@@ -380,7 +411,7 @@ def pipeline_discrepancy(
     native_side: str,
     tested_encoder: str | Path,
     tested_side: str,
-    stitcher: str | Path | None,
+    stitcher: str | Path | Sequence[str | Path] | None,
     native: Downstream,
     tested: Downstream,
 ) -> dict:
@@ -403,7 +434,7 @@ def pipeline_discrepancy(
         model, _ = load_perception(checkpoint)
         data = side_data(dataset, side, "test", model.config.sensor_keys)
         latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
-    if stitcher is not None:
+    if stitcher is not None:  # a checkpoint, or a chain of them
         with torch.no_grad():
             latents["tested"] = load_stitcher(stitcher)[0](latents["tested"])
     actions = rows["action"].float()

@@ -25,12 +25,13 @@ from torchrl_stitch.analysis import (
     tsne_figure,
     tsne_pair,
 )
-from torchrl_stitch.data import load_manifest
+from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.figures import bev_comparison, detection_comparison
 from torchrl_stitch.models import decode_detections
 from torchrl_stitch.models.perception import load_perception
-from torchrl_stitch.registry import MODELS, CaseSpec
+from torchrl_stitch.registry import CaseSpec
 from torchrl_stitch.reporting import write_json
+from torchrl_stitch.stitching import functional as F
 from torchrl_stitch.stitching import make_stitcher, save_stitcher
 from torchrl_stitch.training.perception import (
     encode,
@@ -40,6 +41,74 @@ from torchrl_stitch.training.perception import (
     side_data,
     task_loss,
 )
+from torchrl_stitch.training.sac import (
+    Downstream,
+    check_recorded_actions,
+    context_rows,
+    load_downstream,
+    policy_heads,
+)
+from torchrl_stitch.updates import Update, case_update
+
+
+class PolicyObjective:
+    """What a policy-aware stitcher minimises, through a frozen downstream.
+
+    On each recorded step ``t``, with contexts rebuilt from the recorded actions
+    (:func:`~torchrl_stitch.training.sac.context_rows`):
+    ``KL(pi(.|C_native(t)) || pi(.|C_stitched(t))) + summary_weight * ||h(C_stitched(t)) -
+    h(C_native(t))||^2``, where ``C_native`` holds the native encoder's latents, ``C_stitched``
+    the stitched ones and ``h`` is the world model's summary (``wm_state``). The KL is the
+    categorical one for discrete actions and the pre-tanh Gaussian's for continuous ones. The
+    downstream is frozen from here on: its parameters stop requiring gradients.
+    """
+
+    def __init__(
+        self,
+        downstream: Downstream,
+        z_native: torch.Tensor,
+        actions: torch.Tensor,
+        episode_starts: list[int],
+        summary_weight: float = 1.0,
+    ):
+        check_recorded_actions(downstream, actions)
+        if summary_weight < 0:
+            raise ValueError(f"summary_weight must be >= 0, got {summary_weight}")
+        self.downstream, self.device = downstream, downstream.device
+        self.summary_weight = float(summary_weight)
+        self.contexts, last = context_rows(actions, episode_starts, downstream.config.context)
+        self.last = last.to(self.device)
+        for module in (downstream.world_model, downstream.acting_policy, downstream.sac_loss):
+            module.requires_grad_(False)
+        with torch.no_grad():
+            rows = torch.arange(z_native.shape[0])
+            self.native = self.heads(z_native[self.contexts].to(self.device), rows)
+
+    def heads(self, z_context: torch.Tensor, rows: torch.Tensor):
+        """The policy's parameters and the summary on contexts of the recorded ``rows``."""
+        return policy_heads(self.downstream, z_context, self.last[self.contexts[rows]])
+
+    def terms(self, mapped: torch.Tensor, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-row action divergence and summary MSE of stitched contexts ``mapped``."""
+        out, native = self.heads(mapped, rows), self.native[rows.to(self.device)]
+        if self.downstream.config.action == "discrete":
+            divergence = F.categorical_kl(native["logits"], out["logits"])
+        else:
+            divergence = F.gaussian_kl(native["loc"], native["scale"], out["loc"], out["scale"])
+        summary = (out["wm_state"] - native["wm_state"]).pow(2).mean(-1)
+        return {"divergence": divergence, "summary_mse": summary}
+
+    def __call__(self, mapped: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        terms = self.terms(mapped, rows)
+        return (terms["divergence"] + self.summary_weight * terms["summary_mse"]).mean()
+
+    @torch.no_grad()
+    def evaluate(self, stitcher, z_src: torch.Tensor) -> dict[str, float]:
+        """The objective's terms over every recorded step for a fitted ``stitcher``."""
+        rows = torch.arange(z_src.shape[0])
+        mapped = stitcher(z_src[self.contexts]).to(self.device)
+        return {k: float(v.mean()) for k, v in self.terms(mapped, rows).items()}
+
 
 CLOSED_FORM_PAIRS = 2048
 """Pairs the paper fits its linear stitcher on."""
@@ -94,8 +163,34 @@ def pairs_cost(dataset_path: str | Path, pairs: int) -> dict:
     }
 
 
+def episode_pick(
+    lengths: list[int], n_pairs: int | None, seed: int
+) -> tuple[torch.Tensor, list[int]]:
+    """Rows of whole episodes, in order, for stitchers fitted on sequences: episodes in the
+    order ``seed`` shuffles them until ``n_pairs`` rows (``None``: all), the last one cut
+    short (a context only looks back). Returns the rows and where each picked episode starts
+    among them."""
+    offsets = torch.tensor([0, *lengths]).cumsum(0)
+    order = torch.randperm(len(lengths), generator=torch.Generator().manual_seed(seed))
+    rows, starts, total = [], [], 0
+    wanted = sum(lengths) if n_pairs is None else min(n_pairs, sum(lengths))
+    for e in order.tolist():
+        if total >= wanted:
+            break
+        take = min(lengths[e], wanted - total)
+        starts.append(total)
+        rows.append(torch.arange(offsets[e], offsets[e] + take))
+        total += take
+    return torch.cat(rows), starts
+
+
+def split_episodes(dataset_path: str | Path, split: str) -> list[int]:
+    """The lengths of ``split``'s episodes, in the order their rows are stored."""
+    return [e["length"] for e in load_manifest(dataset_path)["episodes"] if e["split"] == split]
+
+
 def stitch_case(
-    case: CaseSpec,
+    case: CaseSpec | Update,
     kind: str,
     options: dict,
     source_checkpoint: str | Path,
@@ -106,20 +201,28 @@ def stitch_case(
     seed: int = 0,
     downstream_parameters: int | None = None,
     device: str | torch.device = "cpu",
+    downstream_checkpoint: str | Path | None = None,
+    figures: bool = True,
 ) -> dict:
-    """Fit a ``kind`` stitcher for ``case`` on ``n_pairs`` training pairs (``None``: all);
-    write ``stitcher.*``, ``metrics.json`` and ``comparison.png`` to ``run_dir``; return the
-    metrics."""
+    """Fit a ``kind`` stitcher for ``case`` (a registry case or any :class:`Update`) on
+    ``n_pairs`` training pairs (``None``: all); write ``stitcher.*``, ``metrics.json`` and,
+    with ``figures``, ``comparison.png``, ``cka.png`` and ``tsne.png`` to ``run_dir``; return
+    the metrics. A stitcher fitted through the policy (``policy``, ``policy_conv``) reads the
+    frozen downstream at ``downstream_checkpoint`` and the pairs' recorded actions."""
     if n_pairs is not None and n_pairs <= 0:
         raise ValueError(f"n_pairs must be positive, got {n_pairs}")
+    if isinstance(case, CaseSpec):
+        case = case_update(case.name)
     run_dir = Path(run_dir)
     source, src_meta = load_perception(source_checkpoint)
     target, tgt_meta = load_perception(target_checkpoint)
     source.to(device)  # encoding on the device; the closed forms fit in float64 on the CPU
     target.to(device)
-    for meta, name in ((src_meta, case.source), (tgt_meta, case.target)):
-        if meta["name"] != name:
-            raise ValueError(f"{case.name} needs {name}, but the checkpoint holds {meta['name']}")
+    for meta, ref in ((src_meta, case.source_ref), (tgt_meta, case.target_ref)):
+        if ref.model is not None and meta["name"] != ref.model:
+            raise ValueError(
+                f"{case.name} needs {ref.model}, but the checkpoint holds {meta['name']}"
+            )
     src_keys, tgt_keys = source.config.sensor_keys, target.config.sensor_keys
     splits, encode_s = {}, {}
     for split in ("train", "test"):
@@ -134,17 +237,44 @@ def stitch_case(
         encode_s[split] = time.perf_counter() - tic
     train, test = splits["train"], splits["test"]
     available = train["z_src"].shape[0]
-    pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
-    pick = pick[:n_pairs] if n_pairs is not None else pick
+    stitcher = make_stitcher(
+        kind, source.config.latent_shape, target.config.latent_shape, **options
+    )
+    if stitcher.through_policy:  # fitted on sequences: whole episodes
+        pick, starts = episode_pick(split_episodes(dataset_path, "train"), n_pairs, seed)
+    else:
+        pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
+        pick = pick[:n_pairs] if n_pairs is not None else pick
     z_src, z_tgt, labels = train["z_src"][pick], train["z_tgt"][pick], train["labels"][pick]
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
     decoder_metric = "miou" if supervision == "bev" else "map50"
     same_shape = source.config.latent_shape == target.config.latent_shape
-    stitcher = make_stitcher(
-        kind, source.config.latent_shape, target.config.latent_shape, **options
-    )
-    fit_kwargs, weights = {}, None
+    fit_kwargs, weights, objectives = {}, None, {}
+    if stitcher.through_policy:
+        if downstream_checkpoint is None:
+            raise ValueError(
+                f"{kind} is fitted through the frozen downstream: give the native stack of "
+                f"{case.target} (downstream_checkpoint)"
+            )
+        downstream, _ = load_downstream(downstream_checkpoint, device=device)
+        actions = load_dataset(dataset_path, "train")["action"].float()
+        test_actions = load_dataset(dataset_path, "test")["action"].float()
+        test_lengths = split_episodes(dataset_path, "test")
+        test_starts = torch.tensor([0, *test_lengths[:-1]]).cumsum(0).tolist()
+        objectives = {
+            "train": (
+                PolicyObjective(downstream, z_tgt, actions[pick], starts, stitcher.summary_weight),
+                z_src,
+            ),
+            "test": (
+                PolicyObjective(
+                    downstream, test["z_tgt"], test_actions, test_starts, stitcher.summary_weight
+                ),
+                test["z_src"],
+            ),
+        }
+        fit_kwargs["objective"] = objectives["train"][0]
     if stitcher.through_decoder:  # the decoder's loss as it was trained: its class weights
         weights = tgt_meta.get("class_weights")
         fit_kwargs = {
@@ -175,11 +305,20 @@ def stitch_case(
                 curve_s += time.perf_counter() - tic
 
         fit_kwargs["on_step"] = observe
+    policy_objective = {}
+    if objectives:  # the objective at the closed-form start the fit refines
+        start_map = stitcher.closed_form_start(z_src, z_tgt)
+        policy_objective = {
+            split: {"start": objective.evaluate(start_map, z)}
+            for split, (objective, z) in objectives.items()
+        }
     start = time.perf_counter()
     with HostMemoryPeak() as fit_memory:
         stitcher.fit(z_src, z_tgt, **fit_kwargs)
     fit_time = time.perf_counter() - start - curve_s  # the curve's evaluations are not the fit
     stitcher.eval()
+    for split, (objective, z) in objectives.items():
+        policy_objective[split]["end"] = objective.evaluate(stitcher, z)
 
     with torch.no_grad():
         stitched = stitcher(test["z_src"])
@@ -195,6 +334,12 @@ def stitch_case(
     }
     alignment = {
         "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
+        # the held-out residual against the target latents' own spread (1: no better than
+        # their mean)
+        "relative_residual": float(
+            (stitched - test["z_tgt"]).pow(2).sum()
+            / (test["z_tgt"] - test["z_tgt"].mean(0)).pow(2).sum()
+        ),
         "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean()) if same_shape else None,
         "cka_stitched": linear_cka(stitched, test["z_tgt"]),
         "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
@@ -235,6 +380,9 @@ def stitch_case(
         # trained stitchers: the test metric at steps 0, 1, 2, 4, ... and after the last step
         "fit_curve": curve,
         "fit_steps": fit_steps,
+        # policy stitchers: action divergence and summary MSE to the native pipeline, at the
+        # closed-form start and fitted, on the fitted pairs and the held-out test states
+        "policy_objective": policy_objective or None,
     }
     save_stitcher(
         run_dir / "stitcher",
@@ -244,12 +392,14 @@ def stitch_case(
         target_checkpoint=str(target_checkpoint),
         dataset={"path": str(dataset_path), "manifest_hash": manifest_hash(dataset_path)},
         n_pairs=int(len(pick)),
+        downstream=None if downstream_checkpoint is None else str(downstream_checkpoint),
     )
-    metrics["layerwise_cka"] = representation_figures(
-        run_dir, case, source, target, dataset_path, seed
-    )
+    if figures:
+        metrics["layerwise_cka"] = representation_figures(
+            run_dir, case, source, target, dataset_path, seed
+        )
+        comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     write_json(run_dir / "metrics.json", metrics)
-    comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     return metrics
 
 
@@ -258,7 +408,7 @@ ENCODER_LAYERS = ("camera_to_bev", "lidar_net", "fuse.0", "fuse.1", "fuse.2", "h
 
 
 def representation_figures(
-    run_dir: Path, case: CaseSpec, source, target, dataset_path, seed: int, n: int = 256
+    run_dir: Path, case: Update, source, target, dataset_path, seed: int, n: int = 256
 ) -> dict:
     """The paper's CKA heat-map (layer by layer, source against target encoder on the same
     test states) and t-SNE of both latents with shared clusters: ``cka.png``, ``tsne.png``."""
@@ -296,7 +446,7 @@ def representation_figures(
 
 
 def comparison_figure(
-    path, case: CaseSpec, kind: str, source, target, test: dict, stitched: torch.Tensor, n: int = 4
+    path, case: Update, kind: str, source, target, test: dict, stitched: torch.Tensor, n: int = 4
 ) -> Path:
     """The paper's visual comparison: ground truth / source native / target native / direct /
     stitched, on ``n`` test frames."""
@@ -310,7 +460,7 @@ def comparison_figure(
     if same_shape:
         latents["direct"] = (target.decoder, test["z_src"][idx])
     latents[kind] = (target.decoder, stitched[idx])
-    title = f"{case.name}: {MODELS[case.source].name} -> {MODELS[case.target].name}"
+    title = f"{case.name}: {case.source} -> {case.target}"
     with torch.no_grad():
         outputs = {name: decoder.eval()(z) for name, (decoder, z) in latents.items()}
     extent = target.config.bev_extent_m

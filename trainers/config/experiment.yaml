@@ -2,6 +2,7 @@
 defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
+  - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
   - _self_
 
 cases: [case1, case5]  # the perception updates driven in closed loop (case1 ... case7)
@@ -9,8 +10,9 @@ alignment_cases: null  # cases whose alignment row (Table 3) is also measured, w
                        # (null: the driven cases; e.g. [case1,case2,case3,case4,case5,case6,case7])
 stitchers: [linear, conv]  # the paper's stitchers: fitted, aligned and driven for every case
                      # (n/a where one does not apply: linear on case7's detection maps)
-extra_stitchers: [conv_ls, spatial_linear]  # beyond the paper, measured the same way
-                     # (conv_ls: conv warm-started by least squares; procrustes, ...)
+extra_stitchers: [conv_ls, spatial_linear, policy, policy_conv]  # beyond the paper, measured
+                     # the same way (conv_ls: conv warm-started by least squares; policy*:
+                     # fitted through the frozen downstream; procrustes, ...)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
