@@ -1,0 +1,38 @@
+"""The stitchability verdict's statistics, against hand computations."""
+
+import pytest
+
+from torchrl_stitch.diagnosis import calibrate, predict, ranks, spearman, verdict
+
+
+def test_ranks_average_ties():
+    assert ranks([10, 30, 20, 20]).tolist() == [1.0, 4.0, 2.5, 2.5]
+
+
+def test_spearman_against_a_hand_computation():
+    # x ranks 1..5, y ranks 2, 1, 4, 3, 5: d^2 = 1 + 1 + 1 + 1 + 0 = 4, rho = 1 - 6*4/(5*24)
+    assert spearman([1, 2, 3, 4, 5], [20, 10, 40, 30, 50]) == pytest.approx(0.8)
+    assert spearman([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+    # with ties: ranks x 1.5 1.5 3 4, y 1 2 3 4 -> Pearson of the ranks
+    rx, ry = [1.5, 1.5, 3, 4], [1, 2, 3, 4]
+    mx, my = sum(rx) / 4, sum(ry) / 4
+    cov = sum((a - mx) * (b - my) for a, b in zip(rx, ry, strict=True))
+    var = (sum((a - mx) ** 2 for a in rx) * sum((b - my) ** 2 for b in ry)) ** 0.5
+    assert spearman([5, 5, 6, 7], [1, 2, 3, 4]) == pytest.approx(cov / var)
+    with pytest.raises(ValueError, match="at least 3 pairs"):
+        spearman([1, 2], [1, 2])
+    with pytest.raises(ValueError, match="constant"):
+        spearman([1, 1, 1], [1, 2, 3])
+
+
+def test_calibration_picks_the_signal_that_ranks_best_and_predicts_on_its_line():
+    rows = [
+        {"ds_kept": k, "d_A": 1 - k, "cka": c, "miou": None}
+        for k, c in ((0.2, 0.5), (0.5, 0.9), (0.8, 0.7), (1.0, 0.8))
+    ]
+    result = calibrate(rows)
+    assert result["best"] == "d_A" and result["correlations"]["d_A"]["spearman"] == -1.0
+    assert "miou" not in result["correlations"]  # no row has it
+    assert result["line"]["slope"] == pytest.approx(-1.0)
+    assert predict(result, {"d_A": 0.25}) == pytest.approx(0.75)
+    assert "is enough" in verdict(0.95) and "recommended" in verdict(0.5)

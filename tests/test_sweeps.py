@@ -1,0 +1,66 @@
+"""The pairs sweep and the chained updates: their stages, names and folders (nothing run)."""
+
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from torchrl_stitch.layout import register_resolvers
+from torchrl_stitch.stages import order
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "trainers"))
+import chain as chain_script  # noqa: E402  (trainers/chain.py)
+import pairs as pairs_script  # noqa: E402  (trainers/pairs.py)
+
+import prerequisites  # noqa: E402  (trainers/prerequisites.py)
+
+
+def config(name, *overrides):
+    register_resolvers()
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        return compose(name, overrides=list(overrides))
+
+
+def test_the_pairs_sweep_fits_and_drives_every_point_in_its_own_folder(tmp_path):
+    cfg = config("pairs", f"root={tmp_path}", "cases=[case5]", "pairs=[64,null]")
+    stages = pairs_script.make_stages(cfg)
+    fits = [s for (p, what), s in stages.items() if what == "stitch"]
+    assert [s.config.get("n_pairs") for s in fits] == [64, None, 64, None, None, None, None]
+    assert len({s.output for s in stages.values()}) == len(stages)  # no two share a folder
+    assert all(Path(cfg.out_dir) in s.output.parents for s in fits)
+    lam = [s for (p, what), s in stages.items() if what == "stitch" and p.align_weight == 0.0]
+    assert lam[0].config["conv.align_weight"] == 0.0 and lam[0].config["stitcher"] == "conv"
+    drive = stages[pairs_script.Point("case5", "linear", 64), "eval"]
+    assert drive.paths["stitcher_checkpoint"] == str(
+        stages[pairs_script.Point("case5", "linear", 64), "stitch"].output / "stitcher"
+    )
+    assert "native/m1" in drive.needs and "pairs/case5/linear/m64" in drive.needs
+    order(prerequisites.with_prerequisites(cfg, stages.values()))  # a graph that sorts
+
+
+def test_smallest_m_keeping_95_percent():
+    rows = [
+        {"pairs": 64, "all_pairs": False, "miou": 0.5},
+        {"pairs": 128, "all_pairs": False, "miou": 0.68},
+        {"pairs": 600, "all_pairs": True, "miou": 0.7},
+    ]
+    assert pairs_script.smallest_keeping(rows, "miou") == 128  # 0.68 >= 0.95 * 0.7
+
+
+def test_the_chain_composes_its_links_newest_first(tmp_path):
+    cfg = config("chain", f"root={tmp_path}", "chain=[m4,m3,m2,m1]")
+    stages, plans = chain_script.make_stages(cfg)
+    links = [stages["link", i].output / "stitcher" for i in range(3)]  # m4->m3, m3->m2, m2->m1
+    assert plans[1]["composed"] == links[2:] == plans[1]["direct"]  # one step: the same map
+    assert plans[2]["composed"] == links[1:] and plans[3]["composed"] == links
+    assert stages["direct_fit", 3].name == "chain/case3/linear"  # m4 -> m1 is a case
+    assert stages["composed", 2].paths["stitcher_checkpoint"] == [str(p) for p in links[1:]]
+    unique = {s.name: s for s in stages.values()}
+    order(prerequisites.with_prerequisites(cfg, unique.values()))
+
+
+def test_a_chain_needs_two_updates():
+    with pytest.raises(ValueError, match="at least three models"):
+        chain_script.check_cfg(config("chain", "chain=[m2,m1]"))

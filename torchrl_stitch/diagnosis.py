@@ -1,0 +1,91 @@
+"""Will a stitcher be enough? Offline signals of a fitted stitcher, and how well each ranks the
+driving score it keeps.
+
+Each signal is measured on paired test states, with no rollout: ``cka`` (linear CKA between the
+stitched and the target latents), ``relative_residual`` (the held-out residual against the
+target latents' spread), ``d_A`` (the action discrepancy to the native pipeline) and ``miou``
+(the frozen target decoder on the stitched latents). Calibrated on the closed-loop rows the
+project has driven (DS kept = stitched DS / native DS, same seed and routes), the signal with
+the strongest rank correlation predicts, by a least-squares line, the DS a new stitcher keeps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+SIGNALS = {"cka": +1, "relative_residual": -1, "d_A": -1, "miou": +1}
+"""Each offline signal and the sign of its expected relation to DS kept (+1: higher is
+better)."""
+
+
+def ranks(values: Sequence[float]) -> np.ndarray:
+    """Ranks 1..n, ties sharing the mean of the ranks they span."""
+    x = np.asarray(values, dtype=float)
+    order = np.argsort(x, kind="mergesort")
+    out = np.empty(len(x))
+    i = 0
+    while i < len(x):
+        j = i
+        while j + 1 < len(x) and x[order[j + 1]] == x[order[i]]:
+            j += 1
+        out[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return out
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    """Spearman's rank correlation: Pearson's correlation of the ranks (ties averaged)."""
+    if len(x) != len(y):
+        raise ValueError(f"spearman needs paired values, got {len(x)} and {len(y)}")
+    if len(x) < 3:
+        raise ValueError(f"spearman needs at least 3 pairs, got {len(x)}")
+    rx, ry = ranks(x), ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denominator = np.sqrt((rx**2).sum() * (ry**2).sum())
+    if denominator == 0:
+        raise ValueError("spearman is undefined when one side is constant")
+    return float((rx * ry).sum() / denominator)
+
+
+def calibrate(rows: Sequence[dict]) -> dict:
+    """Per signal, the Spearman correlation with ``ds_kept`` over the rows that have it; the
+    best signal (largest |rho|) and the least-squares line ``ds_kept = a * signal + b`` on it."""
+    correlations = {}
+    for signal in SIGNALS:
+        have = [r for r in rows if r.get(signal) is not None]
+        if len(have) >= 3:
+            correlations[signal] = {
+                "spearman": spearman([r[signal] for r in have], [r["ds_kept"] for r in have]),
+                "rows": len(have),
+            }
+    if not correlations:
+        raise ValueError("calibration needs at least 3 driven rows with an offline signal")
+    best = max(correlations, key=lambda s: abs(correlations[s]["spearman"]))
+    have = [r for r in rows if r.get(best) is not None]
+    slope, intercept = np.polyfit([r[best] for r in have], [r["ds_kept"] for r in have], 1)
+    return {
+        "correlations": correlations,
+        "best": best,
+        "line": {"slope": float(slope), "intercept": float(intercept)},
+        "rows": len(rows),
+    }
+
+
+def predict(calibration: dict, signals: dict) -> float:
+    """The DS kept that ``calibration``'s line predicts from ``signals``, clipped to [0, 1.2]."""
+    line, value = calibration["line"], signals[calibration["best"]]
+    return float(np.clip(line["slope"] * value + line["intercept"], 0.0, 1.2))
+
+
+def verdict(kept: float, stitcher: str = "linear", enough: float = 0.9) -> str:
+    """One line: what ``stitcher`` keeps and what to do about it."""
+    said = f"{stitcher} keeps ≈ {100 * kept:.0f} % of the native DS (predicted)"
+    if kept >= enough:
+        return f"{said}: {stitcher} is enough"
+    return (
+        f"{said}: below "
+        f"{100 * enough:.0f} %, a stitcher fitted through the frozen stack (conv_ls, "
+        "policy_conv) or retraining is recommended"
+    )

@@ -1,0 +1,30 @@
+# python trainers/pairs.py preset=quick
+defaults:
+  - preset: quick
+  - conv: default    # the conv stitchers' options (trainers/config/conv/default.yaml)
+  - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - _self_
+
+cases: [case1, case5]  # the updates swept (each driven in closed loop at every point)
+stitchers: [linear, conv_ls]  # the stitchers fitted at every pair count
+pairs: [64, 128, 256, null]  # training pairs m of each fit (null: every training pair)
+align_weights: [0.0, 1.0, 10.0]  # lambda of the conv stitcher (plain start) on every pair;
+                     # 0: the decoder's task loss alone, which needs the new sensor's labels only
+ridge: 10.0          # ridge of linear / spatial_linear at every m (m = 64 < 513 unknowns needs it)
+seed: 0              # env seed of the native stack, and the pairs every fit samples
+drive: true          # drive every point in closed loop (DS, d_A); false: the decoder's mIoU only
+root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
+out_dir: ${root}/pairs/${preset.name}  # pairs.md, pairs.png, results.json, points and logs
+device: cpu          # where every stage's networks run: cpu | cuda | cuda:N (not hashed)
+collector:
+  backend: process   # the collector of the native stack's training run, if it is built here
+  workers: 1
+  sync: false
+logger:
+  backend: csv       # csv | wandb (offline unless you are logged in) | none
+  project: torchrl-stitch
+
+hydra:
+  run:
+    dir: ${out_dir}/hydra
+  output_subdir: null
