@@ -27,12 +27,21 @@ def test_spearman_against_a_hand_computation():
 
 def test_calibration_picks_the_signal_that_ranks_best_and_predicts_on_its_line():
     rows = [
-        {"ds_kept": k, "d_A": 1 - k, "cka": c, "miou": None}
-        for k, c in ((0.2, 0.5), (0.5, 0.9), (0.8, 0.7), (1.0, 0.8))
+        {"ds_kept": k, "d_A": 1 - k, "cka": c, "miou": None, "stitcher": s}
+        for k, c, s in (
+            (0.2, 0.5, "conv"),
+            (0.5, 0.9, "linear"),
+            (0.8, 0.7, "policy"),
+            (1.0, 0.8, "policy"),
+        )
     ]
     result = calibrate(rows)
     assert result["best"] == "d_A" and result["correlations"]["d_A"]["spearman"] == -1.0
     assert "miou" not in result["correlations"]  # no row has it
     assert result["line"]["slope"] == pytest.approx(-1.0)
     assert predict(result, {"d_A": 0.25}) == pytest.approx(0.75)
-    assert "is enough" in verdict(0.95) and "recommended" in verdict(0.5)
+    assert result["by_stitcher"]["policy"] == {"ds_kept": 0.9, "rows": 2}
+    assert "is enough" in verdict(0.95, result["by_stitcher"])
+    assert "policy recommended (it kept 90 %" in verdict(0.5, result["by_stitcher"])
+    worse = {"linear": {"ds_kept": 0.8, "rows": 3}, "conv": {"ds_kept": 0.4, "rows": 3}}
+    assert "consider retraining" in verdict(0.5, worse)

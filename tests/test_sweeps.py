@@ -47,6 +47,9 @@ def test_smallest_m_keeping_95_percent():
         {"pairs": 600, "all_pairs": True, "miou": 0.7},
     ]
     assert pairs_script.smallest_keeping(rows, "miou") == 128  # 0.68 >= 0.95 * 0.7
+    for r, d in zip(rows, (0.2, 0.104, 0.1), strict=True):
+        r["d_A"] = d
+    assert pairs_script.smallest_keeping(rows, "d_A") == 128  # 0.104 <= 0.1 / 0.95
 
 
 def test_the_chain_composes_its_links_newest_first(tmp_path):

@@ -65,11 +65,20 @@ def calibrate(rows: Sequence[dict]) -> dict:
     best = max(correlations, key=lambda s: abs(correlations[s]["spearman"]))
     have = [r for r in rows if r.get(best) is not None]
     slope, intercept = np.polyfit([r[best] for r in have], [r["ds_kept"] for r in have], 1)
+    kinds = sorted({r["stitcher"] for r in rows if "stitcher" in r})
+    by_stitcher = {
+        k: {
+            "ds_kept": float(np.mean([r["ds_kept"] for r in rows if r.get("stitcher") == k])),
+            "rows": sum(r.get("stitcher") == k for r in rows),
+        }
+        for k in kinds
+    }
     return {
         "correlations": correlations,
         "best": best,
         "line": {"slope": float(slope), "intercept": float(intercept)},
         "rows": len(rows),
+        "by_stitcher": by_stitcher,
     }
 
 
@@ -79,13 +88,25 @@ def predict(calibration: dict, signals: dict) -> float:
     return float(np.clip(line["slope"] * value + line["intercept"], 0.0, 1.2))
 
 
-def verdict(kept: float, stitcher: str = "linear", enough: float = 0.9) -> str:
-    """One line: what ``stitcher`` keeps and what to do about it."""
+def verdict(
+    kept: float, by_stitcher: dict | None = None, stitcher: str = "linear", enough: float = 0.9
+) -> str:
+    """One line: what ``stitcher`` keeps and, below ``enough``, the stitcher that kept the most
+    DS over the calibration's rows (``by_stitcher``: kind -> mean DS kept)."""
     said = f"{stitcher} keeps ≈ {100 * kept:.0f} % of the native DS (predicted)"
     if kept >= enough:
         return f"{said}: {stitcher} is enough"
+    others = {k: v for k, v in (by_stitcher or {}).items() if k != stitcher}
+    if not others:
+        return f"{said}: below {100 * enough:.0f} %; try a stitcher trained through the stack"
+    best = max(others, key=lambda k: others[k]["ds_kept"])
+    mean = others[best]["ds_kept"]
+    if mean <= (by_stitcher or {}).get(stitcher, {}).get("ds_kept", 0.0):
+        return (
+            f"{said}: below {100 * enough:.0f} %, and no other stitcher kept more over the "
+            f"calibration's rows: consider retraining"
+        )
     return (
-        f"{said}: below "
-        f"{100 * enough:.0f} %, a stitcher fitted through the frozen stack (conv_ls, "
-        "policy_conv) or retraining is recommended"
+        f"{said}: below {100 * enough:.0f} %; {best} recommended (it kept "
+        f"{100 * mean:.0f} % on average over the calibration's {others[best]['rows']} rows)"
     )

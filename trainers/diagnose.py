@@ -91,12 +91,19 @@ def write_calibration(cfg: DictConfig) -> None:
         ["signal", "Spearman rho with DS kept", "rows"],
         [[s, f"{v['spearman']:+.2f}", str(v["rows"])] for s, v in result["correlations"].items()],
     )
+    kinds = markdown_table(
+        ["stitcher", "mean DS kept", "rows"],
+        [
+            [k, f"{100 * v['ds_kept']:.0f} %", str(v["rows"])]
+            for k, v in result["by_stitcher"].items()
+        ],
+    )
     line = result["line"]
     text = (
         f"Offline signals against the DS a stitcher kept, over {len(rows)} driven case x "
         f"stitcher rows under `{cfg.root}` (DS kept = stitched DS / native DS on the same "
         f"seed and routes).\n\n{table}\n\nBest: `{result['best']}`; DS kept ≈ "
-        f"{line['slope']:.3f} x {result['best']} + {line['intercept']:.3f}.\n\n"
+        f"{line['slope']:.3f} x {result['best']} + {line['intercept']:.3f}.\n\n{kinds}\n\n"
         "Made by `python trainers/diagnose.py calibrate=true`.\n"
     )
     path.with_suffix(".md").write_text(text)
@@ -179,7 +186,8 @@ def main(cfg: DictConfig) -> None:
     print(
         f"\n{update.name}: {update.source} -> {update.target}, linear stitcher (ridge "
         f"{cfg.ridge}) on the paired test states\n\n{table}\n\n"
-        f"{verdict(kept)} [from {calibration['best']}, rho {rho:+.2f} over "
+        f"{verdict(kept, calibration.get('by_stitcher'))} [from {calibration['best']}, "
+        f"rho {rho:+.2f} over "
         f"{calibration['rows']} driven rows]"
     )
     write_json(

@@ -125,10 +125,14 @@ def point_rows(cfg: DictConfig, stages: dict) -> list[dict]:
 
 
 def smallest_keeping(rows: list[dict], metric: str, share: float = 0.95) -> int | None:
-    """The smallest pair count whose ``metric`` is at least ``share`` of the all-pairs one
-    (``rows`` of one case and stitcher)."""
+    """The smallest pair count whose ``metric`` keeps ``share`` of the all-pairs one (``rows``
+    of one case and stitcher): at least ``share`` times it, or for ``d_A`` (lower is better)
+    at most ``1 / share`` times it."""
     full = next(r[metric] for r in rows if r["all_pairs"])
-    kept = [r["pairs"] for r in rows if r[metric] >= share * full]
+    if metric == "d_A":
+        kept = [r["pairs"] for r in rows if r[metric] <= full / share]
+    else:
+        kept = [r["pairs"] for r in rows if r[metric] >= share * full]
     return min(kept) if kept else None
 
 
@@ -147,7 +151,7 @@ def tables(cfg: DictConfig, rows: list[dict]) -> tuple[str, dict]:
         for kind in cfg.stitchers:
             group = [r for r in sweep if (r["case"], r["stitcher"]) == (case, kind)]
             smallest[f"{case}/{kind}"] = {
-                k: smallest_keeping(group, k) for k in ("miou", *(["ds"] if drive else []))
+                k: smallest_keeping(group, k) for k in ("miou", *(["d_A", "ds"] if drive else []))
             }
     lam = [r for r in rows if r["align_weight"] is not None]
     lam_table = markdown_table(
@@ -159,8 +163,15 @@ def tables(cfg: DictConfig, rows: list[dict]) -> tuple[str, dict]:
         ],
     )
     keep = markdown_table(
-        ["case / stitcher", "smallest m, 95 % of all-pair mIoU", *(["... of DS"] if drive else [])],
-        [[k, str(v["miou"]), *([str(v["ds"])] if drive else [])] for k, v in smallest.items()],
+        [
+            "case / stitcher",
+            "smallest m keeping 95 % of the all-pair mIoU",
+            *(["... d_A (at most all-pair / 0.95)", "... DS"] if drive else []),
+        ],
+        [
+            [k, str(v["miou"]), *([str(v["d_A"]), str(v["ds"])] if drive else [])]
+            for k, v in smallest.items()
+        ],
     )
     text = (
         f"## Against the number of pairs\n\n{markdown_table(headers, body)}\n\n"

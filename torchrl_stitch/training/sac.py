@@ -405,6 +405,7 @@ def action_discrepancy(native: torch.Tensor, tested: torch.Tensor, action: str) 
     return {"l2": float((native - tested).norm(dim=-1).mean())}
 
 
+@torch.no_grad()
 def pipeline_discrepancy(
     dataset: str | Path,
     native_encoder: str | Path,

@@ -7,7 +7,7 @@ defaults:
 
 cases: [case1, case5]  # the updates swept (each driven in closed loop at every point)
 stitchers: [linear, conv_ls]  # the stitchers fitted at every pair count
-pairs: [64, 128, 256, null]  # training pairs m of each fit (null: every training pair)
+pairs: [16, 32, 64, 128, 256, null]  # training pairs m of each fit (null: every pair)
 align_weights: [0.0, 1.0, 10.0]  # lambda of the conv stitcher (plain start) on every pair;
                      # 0: the decoder's task loss alone, which needs the new sensor's labels only
 ridge: 10.0          # ridge of linear / spatial_linear at every m (m = 64 < 513 unknowns needs it)
