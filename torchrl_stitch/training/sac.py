@@ -195,10 +195,15 @@ class Downstream:
                 num_actions=config.action_size,
                 target_entropy_weight=target_entropy_weight,
                 alpha_init=alpha_init,
+                deactivate_vmap=True,  # two small critics: a loop is faster than vmap on CPU
             )
         else:
             self.sac_loss = SACLoss(
-                self.actor, self.qvalue, num_qvalue_nets=2, alpha_init=alpha_init
+                self.actor,
+                self.qvalue,
+                num_qvalue_nets=2,
+                alpha_init=alpha_init,
+                deactivate_vmap=True,
             )
         self.sac_loss.to(self.device)
         self.sac_loss.make_value_estimator(gamma=gamma)
