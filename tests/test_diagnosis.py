@@ -42,6 +42,7 @@ def test_calibration_picks_the_signal_that_ranks_best_and_predicts_on_its_line()
     assert predict(result, {"d_A": 0.25}) == pytest.approx(0.75)
     assert result["by_stitcher"]["policy"] == {"ds_kept": 0.9, "rows": 2}
     assert "is enough" in verdict(0.95, result["by_stitcher"])
-    assert "policy recommended (it kept 90 %" in verdict(0.5, result["by_stitcher"])
-    worse = {"linear": {"ds_kept": 0.8, "rows": 3}, "conv": {"ds_kept": 0.4, "rows": 3}}
-    assert "consider retraining" in verdict(0.5, worse)
+    assert "policy recommended (it kept 90 %" in verdict(0.5, result["by_stitcher"], min_rows=2)
+    assert "no stitcher kept clearly more" in verdict(0.5, result["by_stitcher"])  # 2 rows
+    close = {"linear": {"ds_kept": 0.73, "rows": 9}, "conv_ls": {"ds_kept": 0.74, "rows": 9}}
+    assert "linear is the cheapest repair measured" in verdict(0.5, close)  # within the margin

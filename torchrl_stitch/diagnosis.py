@@ -89,24 +89,35 @@ def predict(calibration: dict, signals: dict) -> float:
 
 
 def verdict(
-    kept: float, by_stitcher: dict | None = None, stitcher: str = "linear", enough: float = 0.9
+    kept: float,
+    by_stitcher: dict | None = None,
+    stitcher: str = "linear",
+    enough: float = 0.9,
+    min_rows: int = 5,
+    margin: float = 0.05,
 ) -> str:
-    """One line: what ``stitcher`` keeps and, below ``enough``, the stitcher that kept the most
-    DS over the calibration's rows (``by_stitcher``: kind -> mean DS kept)."""
+    """One line: what ``stitcher`` keeps and, below ``enough``, the stitcher that kept clearly
+    more DS over the calibration's rows (``by_stitcher``: kind -> mean DS kept and rows; at
+    least ``min_rows`` rows and ``margin`` above ``stitcher``'s own mean)."""
     said = f"{stitcher} keeps ≈ {100 * kept:.0f} % of the native DS (predicted)"
     if kept >= enough:
         return f"{said}: {stitcher} is enough"
-    others = {k: v for k, v in (by_stitcher or {}).items() if k != stitcher}
-    if not others:
-        return f"{said}: below {100 * enough:.0f} %; try a stitcher trained through the stack"
-    best = max(others, key=lambda k: others[k]["ds_kept"])
-    mean = others[best]["ds_kept"]
-    if mean <= (by_stitcher or {}).get(stitcher, {}).get("ds_kept", 0.0):
+    by_stitcher = by_stitcher or {}
+    own = by_stitcher.get(stitcher, {}).get("ds_kept", 0.0)
+    better = {
+        k: v
+        for k, v in by_stitcher.items()
+        if k != stitcher and v["rows"] >= min_rows and v["ds_kept"] >= own + margin
+    }
+    if not better:
         return (
-            f"{said}: below {100 * enough:.0f} %, and no other stitcher kept more over the "
-            f"calibration's rows: consider retraining"
+            f"{said}: below {100 * enough:.0f} %, but no stitcher kept clearly more over the "
+            f"calibration's rows (>= {min_rows} rows, {100 * margin:.0f} points above "
+            f"{stitcher}'s {100 * own:.0f} %): {stitcher} is the cheapest repair measured"
         )
+    best = max(better, key=lambda k: better[k]["ds_kept"])
     return (
         f"{said}: below {100 * enough:.0f} %; {best} recommended (it kept "
-        f"{100 * mean:.0f} % on average over the calibration's {others[best]['rows']} rows)"
+        f"{100 * better[best]['ds_kept']:.0f} % on average over the calibration's "
+        f"{better[best]['rows']} rows, {stitcher} {100 * own:.0f} %)"
     )
