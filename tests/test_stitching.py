@@ -210,3 +210,18 @@ def test_dense_stitchers_do_not_apply_to_detection_maps():
     assert "equal size" in not_applicable("procrustes", (32, 4, 4), (16, 4, 4))
     with pytest.raises(ValueError, match="unknown stitcher 'affine'"):
         not_applicable("affine", bev, bev)
+
+
+def test_the_divergences_match_torch_distributions():
+    from torch.distributions import Categorical, Normal, kl_divergence
+
+    from torchrl_stitch.stitching import functional as F
+
+    g = torch.Generator().manual_seed(0)
+    p, q = torch.randn(6, 5, generator=g), torch.randn(6, 5, generator=g)
+    expected = kl_divergence(Categorical(logits=p), Categorical(logits=q))
+    torch.testing.assert_close(F.categorical_kl(p, q), expected)
+    loc_p, loc_q = torch.randn(6, 2, generator=g), torch.randn(6, 2, generator=g)
+    s_p, s_q = torch.rand(6, 2, generator=g) + 0.1, torch.rand(6, 2, generator=g) + 0.1
+    expected = kl_divergence(Normal(loc_p, s_p), Normal(loc_q, s_q)).sum(-1)
+    torch.testing.assert_close(F.gaussian_kl(loc_p, s_p, loc_q, s_q), expected)

@@ -67,3 +67,38 @@ def test_the_chain_composes_its_links_newest_first(tmp_path):
 def test_a_chain_needs_two_updates():
     with pytest.raises(ValueError, match="at least three models"):
         chain_script.check_cfg(config("chain", "chain=[m2,m1]"))
+
+
+def test_the_pairs_table_has_one_row_per_m():
+    cfg = config("pairs", "cases=[case1]", "stitchers=[linear]", "pairs=[16,64,null]")
+    rows = [
+        {
+            "case": "case1",
+            "stitcher": "linear",
+            "pairs": m,
+            "all_pairs": m == 622,
+            "align_weight": None,
+            "miou": 0.7,
+            "d_A": d,
+            "ds": 50.0,
+        }
+        for m, d in ((16, 0.2), (64, 0.1), (622, 0.099))
+    ] + [
+        {
+            "case": "case1",
+            "stitcher": "conv",
+            "pairs": 622,
+            "all_pairs": True,
+            "align_weight": 0.0,
+            "miou": 0.5,
+            "d_A": 0.5,
+            "ds": 20.0,
+        }
+    ]
+    text, smallest = pairs_script.tables(cfg, rows)
+    sweep = text.split("## conv")[0]
+    assert [
+        line.split(" | ")[2] for line in sweep.splitlines() if line.startswith("| case1 | linear")
+    ] == ["16", "64", "622"]
+    assert smallest == {"case1/linear": {"miou": 16, "d_A": 64, "ds": 16}}
+    assert "| case1 | 0 | 0.500 | 0.500 | 20.0 |" in text  # the lambda table

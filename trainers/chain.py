@@ -1,6 +1,7 @@
 """Chained updates: stitch each step and compose, or stitch once from the newest encoder?
 
-    python trainers/chain.py preset=quick chain=[m4,m3,m2,m1]
+    python trainers/chain.py preset=quick "chain=[m4,m3,m2,m1]"
+    python trainers/chain.py preset=quick "chain=[m6,m2,m1]"
 
 Perception is updated again and again: with ``chain = [m4, m3, m2, m1]`` m2 replaced m1, m3
 replaced m2 and m4 replaced m3, while m1's decoder and downstream stay frozen. For each
@@ -33,6 +34,7 @@ from torchrl_stitch.updates import resolve_update
 import prerequisites  # trainers/prerequisites.py: the one build path
 
 register_resolvers()
+OmegaConf.register_new_resolver("chain_name", lambda models: "-".join(models), replace=True)
 
 
 def check_cfg(cfg: DictConfig) -> None:
@@ -169,7 +171,8 @@ def main(cfg: DictConfig) -> None:
     )
     chain = ",".join(cfg.chain)
     command = (
-        f"python trainers/chain.py preset={cfg.preset.name} chain=[{chain}] stitcher={cfg.stitcher}"
+        f'python trainers/chain.py preset={cfg.preset.name} "chain=[{chain}]" '
+        f"stitcher={cfg.stitcher}"
     )
     header = (
         f"Chained updates {' -> '.join(reversed(list(cfg.chain)))} (newest last), "

@@ -11,7 +11,7 @@ stitcher: linear     # the stitcher of every link and of every direct map
 ridge: 10.0          # ridge of linear / spatial_linear stitchers
 seed: 0              # env seed of the native stack, and the pairs every fit samples
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
-out_dir: ${root}/chain/${preset.name}_${stitcher}  # chain.md, results.json and stage logs
+out_dir: ${root}/chain/${preset.name}_${stitcher}_${chain_name:${chain}}  # chain.md, results.json, logs
 device: cpu          # where every stage's networks run (not hashed)
 collector:
   backend: process   # the collector of the native stack's training run, if it is built here
