@@ -115,6 +115,10 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
         "case1: target decoder metric against the stitchers' optimiser steps" in results["figures"]
     )
     assert list(case["fit_curves"]) == ["conv"] and case["fit_curves"]["conv"]["0"][0]["step"] == 0
+    # each point's map, kept by the stitch stage, read through the native stack: d_A by step
+    curve = case["fit_curves"]["conv"]["0"]
+    assert all(0.0 <= p["d_A"] <= 1.0 for p in curve)
+    assert curve[-1]["d_A"] == pytest.approx(case["driving"]["conv"]["d_A"])  # the fitted map
     # the pipelines on video, one above the other, each its own stage's recording
     video = results["figures"][
         "case1: native / no action / linear / conv on the same route, one above the other"

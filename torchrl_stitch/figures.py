@@ -160,22 +160,25 @@ def fit_curves(
     path: str | Path, curves: Mapping[str, Sequence[Mapping]], metric: str, title: str = ""
 ) -> Path:
     """A trained stitcher's target-decoder metric against optimiser steps (log scale; step 0,
-    the start, drawn at 0.5), one line per stitcher."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.4))
-    for label, curve in curves.items():
-        ax.plot(
-            [max(p["step"], 0.5) for p in curve],
-            [p[metric] for p in curve],
-            "o-",
-            ms=3,
-            label=label,
-        )
-    ax.set_xscale("log", base=2)
-    return _finish_plot(
-        fig,
-        ax,
-        path,
-        "optimiser steps (0 drawn at 0.5)",
-        f"target decoder {metric} (test pairs)",
-        title,
-    )
+    the start, drawn at 0.5), one line per stitcher; beside it ``d_A`` through the native
+    stack, when the points carry it."""
+    panels = [(metric, f"target decoder {metric} (test pairs)")]
+    if any("d_A" in p for curve in curves.values() for p in curve):
+        panels.append(("d_A", "d_A through the native stack (test pairs)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.4), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels, strict=True):
+        for name, curve in curves.items():
+            points = [p for p in curve if key in p]
+            ax.plot(
+                [max(p["step"], 0.5) for p in points],
+                [p[key] for p in points],
+                "o-",
+                ms=3,
+                label=name,
+            )
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("optimiser steps (0 drawn at 0.5)")
+        ax.set_ylabel(label)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    return save_figure(fig, path, dpi=100)

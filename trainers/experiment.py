@@ -26,6 +26,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.evaluation import read_gif, write_gif
 from torchrl_stitch.experiment import (
     NO_ACTION,
@@ -42,12 +43,14 @@ from torchrl_stitch.experiment import (
 from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import (
     native_downstream_dir,
+    perception_dir,
     register_resolvers,
 )
-from torchrl_stitch.registry import MODELS, get_case
+from torchrl_stitch.registry import CASE_DOMAIN, DATASETS, MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
 from torchrl_stitch.stitching import not_applicable
+from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancy
 
 import prerequisites  # trainers/prerequisites.py: the one build path
 
@@ -146,6 +149,41 @@ def check_cfg(cfg: DictConfig) -> None:
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
+
+
+def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: list) -> None:
+    """``d_A`` of every trained stitcher's map at each point of its fit curve (the snapshot the
+    stitch stage kept) through that seed's native stack, on the paired test states: whether
+    more optimiser steps help what the policy reads, beside what the decoder reads."""
+    roots = prerequisites.roots_of(cfg)
+    data = DATASETS[CASE_DOMAIN].path(roots["data_root"], cfg.preset.name, cfg.action)
+    for name in driven:
+        case, entry = get_case(name), results["cases"][name]
+        side = {m: DATASETS[CASE_DOMAIN].side(MODELS[m].suite, CASE_DOMAIN) for m in MODELS}
+        encoder = {
+            m: perception_dir(roots["perception_root"], m, cfg.preset.name) / "model"
+            for m in (case.source, case.target)
+        }
+        for kind, by_seed in entry["fit_curves"].items():
+            for seed, curve in by_seed.items():
+                fitted = stages[stitch_stage(name, kind, int(seed))].output
+                native = load_downstream(
+                    stages[native_stage(case.target, int(seed))].output / "downstream"
+                )[0]
+                for point in curve:
+                    snapshot = fitted / point.get("checkpoint", "missing")
+                    if not checkpoint_exists(snapshot):  # a stage fitted before snapshots
+                        continue
+                    point["d_A"] = pipeline_discrepancy(
+                        data,
+                        encoder[case.target],
+                        side[case.target],
+                        encoder[case.source],
+                        side[case.source],
+                        snapshot,
+                        native,
+                        native,
+                    )["total_variation"]
 
 
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
@@ -257,6 +295,7 @@ def main(cfg: DictConfig) -> None:
         cfg.blind,
         list(cfg.seeds),
     )
+    add_curve_discrepancy(cfg, results, by_name, driven)
     roots = prerequisites.roots_of(cfg)
     meta = {
         "preset": cfg.preset.name,

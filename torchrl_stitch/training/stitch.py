@@ -301,7 +301,10 @@ def stitch_case(
                     supervision,
                     extent,
                 )[decoder_metric]
-                curve.append({"step": step, decoder_metric: value})
+                # the map at this step, for measures read later (d_A through a native stack)
+                snapshot = f"curve/step-{step:06d}"
+                save_stitcher(run_dir / snapshot, fitting, case=case.name, step=step)
+                curve.append({"step": step, decoder_metric: value, "checkpoint": snapshot})
                 curve_s += time.perf_counter() - tic
 
         fit_kwargs["on_step"] = observe
@@ -347,7 +350,13 @@ def stitch_case(
     n_params = stitcher.num_parameters()
     fit_steps = len(getattr(stitcher, "loss_curve", None) or [])
     if curve and curve[-1]["step"] != fit_steps:
-        curve.append({"step": fit_steps, decoder_metric: table["stitched"][decoder_metric]})
+        curve.append(
+            {
+                "step": fit_steps,
+                decoder_metric: table["stitched"][decoder_metric],
+                "checkpoint": "stitcher",
+            }
+        )
     metrics = {
         "case": case.name,
         "factor": case.factor,
@@ -377,7 +386,8 @@ def stitch_case(
         "alignment": alignment,
         "loss_curve": getattr(stitcher, "loss_curve", None),
         "task_loss_class_weights": weights,
-        # trained stitchers: the test metric at steps 0, 1, 2, 4, ... and after the last step
+        # trained stitchers: the test metric at steps 0, 1, 2, 4, ... and after the last step,
+        # each point with the map at that step (a checkpoint relative to run_dir)
         "fit_curve": curve,
         "fit_steps": fit_steps,
         # policy stitchers: action divergence and summary MSE to the native pipeline, at the
