@@ -33,3 +33,12 @@ def test_another_scenario_is_another_native_stack_and_another_folder():
     assert highway.run_dir.endswith("m1_quick_eval_stitched_m6_linear_s0_highway")
     # the stack a stitched run evaluates is the native stack of its own scenario
     assert script.native_path(highway).parent == stacks[1].output
+
+
+def test_a_given_stitcher_checkpoint_gets_a_folder_of_its_own():
+    own = sac_config("env.transform=stitched")
+    given = sac_config("env.transform=stitched", "stitcher_checkpoint=/somewhere/stitcher")
+    chain = sac_config("env.transform=stitched", "stitcher_checkpoint=[/a/stitcher,/b/stitcher]")
+    assert own.run_dir.endswith("m1_quick_eval_stitched_m6_linear_s0")
+    assert "_stitched_m6_file_" in given.run_dir and "_stitched_m6_file_" in chain.run_dir
+    assert len({own.run_dir, given.run_dir, chain.run_dir}) == 3

@@ -69,7 +69,7 @@ def test_a_chain_needs_two_updates():
         chain_script.check_cfg(config("chain", "chain=[m2,m1]"))
 
 
-def test_the_pairs_table_has_one_row_per_m():
+def test_the_pairs_table_has_one_row_per_m(tmp_path):
     cfg = config("pairs", "cases=[case1]", "stitchers=[linear]", "pairs=[16,64,null]")
     rows = [
         {
@@ -102,3 +102,4 @@ def test_the_pairs_table_has_one_row_per_m():
     ] == ["16", "64", "622"]
     assert smallest == {"case1/linear": {"miou": 16, "d_A": 64, "ds": 16}}
     assert "| case1 | 0 | 0.500 | 0.500 | 20.0 |" in text  # the lambda table
+    assert pairs_script.figure(tmp_path / "pairs.png", cfg, rows).stat().st_size > 0

@@ -156,6 +156,28 @@ def seed_curves(
     )
 
 
+def metric_panels(
+    path: str | Path,
+    lines: Mapping[str, Sequence[tuple[float, Mapping]]],
+    panels: Sequence[tuple[str, str]],
+    xlabel: str,
+    title: str = "",
+) -> Path:
+    """One panel per ``(key, label)`` of ``panels``, one line per entry of ``lines`` (label ->
+    points ``(x, {key: value})``; a point without ``key`` is left out), x on a log2 scale."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 3.4), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels, strict=True):
+        for name, points in lines.items():
+            kept = [(x, values[key]) for x, values in points if key in values]
+            ax.plot([x for x, _ in kept], [y for _, y in kept], "o-", ms=3, label=name)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    return save_figure(fig, path, dpi=100)
+
+
 def fit_curves(
     path: str | Path, curves: Mapping[str, Sequence[Mapping]], metric: str, title: str = ""
 ) -> Path:
@@ -165,20 +187,5 @@ def fit_curves(
     panels = [(metric, f"target decoder {metric} (test pairs)")]
     if any("d_A" in p for curve in curves.values() for p in curve):
         panels.append(("d_A", "d_A through the native stack (test pairs)"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.4), squeeze=False)
-    for ax, (key, label) in zip(axes[0], panels, strict=True):
-        for name, curve in curves.items():
-            points = [p for p in curve if key in p]
-            ax.plot(
-                [max(p["step"], 0.5) for p in points],
-                [p[key] for p in points],
-                "o-",
-                ms=3,
-                label=name,
-            )
-        ax.set_xscale("log", base=2)
-        ax.set_xlabel("optimiser steps (0 drawn at 0.5)")
-        ax.set_ylabel(label)
-    axes[0][0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=9)
-    return save_figure(fig, path, dpi=100)
+    lines = {k: [(max(p["step"], 0.5), p) for p in curve] for k, curve in curves.items()}
+    return metric_panels(path, lines, panels, "optimiser steps (0 drawn at 0.5)", title)

@@ -4,6 +4,7 @@ stack) all build their folders here."""
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 
@@ -22,6 +23,17 @@ def stitch_dir(root: str | Path, case: str, kind: str, preset: str, seed: int = 
     """A ``kind`` stitcher fitted for ``case`` on the pairs ``seed`` samples (the stitcher of
     the native stack with that env seed)."""
     return Path(root) / f"{case}_{kind}_{preset}_s{seed}"
+
+
+def stitcher_label(kind: str, checkpoint=None) -> str:
+    """What names the stitcher in a downstream run's folder: its kind, or, for a given
+    checkpoint (or chain of them), ``file_<hash of their paths>``, so that driving a stitcher of
+    your own never writes into the folder of the kind's own run."""
+    if checkpoint is None:
+        return kind
+    paths = [checkpoint] if isinstance(checkpoint, (str, Path)) else list(checkpoint)
+    digest = hashlib.sha256("\n".join(str(p) for p in paths).encode()).hexdigest()[:8]
+    return f"file_{digest}"
 
 
 HEADLINE_SCENARIO = "merge"
@@ -89,6 +101,14 @@ def register_resolvers() -> None:
         OmegaConf.register_new_resolver(fn.__name__, lambda *a, fn=fn: str(fn(*a)), replace=True)
     # a perception model or an update named by registry ids or checkpoints, as a folder name
     OmegaConf.register_new_resolver("update_name", update_name, replace=True)
+    OmegaConf.register_new_resolver(
+        "stitcher_label",
+        lambda kind, checkpoint: stitcher_label(
+            kind,
+            OmegaConf.to_container(checkpoint) if OmegaConf.is_list(checkpoint) else checkpoint,
+        ),
+        replace=True,
+    )
     OmegaConf.register_new_resolver(
         "perception_label", lambda ref: perception_ref(ref).label, replace=True
     )

@@ -21,12 +21,10 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
 
-from torchrl_stitch.layout import perception_dir, register_resolvers
+from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.models.perception import load_perception
-from torchrl_stitch.reporting import markdown_table, write_json
-from torchrl_stitch.stages import run_stages
+from torchrl_stitch.reporting import markdown_table
 from torchrl_stitch.stitching import load_stitcher
 from torchrl_stitch.training.perception import encode, evaluate_latents, side_data
 from torchrl_stitch.updates import resolve_update
@@ -101,19 +99,28 @@ def make_stages(cfg: DictConfig) -> tuple[dict, dict]:
 
 
 @torch.no_grad()
-def decoder_miou(cfg: DictConfig, newest: str, stitchers: list[Path]) -> float:
-    """The frozen decoder's mIoU on the newest encoder's test latents through ``stitchers``."""
+def decoder_mious(cfg: DictConfig, newest: str, maps: dict[str, list[Path]]) -> dict[str, float]:
+    """The frozen decoder's mIoU on the newest encoder's test latents (encoded once) through
+    each of ``maps`` (name -> stitcher checkpoints, applied in order)."""
     update = resolve_update(newest, cfg.chain[-1])
-    path = lambda m: perception_dir(Path(cfg.root) / "perception", m, cfg.preset.name) / "model"  # noqa: E731
-    source, _ = load_perception(path(newest))
-    target, _ = load_perception(path(cfg.chain[-1]))
-    dataset = update.dataset.path(Path(cfg.root) / "data", cfg.preset.name)
+    roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
+    source, _ = load_perception(update.source_ref.checkpoint(roots["perception_root"], preset))
+    target, _ = load_perception(update.target_ref.checkpoint(roots["perception_root"], preset))
+    dataset = update.dataset.path(roots["data_root"], preset)
     src = side_data(dataset, update.source_side, "test", source.config.sensor_keys)
     labels = side_data(dataset, update.target_side, "test", target.config.sensor_keys)["labels"]
-    z = load_stitcher(stitchers)[0](
-        encode(source.encoder, src["sensors"], source.config.sensor_keys)
-    )
-    return evaluate_latents(target.decoder, z, labels, "bev", target.config.bev_extent_m)["miou"]
+    z = encode(source.encoder, src["sensors"], source.config.sensor_keys)
+    extent = target.config.bev_extent_m
+    return {
+        name: evaluate_latents(target.decoder, load_stitcher(paths)[0](z), labels, "bev", extent)[
+            "miou"
+        ]
+        for name, paths in maps.items()
+    }
+
+
+def read_metrics(stage) -> dict:
+    return json.loads((stage.output / "metrics.json").read_text())
 
 
 @hydra.main(config_path="config", config_name="chain", version_base="1.3")
@@ -124,24 +131,16 @@ def main(cfg: DictConfig) -> None:
     stages, plans = make_stages(cfg)
     unique = {s.name: s for s in stages.values()}  # the one-step direct map is the last link
     everything = prerequisites.with_prerequisites(cfg, unique.values())
-    bar = tqdm(total=len(everything), desc="chain", unit="stage")
-
-    def progress(stage, status):
-        bar.set_postfix_str(f"{stage.name}: {status}")
-        if status != "running":
-            bar.update(1)
-
-    outcomes = run_stages(everything, out / "logs", progress)
-    bar.close()
-    read = lambda s: json.loads((s.output / "metrics.json").read_text())  # noqa: E731
-    native_ds = read(stages["native"])["driving"]["ds"]["mean"]
+    outcomes = prerequisites.run_graph(everything, out / "logs", "chain")
+    native_ds = read_metrics(stages["native"])["driving"]["ds"]["mean"]
     rows = []
     for k, plan in plans.items():
         row = {"k": k, "newest": plan["newest"]}
+        mious = decoder_mious(cfg, plan["newest"], {w: plan[w] for w in ("composed", "direct")})
         for way in ("composed", "direct"):
-            drive = read(stages[way, k])
+            drive = read_metrics(stages[way, k])
             row[way] = {
-                "miou": decoder_miou(cfg, plan["newest"], plan[way]),
+                "miou": mious[way],
                 "d_A": drive["d_A"]["total_variation"],
                 "ds": drive["driving"]["ds"]["mean"],
             }
@@ -181,15 +180,8 @@ def main(cfg: DictConfig) -> None:
         f"{cfg.preset.sac.final_eval_routes} eval routes."
     )
     (out / "chain.md").write_text(f"{header}\n\n{table}\n\nMade by `{command}`.\n")
-    write_json(
-        out / "results.json",
-        {
-            "rows": rows,
-            "native_ds": native_ds,
-            "wall_time_s": time.perf_counter() - start,
-            "stages": [vars(o) for o in outcomes],
-            "config": OmegaConf.to_container(cfg, resolve=True),
-        },
+    prerequisites.write_results(
+        out / "results.json", {"rows": rows, "native_ds": native_ds}, start, outcomes, cfg
     )
     print(f"\n{header}\n\n{table}\n\n-> {out}")
 

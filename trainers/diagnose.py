@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from torchrl_stitch.diagnosis import SIGNALS, calibrate, predict, verdict
 from torchrl_stitch.layout import native_downstream_dir, register_resolvers
-from torchrl_stitch.registry import CASE_DOMAIN, get_case
+from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import markdown_table, write_json
 from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancy
 from torchrl_stitch.training.stitch import stitch_case
@@ -145,7 +145,7 @@ def signals_of(cfg: DictConfig) -> tuple[dict, object]:
     d_a = pipeline_discrepancy(
         dataset,
         target_ckpt,
-        update.dataset.side(update.target_ref.suite, CASE_DOMAIN),
+        update.target_side,
         source_ckpt,
         update.source_side,
         run_dir / "stitcher",

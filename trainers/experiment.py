@@ -43,14 +43,14 @@ from torchrl_stitch.experiment import (
 from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import (
     native_downstream_dir,
-    perception_dir,
     register_resolvers,
 )
-from torchrl_stitch.registry import CASE_DOMAIN, DATASETS, MODELS, get_case
+from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
 from torchrl_stitch.stitching import not_applicable
 from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancy
+from torchrl_stitch.updates import case_update
 
 import prerequisites  # trainers/prerequisites.py: the one build path
 
@@ -155,20 +155,19 @@ def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: 
     """``d_A`` of every trained stitcher's map at each point of its fit curve (the snapshot the
     stitch stage kept) through that seed's native stack, on the paired test states: whether
     more optimiser steps help what the policy reads, beside what the decoder reads."""
-    roots = prerequisites.roots_of(cfg)
-    data = DATASETS[CASE_DOMAIN].path(roots["data_root"], cfg.preset.name, cfg.action)
+    roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
     for name in driven:
-        case, entry = get_case(name), results["cases"][name]
-        side = {m: DATASETS[CASE_DOMAIN].side(MODELS[m].suite, CASE_DOMAIN) for m in MODELS}
-        encoder = {
-            m: perception_dir(roots["perception_root"], m, cfg.preset.name) / "model"
-            for m in (case.source, case.target)
-        }
+        update, entry = case_update(name), results["cases"][name]
+        data = update.dataset.path(roots["data_root"], preset, cfg.action)
+        source, target = (
+            ref.checkpoint(roots["perception_root"], preset)
+            for ref in (update.source_ref, update.target_ref)
+        )
         for kind, by_seed in entry["fit_curves"].items():
             for seed, curve in by_seed.items():
                 fitted = stages[stitch_stage(name, kind, int(seed))].output
                 native = load_downstream(
-                    stages[native_stage(case.target, int(seed))].output / "downstream"
+                    stages[native_stage(update.target, int(seed))].output / "downstream"
                 )[0]
                 for point in curve:
                     snapshot = fitted / point.get("checkpoint", "missing")
@@ -176,10 +175,10 @@ def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: 
                         continue
                     point["d_A"] = pipeline_discrepancy(
                         data,
-                        encoder[case.target],
-                        side[case.target],
-                        encoder[case.source],
-                        side[case.source],
+                        target,
+                        update.target_side,
+                        source,
+                        update.source_side,
                         snapshot,
                         native,
                         native,

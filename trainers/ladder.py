@@ -19,14 +19,13 @@ import time
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
+from omegaconf import DictConfig
 
 from torchrl_stitch.figures import seed_curves
 from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
-from torchrl_stitch.reporting import markdown_table, write_json
-from torchrl_stitch.stages import Stage, run_stages
+from torchrl_stitch.reporting import markdown_table
+from torchrl_stitch.stages import Stage
 from torchrl_stitch.transforms import ORACLES
 
 import prerequisites  # trainers/prerequisites.py: the one build path
@@ -168,15 +167,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values(), cfg.action)
-    bar = tqdm(total=len(everything), desc="ladder", unit="stage")
-
-    def progress(stage, status):
-        bar.set_postfix_str(f"{stage.name}: {status}")
-        if status != "running":
-            bar.update(1)
-
-    outcomes = run_stages(everything, out / "logs", progress)
-    bar.close()
+    outcomes = prerequisites.run_graph(everything, out / "logs", "ladder")
     runs = {
         rung: {
             seed: json.loads((Path(stages[rung, seed].output) / "metrics.json").read_text())
@@ -199,16 +190,12 @@ def main(cfg: DictConfig) -> None:
         f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\nMade by `{command}`.\n"
     )
     ladder_curves(out / "ladder.png", runs)
-    write_json(
+    prerequisites.write_results(
         out / "results.json",
-        {
-            "rungs": figures,
-            "seeds": list(cfg.seeds),
-            "routes": routes,
-            "wall_time_s": time.perf_counter() - start,
-            "stages": [vars(o) for o in outcomes],
-            "config": OmegaConf.to_container(cfg, resolve=True),
-        },
+        {"rungs": figures, "seeds": list(cfg.seeds), "routes": routes},
+        start,
+        outcomes,
+        cfg,
     )
     print(f"\n{header}\n\n{table}\n\n-> {out}")
 

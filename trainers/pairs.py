@@ -21,15 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
-from tqdm.auto import tqdm
+from omegaconf import DictConfig
 
 from torchrl_stitch.experiment import native_stage as native_name
-from torchrl_stitch.figures import save_figure
+from torchrl_stitch.figures import metric_panels
 from torchrl_stitch.layout import register_resolvers
 from torchrl_stitch.registry import get_case
-from torchrl_stitch.reporting import markdown_table, write_json
-from torchrl_stitch.stages import run_stages
+from torchrl_stitch.reporting import markdown_table
 
 import prerequisites  # trainers/prerequisites.py: the one build path
 
@@ -181,33 +179,21 @@ def tables(cfg: DictConfig, rows: list[dict]) -> tuple[str, dict]:
 
 
 def figure(path: Path, cfg: DictConfig, rows: list[dict]) -> Path:
-    import matplotlib.pyplot as plt
-
-    metrics = [("miou", "target mIoU")] + (
-        [("d_A", "d_A (total variation)"), ("ds", "DS")] if cfg.drive else []
-    )
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4))
-    axes = [axes] if len(metrics) == 1 else list(axes)
-    for ax, (key, label) in zip(axes, metrics, strict=True):
-        for case in cfg.cases:
-            for kind in cfg.stitchers:
-                group = [
-                    r
-                    for r in rows
-                    if (r["case"], r["stitcher"]) == (case, kind) and r["align_weight"] is None
-                ]
-                ax.plot(
-                    [r["pairs"] for r in group],
-                    [r[key] for r in group],
-                    "o-",
-                    label=f"{case} {kind}",
-                )
-        ax.set_xscale("log", base=2)
-        ax.set_xlabel("training pairs m")
-        ax.set_title(label)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"stitchers against the number of pairs (preset {cfg.preset.name})")
-    return save_figure(fig, path, rect=(0, 0, 1, 0.93))
+    """mIoU (and, driven, ``d_A`` and DS) against the pairs, a line per case and stitcher."""
+    panels = [("miou", "target mIoU")]
+    if cfg.drive:
+        panels += [("d_A", "d_A (total variation)"), ("ds", "DS")]
+    lines = {
+        f"{case} {kind}": [
+            (r["pairs"], r)
+            for r in rows
+            if (r["case"], r["stitcher"]) == (case, kind) and r["align_weight"] is None
+        ]
+        for case in cfg.cases
+        for kind in cfg.stitchers
+    }
+    title = f"stitchers against the number of pairs (preset {cfg.preset.name})"
+    return metric_panels(path, lines, panels, "training pairs m", title)
 
 
 @hydra.main(config_path="config", config_name="pairs", version_base="1.3")
@@ -218,15 +204,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values())
-    bar = tqdm(total=len(everything), desc="pairs", unit="stage")
-
-    def progress(stage, status):
-        bar.set_postfix_str(f"{stage.name}: {status}")
-        if status != "running":
-            bar.update(1)
-
-    outcomes = run_stages(everything, out / "logs", progress)
-    bar.close()
+    outcomes = prerequisites.run_graph(everything, out / "logs", "pairs")
     rows = point_rows(cfg, stages)
     text, smallest = tables(cfg, rows)
     command = f"python trainers/pairs.py preset={cfg.preset.name}"
@@ -236,15 +214,12 @@ def main(cfg: DictConfig) -> None:
         f"paired test states.\n\n{text}\n![pairs](pairs.png)\n\nMade by `{command}`.\n"
     )
     figure(out / "pairs.png", cfg, rows)
-    write_json(
+    prerequisites.write_results(
         out / "results.json",
-        {
-            "points": rows,
-            "smallest_m_95pct": smallest,
-            "wall_time_s": time.perf_counter() - start,
-            "stages": [vars(o) for o in outcomes],
-            "config": OmegaConf.to_container(cfg, resolve=True),
-        },
+        {"points": rows, "smallest_m_95pct": smallest},
+        start,
+        outcomes,
+        cfg,
     )
     print(f"\n{text}\n-> {out}")
 

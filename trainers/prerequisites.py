@@ -16,6 +16,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
 
 from torchrl_stitch.experiment import native_stage as native_name
 from torchrl_stitch.experiment import stitch_stage as stitch_name
@@ -28,6 +29,7 @@ from torchrl_stitch.layout import (
     stitch_dir,
 )
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
+from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, preset_overrides, run_stages
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.updates import case_update, resolve_update
@@ -287,6 +289,35 @@ def with_prerequisites(
     base += [perception_stage(cfg, m) for m in sorted(models)]
     have = {s.name for s in stages}
     return [*(s for s in base if s.name not in have), *stages]
+
+
+def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
+    """Run a runner's stages (cached, resumable) under one progress bar; return the outcomes."""
+    bar = tqdm(total=len(stages), desc=desc, unit="stage")
+
+    def progress(stage: Stage, status: str) -> None:
+        bar.set_postfix_str(f"{stage.name}: {status}")
+        if status != "running":
+            bar.update(1)
+
+    try:
+        return run_stages(stages, log_dir, progress)
+    finally:
+        bar.close()
+
+
+def write_results(path: str | Path, body: dict, start: float, outcomes, cfg: DictConfig) -> None:
+    """A runner's ``results.json``: its figures, then its wall time, every stage's outcome and
+    the resolved config."""
+    write_json(
+        path,
+        {
+            **body,
+            "wall_time_s": time.perf_counter() - start,
+            "stages": [vars(o) for o in outcomes],
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        },
+    )
 
 
 def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[str, Path]:

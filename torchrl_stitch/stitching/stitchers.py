@@ -57,6 +57,15 @@ class Stitcher(nn.Module):
                 f"{tuple(z.shape)} do not end in {shape}"
             )
 
+    def _check_one_grid(self) -> None:
+        """Refuse latents that are not (C, H, W) maps of one spatial size (the position-shared
+        maps need them)."""
+        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
+            raise ValueError(
+                f"{self.kind} needs (C, H, W) latents of one spatial size, got "
+                f"{self.source_shape} and {self.target_shape}"
+            )
+
     def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
         self._check_latents(z_src, self.source_shape, "source")
         self._check_latents(z_tgt, self.target_shape, "target")
@@ -195,11 +204,7 @@ class SpatialLinearStitcher(Stitcher):
 
     def __init__(self, source_shape, target_shape, ridge: float = 0.0):
         super().__init__(source_shape, target_shape)
-        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-            raise ValueError(
-                f"spatial_linear needs (C, H, W) latents of one spatial size, got "
-                f"{self.source_shape} and {self.target_shape}"
-            )
+        self._check_one_grid()
         self.ridge = float(ridge)
         self.register_buffer("weight", torch.zeros(self.target_shape[0], self.source_shape[0]))
         self.register_buffer("bias", torch.zeros(self.target_shape[0]))
@@ -249,18 +254,13 @@ class ConvStitcher(Stitcher):
         seed: int = 0,
     ):
         super().__init__(source_shape, target_shape)
-        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-            raise ValueError(
-                f"conv stitching needs (C, H, W) latents of one spatial size, got "
-                f"{self.source_shape} and {self.target_shape}"
-            )
+        self._check_one_grid()
         if depth not in (1, 2):
             raise ValueError(f"depth must be 1 or 2, got {depth}")
-        for name, value in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr)):
-            if value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        if align_weight < 0:
-            raise ValueError(f"align_weight must be >= 0, got {align_weight}")
+        _check_options(
+            positive={"epochs": epochs, "batch_size": batch_size, "lr": lr},
+            non_negative={"align_weight": align_weight},
+        )
         if self.warm_start and depth != 1:
             raise ValueError(
                 f"{self.kind} warm-starts one conv + BN from least squares: depth must be 1, "
@@ -426,25 +426,19 @@ class PolicyStitcher(Stitcher):
         super().__init__(source_shape, target_shape)
         epochs = self.default_epochs if epochs is None else epochs
         lr = self.default_lr if lr is None else lr
-        for name, value in (("epochs", epochs), ("batch_size", batch_size), ("lr", lr)):
-            if value <= 0:
-                raise ValueError(f"{name} must be positive, got {value}")
-        for name, value in (
-            ("summary_weight", summary_weight),
-            ("latent_weight", latent_weight),
-            ("ridge", ridge),
-        ):
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value}")
+        _check_options(
+            positive={"epochs": epochs, "batch_size": batch_size, "lr": lr},
+            non_negative={
+                "summary_weight": summary_weight,
+                "latent_weight": latent_weight,
+                "ridge": ridge,
+            },
+        )
         self.epochs, self.batch_size, self.lr = int(epochs), int(batch_size), float(lr)
         self.summary_weight, self.latent_weight = float(summary_weight), float(latent_weight)
         self.ridge, self.seed = float(ridge), int(seed)
         if self.conv_map:
-            if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-                raise ValueError(
-                    f"{self.kind} needs (C, H, W) latents of one spatial size, got "
-                    f"{self.source_shape} and {self.target_shape}"
-                )
+            self._check_one_grid()
             c_in, c_out = self.source_shape[0], self.target_shape[0]
             self.net = nn.Sequential(nn.Conv2d(c_in, c_out, 1), nn.BatchNorm2d(c_out))
         else:
@@ -660,6 +654,16 @@ def load_stitcher(path: str | Path | Sequence[str | Path]) -> tuple[Stitcher, di
     stitcher.load_state_dict(state)
     stitcher.fitted = True
     return stitcher.eval(), meta
+
+
+def _check_options(positive: dict, non_negative: dict) -> None:
+    """Refuse a trained stitcher's option outside its range, naming it."""
+    for name, value in positive.items():
+        if value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+    for name, value in non_negative.items():
+        if value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
 
 
 def _numel(shape) -> int:

@@ -15,7 +15,8 @@ updated: m6          # the updated perception model of direct / stitched: a regi
                      # case 5) or a perception checkpoint path
 stitcher: linear     # stitcher kind for env.transform=stitched (fitted when missing)
 stitcher_checkpoint: null  # a fitted stitcher to use instead (trainers/stitch.py's
-                     # <run_dir>/stitcher), or a list of them applied in order (a chain)
+                     # <run_dir>/stitcher), or a list of them applied in order (a chain); its
+                     # run folder ends in _file_<hash of the paths>, not in the stitcher kind
 ridge: 0.0           # ridge of a linear / spatial_linear stitcher fitted here
 downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
 collector:
@@ -33,7 +34,7 @@ perception_root: runs/perception
 stitch_root: runs/stitch
 sac_root: runs/sac   # downstream runs: <native>_<preset>_<mode>_<native|direct_m6|stitched_m6_conv|blind>_s<seed>[_continuous][_highway]
 build_logs: ${sac_root}/../logs  # logs of the prerequisites this run builds (one per stage)
-run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${perception_label:${updated}},${stitcher},${env.action},${env.seed},${env.scenario}}
+run_dir: ${sac_dir:${sac_root},${native},${preset.name},${sac_mode:${mode},${env.transform}},${env.transform},${perception_label:${updated}},${stitcher_label:${stitcher},${stitcher_checkpoint}},${env.action},${env.seed},${env.scenario}}
 logger:
   backend: csv       # csv | wandb (offline unless you are logged in) | none
   project: torchrl-stitch  # wandb project / csv experiment group
