@@ -25,6 +25,7 @@ _NAMES = {
         "ROUTES",
         "SCENARIOS",
         "TRAIN_ROUTE_LIMIT",
+        "VALIDATION_ROUTES",
         "Scenario",
         "get_scenario",
         "train_routes",

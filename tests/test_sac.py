@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_stitch.checkpoints import save_checkpoint
-from torchrl_stitch.envs import EVAL_ROUTES, DrivingEnv
+from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
@@ -24,6 +24,7 @@ from torchrl_stitch.training.sac import (
     check_latent_shape,
     evaluate_downstream,
     load_downstream,
+    load_selected,
     make_driving_env,
     parameter_hash,
     policy_outputs,
@@ -193,6 +194,60 @@ def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_
     )
     assert record["frames"] == 60 and record["buffer_capacity"] == 60
     assert [p["frames"] for p in record["curve"]] == [20, 40, 60]
+
+
+@pytest.mark.parametrize(
+    ("curve_ds", "selected", "kill_at"),
+    [([50.0, 80.0, 30.0], 40, 50), ([50.0, 80.0, 80.0], 60, None)],
+    ids=["best-then-worse-through-a-kill", "a-tie-keeps-the-later"],
+)
+def test_model_selection_keeps_the_best_validation_point(
+    encoder_checkpoints, tmp_path, monkeypatch, curve_ds, selected, kill_at
+):
+    """The curve evaluations drive validation routes only; the run's result is the weights
+    of the best one (a killed run resumes with the best kept by its checkpoint)."""
+    import torchrl_stitch.training.sac as sac
+
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    driven, weights = [], {}  # per curve point: the routes and the weights evaluated
+
+    def scripted(ds, env, routes, desc="eval"):
+        driven.append(list(routes))
+        frames = 20 * len(driven)
+        weights[frames] = parameter_hash(ds)
+        return {"ds": {"mean": curve_ds[len(driven) - 1]}, "rc": {"mean": 100.0}}
+
+    monkeypatch.setattr(sac, "evaluate_downstream", scripted)
+    settings = TrainSettings(**{**SETTINGS, "total_frames": 60, "keep_best": True})
+    if kill_at is not None:
+        with pytest.raises(KeyboardInterrupt):
+            train_downstream(
+                downstream(eval_env),
+                lambda: make(enc),
+                eval_env,
+                tmp_path,
+                settings,
+                {},
+                logger=KillAt(kill_at),
+            )
+    ds = downstream(eval_env)
+    record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
+    last = parameter_hash(ds)
+    assert driven == [list(VALIDATION_ROUTES[:1])] * 3
+    assert not set(VALIDATION_ROUTES) & set(EVAL_ROUTES)
+    assert record["selected"]["frames"] == selected == load_selected(ds, tmp_path)["frames"]
+    assert parameter_hash(ds) == weights[selected]
+    assert (parameter_hash(ds) == last) == (selected == 60)
+
+
+def test_load_selected_needs_a_run_with_model_selection(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    ds = downstream(eval_env)
+    train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {})
+    with pytest.raises(FileNotFoundError, match="keep_best=True"):
+        load_selected(ds, tmp_path)
 
 
 def test_a_pipeline_drives_the_routes_it_names_in_any_order(encoder_checkpoints):

@@ -51,6 +51,7 @@ from torchrl_stitch.training.sac import (
     check_latent_shape,
     evaluate_downstream,
     load_downstream,
+    load_selected,
     make_driving_env,
     parameter_hash,
     pipeline_discrepancy,
@@ -258,19 +259,19 @@ def d_a(
 
 
 def native_target_ds(cfg: DictConfig, routes) -> float | None:
-    """The native stack's final DS on ``routes`` (the learning curves' routes), or ``None``
-    without a native run."""
+    """The native stack's DS on ``routes`` (the learning curves' validation routes): its
+    result's curve point, the selected one or else the last; ``None`` without a native run."""
     path = native_path(cfg).parent / "metrics.json"
     if not path.exists():
         return None
-    by_route = {r["route_seed"]: r["ds"] for r in json.loads(path.read_text())["driving"]["routes"]}
-    missing = [r for r in routes if r not in by_route]
-    if missing:
+    native = json.loads(path.read_text())
+    if native.get("curve_routes") != list(routes) or not native["learning_curve"]:
         raise ValueError(
-            f"the native stack at {path} was not evaluated on the curve routes "
-            f"{missing}: rerun its final evaluation on at least these"
+            f"the native stack at {path} drove its learning curve on the routes "
+            f"{native.get('curve_routes')}, not on these {list(routes)}: retrain it with this "
+            "preset's eval_routes"
         )
-    return sum(by_route[r] for r in routes) / len(routes)
+    return (native.get("selected") or native["learning_curve"][-1])["ds"]
 
 
 # ---------------------------------------------------------------------------- the run
@@ -305,7 +306,9 @@ def main(cfg: DictConfig) -> None:
     before = parameter_hash(downstream)
 
     # -- training (not for a frozen evaluation)
+    final_routes = EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
     record = {"frames": 0, "curve": [], "frames_to_target": None}
+    last_score = None  # the last weights' score, where model selection kept an earlier point
     if cfg.mode != "eval":
         schedule, _, _ = split_preset(cfg.preset.sac)
         settings = TrainSettings(
@@ -332,12 +335,18 @@ def main(cfg: DictConfig) -> None:
         record = train_downstream(
             downstream, train_env_factory, eval_env, run_dir, settings, meta, logger
         )
-        save_downstream(run_dir / "downstream", downstream, {**meta, "frames": record["frames"]})
+        if settings.keep_best and record["selected"]["frames"] != record["frames"]:
+            # the last weights too, on the same routes: what model selection changed
+            last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
+            load_selected(downstream, run_dir)
+        save_downstream(
+            run_dir / "downstream",
+            downstream,
+            {**meta, "frames": record["frames"], "selected": record["selected"]},
+        )
 
     # -- the final evaluation and its record
-    score = evaluate_downstream(
-        downstream, eval_env, EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
-    )
+    score = evaluate_downstream(downstream, eval_env, final_routes)
     after = parameter_hash(downstream)
     if cfg.mode == "eval" and before != after:
         raise RuntimeError("evaluation changed downstream weights")
@@ -352,6 +361,8 @@ def main(cfg: DictConfig) -> None:
         "preset": cfg.preset.name,
         "perception": pipeline,
         "driving": score,
+        "selected": record.get("selected"),
+        "driving_last": last_score,
         "d_A": d_a(cfg, downstream, pipeline, native_downstream),
         "wall_time_s": time.perf_counter() - start,
         "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),

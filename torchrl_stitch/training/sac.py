@@ -40,13 +40,14 @@ from torchrl.objectives import DiscreteSACLoss, SACLoss, SoftUpdate, WorldModelL
 from tqdm.auto import tqdm
 
 from torchrl_stitch.checkpoints import (
+    checkpoint_exists,
     load_checkpoint,
     load_state,
     save_checkpoint,
     save_state,
 )
 from torchrl_stitch.data import load_dataset, load_manifest
-from torchrl_stitch.envs import EVAL_ROUTES, action_spec_for, make_env
+from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, action_spec_for, make_env
 from torchrl_stitch.envs.experts import ExpertPolicy
 from torchrl_stitch.evaluation import evaluate_routes
 from torchrl_stitch.metrics import driving_score
@@ -499,7 +500,11 @@ class TrainSettings:
     """Closed-loop evaluation period, in steps."""
     eval_routes: int = 10
     """Routes of every evaluation during training: always the first ``eval_routes`` of
-    ``EVAL_ROUTES``, so the points of a learning curve are comparable."""
+    ``VALIDATION_ROUTES`` (never a route of the final evaluation), so the points of a
+    learning curve are comparable with each other and with every run's of the preset."""
+    keep_best: bool = False
+    """Model selection: the run's result is the curve point with the best validation DS (the
+    later one on a tie) instead of the last weights; :func:`load_selected` loads it."""
     checkpoint_every_frames: int = 1000
     """Checkpoint period: a killed run loses at most this many steps."""
     collector_backend: str = "direct"
@@ -522,7 +527,7 @@ class TrainSettings:
 
     @property
     def curve_routes(self) -> tuple[int, ...]:
-        return EVAL_ROUTES[: self.eval_routes]
+        return VALIDATION_ROUTES[: self.eval_routes]
 
 
 def collect_demonstrations(env_factory, frames: int, seed: int) -> TensorDict:
@@ -550,10 +555,11 @@ def collect_demonstrations(env_factory, frames: int, seed: int) -> TensorDict:
 
 class _Checkpoints:
     """A run's checkpoints: each a folder ``step-<frames>`` (weights, optimiser state,
-    counters, RNG, replay buffer) whose ``COMPLETE`` file is written last. A kill at any
-    instant leaves the previous complete checkpoint (and maybe an incomplete one, ignored and
-    later removed); a new complete one replaces the older ones. The demonstrations, written
-    once, live in ``demos`` with their own ``COMPLETE`` file."""
+    counters, RNG, replay buffer, and in ``best`` the weights of the best curve point so far
+    under model selection) whose ``COMPLETE`` file is written last. A kill at any instant
+    leaves the previous complete checkpoint (and maybe an incomplete one, ignored and later
+    removed); a new complete one replaces the older ones. The demonstrations, written once,
+    live in ``demos`` with their own ``COMPLETE`` file."""
 
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
@@ -566,7 +572,13 @@ class _Checkpoints:
         return found[-1] if found else None
 
     def save(
-        self, downstream: Downstream, rb: ReplayBuffer, record: dict, settings: dict, meta: dict
+        self,
+        downstream: Downstream,
+        rb: ReplayBuffer,
+        record: dict,
+        settings: dict,
+        meta: dict,
+        best: dict | None = None,
     ) -> Path:
         folder = self.run_dir / f"step-{record['frames']:09d}"
         if folder.exists():
@@ -583,11 +595,24 @@ class _Checkpoints:
             },
         )
         save_downstream(folder / "downstream", downstream, meta)
+        if best is not None:
+            save_checkpoint(
+                folder / "best",
+                best,
+                {"kind": KIND, "config": downstream.config.to_dict(), **meta},
+            )
         (folder / "COMPLETE").write_text(f"{record['frames']}\n")
         for old in self.run_dir.glob("step-*"):
             if old != folder:
                 shutil.rmtree(old)
         return folder
+
+    def best(self) -> dict | None:
+        """The best curve point's weights kept by the latest checkpoint, if any."""
+        latest = self.latest()
+        if latest is None or not checkpoint_exists(latest / "best"):
+            return None
+        return load_checkpoint(latest / "best", kind=KIND)[0]
 
     def demos(self) -> TensorDict | None:
         folder = self.run_dir / "demos"
@@ -629,7 +654,9 @@ def train_downstream(
 ) -> dict:
     """Collect with the stochastic policy, update M and C, evaluate on the curve routes every
     ``eval_every_frames``; checkpoint every ``checkpoint_every_frames`` (atomically, see
-    :class:`_Checkpoints`) and resume from the last checkpoint. Returns the training record.
+    :class:`_Checkpoints`) and resume from the last checkpoint. Returns the training record;
+    ``downstream`` holds the last weights (``settings.keep_best``: ``record["selected"]`` names
+    the best curve point, and :func:`load_selected` loads its weights).
 
     ``env_factory()`` builds a training env; ``env_factory(privileged=True)`` the same env
     with the privileged state, for the expert's demonstrations (``settings.demo_frames``).
@@ -648,6 +675,7 @@ def train_downstream(
         "curve": [],
         "frames_to_target": None,
         "curve_routes": list(settings.curve_routes),
+        "selected": None,
         "demo_frames": 0,
         "collect_s": 0.0,
         "train_s": 0.0,
@@ -672,6 +700,7 @@ def train_downstream(
         saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
+    best = checkpoints.best()
     record["buffer_capacity"] = capacity
     remaining = settings.total_frames - record["frames"]
     if remaining <= 0:
@@ -754,6 +783,11 @@ def train_downstream(
                 "rc": score["rc"]["mean"],
             }
             record["curve"].append(point)
+            if settings.keep_best and (
+                record["selected"] is None or point["ds"] >= record["selected"]["ds"]
+            ):
+                record["selected"] = point
+                best = {k: v.detach().clone() for k, v in downstream.state_dict().items()}
             if logger is not None:
                 logger.log_scalar("eval/ds", point["ds"], step=record["frames"])
                 logger.log_scalar("eval/rc", point["rc"], step=record["frames"])
@@ -766,7 +800,7 @@ def train_downstream(
             next_eval += period
         # checkpoint
         if record["frames"] >= next_ckpt or record["frames"] >= settings.total_frames:
-            checkpoints.save(downstream, rb, record, fingerprint, meta)
+            checkpoints.save(downstream, rb, record, fingerprint, meta, best)
             next_ckpt += settings.checkpoint_every_frames
         if record["frames"] >= settings.total_frames:
             break
@@ -774,6 +808,20 @@ def train_downstream(
     bar.close()
     collector.shutdown()
     return record
+
+
+def load_selected(downstream: Downstream, run_dir: str | Path) -> dict:
+    """Load into ``downstream`` the weights of the curve point that model selection kept in
+    ``run_dir``'s latest checkpoint (a run trained with ``keep_best``); return that point."""
+    checkpoints = _Checkpoints(Path(run_dir))
+    best = checkpoints.best()
+    if best is None:
+        raise FileNotFoundError(
+            f"{run_dir} holds no checkpoint with a selected curve point: train it with "
+            "keep_best=True"
+        )
+    downstream.load_state_dict(best)
+    return load_state(checkpoints.latest() / "state.pt")["record"]["selected"]
 
 
 def parameter_hash(downstream: Downstream) -> str:

@@ -17,7 +17,8 @@ sac:                 # downstream (world model + SAC)
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 0.5
   eval_every_frames: 30
-  eval_routes: 1     # routes of each evaluation during training (the same ones each time)
+  eval_routes: 1     # validation routes of each evaluation during training (the same ones each time)
+  keep_best: true    # model selection: the result is the curve point with the best validation DS
   final_eval_routes: 2  # routes of the final evaluation (eval has 100)
   checkpoint_every_frames: 30
   context: 2         # steps of (latent, last action) the world model attends over
