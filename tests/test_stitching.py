@@ -10,6 +10,7 @@ from torch import nn
 from torchrl_stitch.stitching import (
     STITCHERS,
     ChainStitcher,
+    ConvLongStitcher,
     ConvLSStitcher,
     ConvStitcher,
     LinearStitcher,
@@ -115,6 +116,26 @@ def test_conv_starts_plain_and_conv_ls_from_least_squares():
     assert "init" not in plain.options and plain.kind != warm.kind
     with pytest.raises(ValueError, match="depth must be 1"):
         ConvLSStitcher(SHAPE, SHAPE, depth=2)
+
+
+def test_conv_long_is_the_paper_conv_trained_for_its_steps():
+    z_src = latents(100)  # batches of 16: 7 steps an epoch (six of 16, one of 4)
+    z_tgt = torch.einsum("oc,nchw->nohw", torch.randn(8, 8), z_src)
+    one_epoch = ConvStitcher(SHAPE, SHAPE).fit(z_src, z_tgt, progress=False)
+    assert len(one_epoch.loss_curve) == 7
+    same = ConvStitcher(SHAPE, SHAPE, steps=7).fit(z_src, z_tgt, progress=False)
+    torch.testing.assert_close(same(z_src), one_epoch(z_src))  # steps=an epoch: that epoch
+    seen = []
+    long = make_stitcher("conv_long", SHAPE, SHAPE, steps=20).fit(
+        z_src, z_tgt, progress=False, on_step=lambda step, _: seen.append(step)
+    )
+    assert len(long.loss_curve) == 20 and seen == list(range(21))  # across three passes
+    assert long.options["steps"] == 20 and long.kind == "conv_long"
+    assert ConvLongStitcher(SHAPE, SHAPE).steps == ConvLongStitcher.default_steps
+    error = (long(z_src) - z_tgt).pow(2).mean()
+    assert error < (one_epoch(z_src) - z_tgt).pow(2).mean()
+    with pytest.raises(ValueError, match="steps must be positive"):
+        ConvLongStitcher(SHAPE, SHAPE, steps=0)
 
 
 class LatentObjective:

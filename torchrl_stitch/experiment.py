@@ -474,9 +474,9 @@ def render_report(
         "their share of the dataset's collection time), encoding them with both encoders and "
         "the fit. Peak host memory: the run's peak for retrain / finetune, the fit's own for a "
         "stitcher (above the loaded dataset). Steps to 90 % native DS: the first evaluation "
-        "during training (the `eval_routes` curve routes) at or above 90 % of the native "
-        "stack's final DS on the same routes; for a method without interaction, 0 if its final "
-        "DS reaches that line.",
+        "during training (on the `eval_routes` validation routes) at or above 90 % of the "
+        "native stack's DS on the same routes (its selected curve point); for a method without "
+        "interaction, 0 if its DS on the eval routes reaches 90 % of the native one's there.",
         "",
         efficiency_table(results),
         "",

@@ -109,7 +109,7 @@ def stitcher_options(cfg: DictConfig, kind: str) -> dict:
     """The overrides that define a ``kind`` stitcher: the conv or policy group's options (one
     place each: ``trainers/config/conv/``, ``trainers/config/policy/``) or the closed forms'
     ridge."""
-    if stitcher_class(kind).through_decoder:  # conv, conv_ls
+    if stitcher_class(kind).through_decoder:  # conv, conv_ls, conv_long
         return {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
     if stitcher_class(kind).through_policy:  # policy, policy_conv
         return {f"policy.{k}": v for k, v in OmegaConf.to_container(cfg.policy).items()}

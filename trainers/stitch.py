@@ -32,7 +32,7 @@ def make_options(cfg: DictConfig) -> dict:
     """The chosen stitcher's constructor options."""
     if cfg.stitcher in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}
-    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls
+    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls, conv_long
         return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
     if stitcher_class(cfg.stitcher).through_policy:  # policy, policy_conv (null: its default)
         options = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if v is not None}

@@ -234,13 +234,16 @@ class ConvStitcher(Stitcher):
     precomputed: the source encoder is frozen, so this equals training through it.
 
     The paper's recipe: a plain start (the identity where the channels match), 1 epoch, batch
-    16, Adam at lr 1e-3. :class:`ConvLSStitcher` (``conv_ls``) is the same map warm-started.
+    16, Adam at lr 1e-3. :class:`ConvLSStitcher` (``conv_ls``) is the same map warm-started,
+    :class:`ConvLongStitcher` (``conv_long``) the same recipe trained until it has converged.
     """
 
     kind = "conv"
     through_decoder = True
     warm_start = False
     """Start from the spatial-linear least-squares solution (:class:`ConvLSStitcher`)."""
+    default_steps: int | None = None
+    """Optimiser steps when ``steps`` is not given (``None``: ``epochs`` passes)."""
 
     def __init__(
         self,
@@ -252,13 +255,16 @@ class ConvStitcher(Stitcher):
         lr: float = 1e-3,
         align_weight: float = 1.0,
         seed: int = 0,
+        steps: int | None = None,
     ):
         super().__init__(source_shape, target_shape)
         self._check_one_grid()
         if depth not in (1, 2):
             raise ValueError(f"depth must be 1 or 2, got {depth}")
+        steps = self.default_steps if steps is None else steps
         _check_options(
-            positive={"epochs": epochs, "batch_size": batch_size, "lr": lr},
+            positive={"epochs": epochs, "batch_size": batch_size, "lr": lr}
+            | ({} if steps is None else {"steps": steps}),
             non_negative={"align_weight": align_weight},
         )
         if self.warm_start and depth != 1:
@@ -268,6 +274,7 @@ class ConvStitcher(Stitcher):
             )
         self.depth, self.epochs, self.batch_size = int(depth), int(epochs), int(batch_size)
         self.lr, self.align_weight, self.seed = float(lr), float(align_weight), int(seed)
+        self.steps = None if steps is None else int(steps)
         c_in, c_out = self.source_shape[0], self.target_shape[0]
         layers = []
         for i in range(depth):
@@ -291,6 +298,7 @@ class ConvStitcher(Stitcher):
             "lr": self.lr,
             "align_weight": self.align_weight,
             "seed": self.seed,
+            "steps": self.steps,
         }
 
     def fit(
@@ -304,7 +312,8 @@ class ConvStitcher(Stitcher):
         on_step: Callable[[int, ConvStitcher], None] | None = None,
         **kwargs,
     ) -> ConvStitcher:
-        """Train for ``epochs`` over the pairs. ``task_loss(decoder, z, labels_batch)`` is the
+        """Train for ``epochs`` over the pairs, or for ``steps`` optimiser steps (as many passes
+        as they take) where given. ``task_loss(decoder, z, labels_batch)`` is the
         target decoder's supervision loss; ``labels`` is indexable like the latents.
         ``on_step(step, self)`` is called before the first optimiser step (step 0) and after
         every one, in eval mode (for a curve of the fit against steps)."""
@@ -322,16 +331,19 @@ class ConvStitcher(Stitcher):
         optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
         self.train()
         m = z_src.shape[0]
-        steps = self.epochs * ((m + self.batch_size - 1) // self.batch_size)
-        bar = tqdm(total=steps, desc="conv stitch", unit="batch", disable=not progress)
+        per_epoch = sum(1 for i in range(0, m, self.batch_size) if m - i >= 2)
+        steps = self.steps or self.epochs * per_epoch
+        bar = tqdm(total=steps, desc=f"{self.kind} stitch", unit="batch", disable=not progress)
         step = 0
         self._observe(on_step, step)
-        for _ in range(self.epochs):
+        while step < steps:
             order = torch.randperm(m, generator=generator)
             for i in range(0, m, self.batch_size):
                 idx = order[i : i + self.batch_size]
                 if len(idx) < 2:  # BatchNorm needs two samples
                     continue
+                if step == steps:
+                    break
                 out = self.net(z_src[idx].to(device))
                 loss = self.align_weight * (out - z_tgt[idx].to(device)).pow(2).mean()
                 if decoder is not None:
@@ -369,6 +381,16 @@ class ConvLSStitcher(ConvStitcher):
 
     kind = "conv_ls"
     warm_start = True
+
+
+class ConvLongStitcher(ConvStitcher):
+    """Beyond the paper: the paper's conv (plain start, its loss, batch and learning rate)
+    trained for ``steps`` optimiser steps instead of one epoch. One epoch over our pairs is
+    too short for it: on the quick case 1 pairs (39 steps an epoch) its target mIoU went 0.47
+    at 32 steps, 0.69 at 128, 0.703 at 256, 0.705 at 512 and 0.706 at 1024 (conv_ls: 0.707)."""
+
+    kind = "conv_long"
+    default_steps = 1024
 
 
 @torch.no_grad()
@@ -585,6 +607,7 @@ STITCHERS: dict[str, type[Stitcher]] = {
         SpatialLinearStitcher,
         ConvStitcher,
         ConvLSStitcher,
+        ConvLongStitcher,
         PolicyStitcher,
         PolicyConvStitcher,
     )
@@ -616,7 +639,8 @@ def not_applicable(kind: str, source_shape, target_shape) -> str | None:
 
 def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
     """A stitcher by name: ``direct``, ``constant`` (blind control), ``linear``, ``procrustes``,
-    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started), ``policy`` and
+    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started), ``conv_long``
+    (trained to convergence), ``policy`` and
     ``policy_conv`` (fitted through the frozen downstream)."""
     return stitcher_class(kind)(source_shape, target_shape, **options)
 

@@ -10,8 +10,9 @@ alignment_cases: null  # cases whose alignment row (Table 3) is also measured, w
                        # (null: the driven cases; e.g. [case1,case2,case3,case4,case5,case6,case7])
 stitchers: [linear, conv]  # the paper's stitchers: fitted, aligned and driven for every case
                      # (n/a where one does not apply: linear on case7's detection maps)
-extra_stitchers: [conv_ls, spatial_linear, policy, policy_conv]  # beyond the paper, measured
-                     # the same way (conv_ls: conv warm-started by least squares; policy*:
+extra_stitchers: [conv_ls, conv_long, spatial_linear, policy, policy_conv]  # beyond the paper,
+                     # measured the same way (conv_ls: conv warm-started by least squares;
+                     # conv_long: conv trained to convergence, 1024 steps; policy*:
                      # fitted through the frozen downstream; procrustes, ...)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)

@@ -12,7 +12,7 @@ source: null         # the updated encoder, a registry id (m1 ... m9) or a perce
                      # path (null: the case's source)
 target: null         # the model whose decoder and downstream stay frozen, an id or a checkpoint
                      # (null: the case's target)
-stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | conv_ls | policy |
+stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | conv_ls | conv_long | policy |
                      # policy_conv (policy*: fitted through the frozen downstream)
 downstream: null     # the native stack a policy stitcher is fitted through (null: the target's
                      # native run at this preset and seed, trained when missing)
