@@ -57,3 +57,17 @@ def test_table_gives_means_per_seed_and_the_paired_difference_on_the_same_units(
 def test_learning_curves_figure_is_written(runs, tmp_path):
     assert ladder.routes_curve(runs) == 2
     assert ladder.ladder_curves(tmp_path / "ladder.png", runs).stat().st_size > 1000
+
+
+def test_the_last_weights_are_paired_with_the_selected_ones(runs):
+    native = runs["native"]
+    assert ladder.last_weights(native) is None  # no model selection: nothing to compare
+    last = run([60, 90, 100], [70, 95, 100])
+    native[0] |= {"selected": {"frames": 2000, "ds": 95.0}, "driving_last": last["driving"]}
+    native[1] |= {"selected": {"frames": 3000, "ds": 85.0}, "driving_last": None}  # the last
+    runs["native_last"] = ladder.last_weights(native)
+    assert runs["native_last"][0]["driving"] is last["driving"]
+    assert runs["native_last"][1]["driving"] is native[1]["driving"]
+    _, figures = ladder.ladder_table(runs)
+    # seed 0's first route drove 20 points lower with the last weights; nothing else moved
+    assert figures["native_last"]["paired_to_native"]["mean"] == pytest.approx(-20 / 6)

@@ -37,6 +37,7 @@ LABELS = {
     "bev_label": "(b) true BEV label, pooled to 5x8x8",
     "native": "(c) m1's latent (the native stack)",
     "blind": "native stack, constant latent (perception-blind control)",
+    "native_last": "(c) m1's latent, the last weights (no model selection)",
 }
 
 
@@ -126,6 +127,15 @@ def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") ->
     return markdown_table(headers, rows), figures
 
 
+def last_weights(by_seed: dict[int, dict]) -> dict[int, dict] | None:
+    """Runs trained with model selection, scored with their last weights instead (the same
+    routes; where the selected point is the last one, its own score): what selection changed.
+    ``None`` for runs without model selection."""
+    if not all(m.get("selected") for m in by_seed.values()):
+        return None
+    return {s: {**m, "driving": m["driving_last"] or m["driving"]} for s, m in by_seed.items()}
+
+
 def ladder_curves(path: Path, runs: dict[str, dict[int, dict]]) -> Path:
     """The trained rungs' learning curves (DS on the curve routes, mean and range over seeds)."""
     return seed_curves(
@@ -133,7 +143,7 @@ def ladder_curves(path: Path, runs: dict[str, dict[int, dict]]) -> Path:
         {
             rung: {s: m["learning_curve"] for s, m in by_seed.items()}
             for rung, by_seed in runs.items()
-            if rung != "blind"
+            if rung not in ("blind", "native_last")
         },
         f"learning curves, {routes_curve(runs)} routes per evaluation",
     )
@@ -175,6 +185,9 @@ def main(cfg: DictConfig) -> None:
         }
         for rung in [*cfg.rungs, *(["blind"] if cfg.blind else [])]
     }
+    last = last_weights(runs["native"]) if "native" in runs else None
+    if last is not None:
+        runs["native_last"] = last
     table, figures = ladder_table(runs)
     routes = len(runs[cfg.rungs[0]][cfg.seeds[0]]["driving"]["routes"])
     header = (
@@ -184,6 +197,15 @@ def main(cfg: DictConfig) -> None:
         f"seeds x routes; the 95 % intervals are two-level bootstraps (seeds and routes "
         f"resampled together), the difference paired on the same seeds and routes."
     )
+    if last is not None:
+        chosen = ", ".join(
+            f"seed {s}: {m['selected']['frames']:,} steps (validation DS {m['selected']['ds']:.1f})"
+            for s, m in runs["native"].items()
+        )
+        header += (
+            " Each run's result is its curve point with the best DS on the validation routes "
+            f"(disjoint from the eval routes): {chosen}."
+        )
     seeds = ",".join(map(str, cfg.seeds))
     command = f'python trainers/ladder.py preset={cfg.preset.name} "seeds=[{seeds}]"'
     (out / "ladder.md").write_text(
