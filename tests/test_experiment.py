@@ -137,6 +137,12 @@ def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
     assert {s["status"] for s in again["meta"]["stages"]} == {"cached"}
     assert again["cases"]["case1"]["driving"] == results["cases"]["case1"]["driving"]
 
+    command = [sys.executable, str(ROOT / "trainers" / "experiment.py"), *TINY, f"root={root}"]
+    planned = subprocess.run(
+        [*command, "conv.lr=0.002", "plan=true"], capture_output=True, text=True, cwd=ROOT
+    ).stdout.splitlines()
+    assert {"stale   stitch/case1/conv", "stale   eval/case1/conv"} <= set(planned)
+    assert sum(line.startswith("cached ") for line in planned) == len(again["meta"]["stages"]) - 2
     changed, _ = experiment(root, "conv.lr=0.002")
     ran = {s["name"] for s in changed["meta"]["stages"] if s["status"] == "ran"}
     assert ran == {"stitch/case1/conv", "eval/case1/conv"}

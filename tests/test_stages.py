@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_stitch.stages import RECORD, Stage, StageFailed, order, run_stages, stage_key
+from torchrl_stitch.stages import RECORD, Stage, StageFailed, order, plan, run_stages, stage_key
 
 # a stand-in trainer: writes <out>/metrics.json holding its arguments, counts its runs
 TRAINER = """
@@ -98,6 +98,23 @@ def test_moving_the_outputs_keeps_the_keys(tmp_path, trainer):
     for s in order(moved):
         moved_keys[s.name] = stage_key(s, moved_keys)
     assert moved_keys == keys
+
+
+def test_plan_says_what_a_run_would_do_and_runs_nothing(tmp_path, trainer):
+    def planned(**kwargs):
+        return {s.name: status for s, status, _ in plan(make_stages(tmp_path, trainer, **kwargs))}
+
+    assert planned() == dict.fromkeys(["data", "fit", "eval", "other"], "new")
+    assert runs(tmp_path) == []
+    first = {o.name: o.seconds for o in run_stages(make_stages(tmp_path, trainer), tmp_path)}
+    cached = plan(make_stages(tmp_path, trainer))
+    assert {s.name: (status, seconds) for s, status, seconds in cached} == {
+        name: ("cached", seconds) for name, seconds in first.items()
+    }
+    # a changed stage and the stage reading it rerun; a folder without a record resumes
+    (tmp_path / "out" / "other" / RECORD).unlink()
+    assert planned(lr=0.2) == {"data": "cached", "fit": "stale", "eval": "stale", "other": "resume"}
+    assert runs(tmp_path) == ["data", "fit", "eval", "other"]  # planning ran nothing
 
 
 def test_an_interrupted_stage_is_handed_back_to_its_trainer(tmp_path, trainer):

@@ -46,6 +46,7 @@ def checkpoint(root, name):
         ("case1", "linear"),
         ("case1", "conv"),
         ("case1", "conv_ls"),
+        ("case1", "conv_long"),
         ("case5", "procrustes"),
         ("case7", "spatial_linear"),
         ("case7", "conv"),
@@ -58,7 +59,12 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     dataset = spec.dataset.collect(root / "data", "tiny", TINY["steps"])
     run_dir = root / f"{case}_{kind}"
     conv = {"epochs": 1, "batch_size": 6}
-    options = {"conv": conv, "conv_ls": conv, "linear": {"ridge": 1.0}}.get(kind, {})
+    options = {
+        "conv": conv,
+        "conv_ls": conv,
+        "conv_long": {**conv, "steps": 16},  # past its one epoch of 11 steps
+        "linear": {"ridge": 1.0},
+    }.get(kind, {})
     metrics = stitch_case(
         spec, kind, options, src, tgt, dataset, run_dir, n_pairs=64, downstream_parameters=1000
     )
@@ -77,9 +83,11 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
         expected = load_perception(tgt)[1]["class_weights"]
         assert metrics["task_loss_class_weights"] == expected
         assert (expected is None) == (case == "case7")  # detection has no classes to weight
-        # the target metric against optimiser steps: 0, 1, 2, 4, 8 and the last, 11
-        assert [p["step"] for p in metrics["fit_curve"]] == [0, 1, 2, 4, 8, 11]
-        assert metrics["fit_steps"] == 11  # 64 pairs in batches of 6
+        # the target metric against optimiser steps: 0, 1, 2, 4, 8 and the last, 11 (64
+        # pairs in batches of 6), or conv_long's 16 steps
+        last = 16 if kind == "conv_long" else 11
+        assert [p["step"] for p in metrics["fit_curve"]] == [0, 1, 2, 4, 8, last]
+        assert metrics["fit_steps"] == last
         assert metrics["fit_curve"][-1][metrics["decoder_metric"]] == table["stitched"]
         assert all(0.0 <= p[metrics["decoder_metric"]] <= 1.0 for p in metrics["fit_curve"])
     else:

@@ -146,6 +146,26 @@ class Outcome:
     log: str | None
 
 
+def plan(stages: Sequence[Stage]) -> list[tuple[Stage, str, float | None]]:
+    """What :func:`run_stages` would do with each stage, in its order, without running any:
+    ``(stage, status, seconds)``, the status ``cached`` (its record holds its key; seconds:
+    what it took), ``resume`` (a folder without a record: the trainer resumes from its own
+    checkpoints), ``stale`` (made by another config or inputs: reruns) or ``new``."""
+    keys: dict[str, str] = {}
+    planned = []
+    for stage in order(stages):
+        key = keys[stage.name] = stage_key(stage, keys)
+        record = read_record(stage)
+        if record is not None:
+            cached = record["key"] == key
+            planned.append(
+                (stage, "cached" if cached else "stale", record["seconds"] if cached else None)
+            )
+        else:
+            planned.append((stage, "resume" if Path(stage.output).exists() else "new", None))
+    return planned
+
+
 def run_stages(stages: Sequence[Stage], log_dir: str | Path, progress=None) -> list[Outcome]:
     """Run ``stages`` in dependency order, skipping those whose record holds their key; each
     command's output goes to ``log_dir/<stage>.log``.

@@ -261,6 +261,9 @@ def main(cfg: DictConfig) -> None:
     aligned = list(cfg.alignment_cases or driven)
     out = Path(cfg.out_dir)
     stages = make_stages(cfg, driven, aligned)
+    if cfg.plan:
+        print(prerequisites.describe_plan(stages))
+        return
     bar = tqdm(total=len(stages), desc="experiment", unit="stage")
 
     def progress(stage, status):

@@ -12,6 +12,7 @@ other inputs) is moved aside and rebuilt; nothing stale is reused silently.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from torchrl_stitch.layout import (
 )
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stages import Stage, preset_overrides, run_stages
+from torchrl_stitch.stages import Stage, plan, preset_overrides, run_stages
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.updates import case_update, resolve_update
 
@@ -304,6 +305,24 @@ def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
         return run_stages(stages, log_dir, progress)
     finally:
         bar.close()
+
+
+def describe_plan(stages: Sequence[Stage]) -> str:
+    """What running ``stages`` would do (:func:`torchrl_stitch.stages.plan`), as text: each
+    stage and its status, then the counts and the recorded time of the cached ones."""
+    planned = plan(stages)
+    lines = [
+        f"{status:7s} {stage.name}" + (f"  ({seconds / 60:.1f} min)" if seconds else "")
+        for stage, status, seconds in planned
+    ]
+    counts = Counter(status for _, status, _ in planned)
+    cached_s = sum(seconds or 0.0 for _, _, seconds in planned)
+    lines.append(
+        f"{len(planned)} stages: "
+        + ", ".join(f"{counts[s]} {s}" for s in ("cached", "resume", "stale", "new") if counts[s])
+        + f"; the cached ones took {cached_s / 60:.1f} min"
+    )
+    return "\n".join(lines)
 
 
 def write_results(path: str | Path, body: dict, start: float, outcomes, cfg: DictConfig) -> None:

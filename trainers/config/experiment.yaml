@@ -22,6 +22,8 @@ record_routes: [1000000]  # eval routes each case's native / no action / stitche
                      # drive again on video (figures/<case>_drive.gif; []: no videos)
 seeds: [0]           # env seeds: per seed a native stack, its stitchers (pairs sampled
                      # by the seed), every driven pipeline and baseline; tables pool them
+plan: false          # true: list every stage and what a run would do with it (cached, resume,
+                     # stale, new), then stop without running any
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
 device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)
