@@ -241,13 +241,16 @@ def test_model_selection_keeps_the_best_validation_point(
     assert (parameter_hash(ds) == last) == (selected == 60)
 
 
-def test_load_selected_needs_a_run_with_model_selection(encoder_checkpoints, tmp_path):
+def test_model_selection_cannot_start_half_way(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
     ds = downstream(eval_env)
     train_downstream(ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {})
     with pytest.raises(FileNotFoundError, match="keep_best=True"):
         load_selected(ds, tmp_path)
+    longer = TrainSettings(**{**SETTINGS, "total_frames": 60, "keep_best": True})
+    with pytest.raises(ValueError, match="trained without keep_best"):
+        train_downstream(ds, lambda: make(enc), eval_env, tmp_path, longer, {})
 
 
 def test_a_pipeline_drives_the_routes_it_names_in_any_order(encoder_checkpoints):

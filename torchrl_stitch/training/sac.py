@@ -472,9 +472,11 @@ RESUMABLE = (
     "collector_backend",
     "num_workers",
     "collector_sync",
+    "keep_best",
 )
-"""Settings a resumed run may change (a longer run, other bookkeeping); any other difference
-from the checkpoint's settings is a different run, and refused."""
+"""Settings a resumed run may change (a longer run, other bookkeeping: model selection reads
+the curve, it does not change training); any other difference from the checkpoint's settings
+is a different run, and refused."""
 
 
 @dataclass
@@ -701,6 +703,11 @@ def train_downstream(
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
     best = checkpoints.best()
+    if settings.keep_best and record["curve"] and record.get("selected") is None:
+        raise ValueError(
+            f"{latest} was trained without keep_best: the weights of its curve points so far "
+            "are gone, so model selection cannot choose among them; train into another folder"
+        )
     record["buffer_capacity"] = capacity
     remaining = settings.total_frames - record["frames"]
     if remaining <= 0:

@@ -18,7 +18,7 @@ sac:                 # downstream (world model + SAC)
   updates_per_frame: 0.5
   eval_every_frames: 30
   eval_routes: 1     # validation routes of each evaluation during training (the same ones each time)
-  keep_best: true    # model selection: the result is the curve point with the best validation DS
+  keep_best: true   # true: keep the curve point with the best validation DS (on here, so the tests drive it)
   final_eval_routes: 2  # routes of the final evaluation (eval has 100)
   checkpoint_every_frames: 30
   context: 2         # steps of (latent, last action) the world model attends over
