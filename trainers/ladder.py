@@ -207,7 +207,10 @@ def main(cfg: DictConfig) -> None:
             f"(disjoint from the eval routes): {chosen}."
         )
     seeds = ",".join(map(str, cfg.seeds))
-    command = f'python trainers/ladder.py preset={cfg.preset.name} "seeds=[{seeds}]"'
+    rungs = ",".join(cfg.rungs)
+    command = (
+        f'python trainers/ladder.py preset={cfg.preset.name} "seeds=[{seeds}]" "rungs=[{rungs}]"'
+    )
     (out / "ladder.md").write_text(
         f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\nMade by `{command}`.\n"
     )
