@@ -253,6 +253,20 @@ def test_model_selection_cannot_start_half_way(encoder_checkpoints, tmp_path):
         train_downstream(ds, lambda: make(enc), eval_env, tmp_path, longer, {})
 
 
+def test_model_selection_switched_off_on_resume_selects_nothing(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    selecting = TrainSettings(**{**SETTINGS, "keep_best": True})
+    first = train_downstream(
+        downstream(eval_env), lambda: make(enc), eval_env, tmp_path, selecting, {}
+    )
+    assert first["selected"] is not None
+    again = train_downstream(
+        downstream(eval_env), lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {}
+    )
+    assert again["frames"] == 40 and again["selected"] is None
+
+
 def test_a_pipeline_drives_the_routes_it_names_in_any_order(encoder_checkpoints):
     """Through the encoder and context transforms, the requested route is the one driven, and
     the same weights score the same on a route whatever was driven before."""

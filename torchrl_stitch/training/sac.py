@@ -702,7 +702,9 @@ def train_downstream(
         saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
-    best = checkpoints.best()
+    best = checkpoints.best() if settings.keep_best else None
+    if not settings.keep_best:  # (a run resumed with model selection switched off)
+        record["selected"] = None
     if settings.keep_best and record["curve"] and record.get("selected") is None:
         raise ValueError(
             f"{latest} was trained without keep_best: the weights of its curve points so far "
