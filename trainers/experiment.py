@@ -49,7 +49,7 @@ from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
 from torchrl_stitch.stitching import not_applicable
-from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancy
+from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancies
 from torchrl_stitch.updates import case_update
 
 import prerequisites  # trainers/prerequisites.py: the one build path
@@ -153,8 +153,9 @@ def check_cfg(cfg: DictConfig) -> None:
 
 def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: list) -> None:
     """``d_A`` of every trained stitcher's map at each point of its fit curve (the snapshot the
-    stitch stage kept) through that seed's native stack, on the paired test states: whether
-    more optimiser steps help what the policy reads, beside what the decoder reads."""
+    stitch stage kept) through that seed's native stack, on the paired test states (encoded
+    once per case and seed): whether more optimiser steps help what the policy reads, beside
+    what the decoder reads."""
     roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
     for name in driven:
         update, entry = case_update(name), results["cases"][name]
@@ -163,26 +164,31 @@ def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: 
             ref.checkpoint(roots["perception_root"], preset)
             for ref in (update.source_ref, update.target_ref)
         )
-        for kind, by_seed in entry["fit_curves"].items():
-            for seed, curve in by_seed.items():
+        for seed in {s for by_seed in entry["fit_curves"].values() for s in by_seed}:
+            points = {}  # (kind, index) -> the curve point, with its snapshot
+            for kind, by_seed in entry["fit_curves"].items():
                 fitted = stages[stitch_stage(name, kind, int(seed))].output
-                native = load_downstream(
-                    stages[native_stage(update.target, int(seed))].output / "downstream"
-                )[0]
-                for point in curve:
+                for i, point in enumerate(by_seed.get(seed, [])):
                     snapshot = fitted / point.get("checkpoint", "missing")
-                    if not checkpoint_exists(snapshot):  # a stage fitted before snapshots
-                        continue
-                    point["d_A"] = pipeline_discrepancy(
-                        data,
-                        target,
-                        update.target_side,
-                        source,
-                        update.source_side,
-                        snapshot,
-                        native,
-                        native,
-                    )["total_variation"]
+                    if checkpoint_exists(snapshot):  # (a stage fitted before snapshots: none)
+                        points[kind, i] = (point, snapshot)
+            if not points:
+                continue
+            native = load_downstream(
+                stages[native_stage(update.target, int(seed))].output / "downstream"
+            )[0]
+            d_a = pipeline_discrepancies(
+                data,
+                target,
+                update.target_side,
+                source,
+                update.source_side,
+                {key: snapshot for key, (_, snapshot) in points.items()},
+                native,
+                native,
+            )
+            for key, (point, _) in points.items():
+                point["d_A"] = d_a[key]["total_variation"]
 
 
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -427,6 +427,31 @@ def pipeline_discrepancy(
     tested encoder its own side (through ``stitcher``, if any) into ``tested``; the contexts
     are rebuilt from the expert's recorded actions (the dataset must be of the stacks' action
     space)."""
+    return pipeline_discrepancies(
+        dataset,
+        native_encoder,
+        native_side,
+        tested_encoder,
+        tested_side,
+        {"": stitcher},
+        native,
+        tested,
+    )[""]
+
+
+@torch.no_grad()
+def pipeline_discrepancies(
+    dataset: str | Path,
+    native_encoder: str | Path,
+    native_side: str,
+    tested_encoder: str | Path,
+    tested_side: str,
+    stitchers: Mapping[Hashable, str | Path | Sequence[str | Path] | None],
+    native: Downstream,
+    tested: Downstream,
+) -> dict[str, dict]:
+    """:func:`pipeline_discrepancy` for each of ``stitchers`` (name -> a checkpoint, a chain
+    of them, or ``None``), the test states encoded and the native policy read once."""
     rows = load_dataset(dataset, "test")
     starts, offset = [], 0
     for episode in load_manifest(dataset)["episodes"]:
@@ -441,16 +466,17 @@ def pipeline_discrepancy(
         model, _ = load_perception(checkpoint)
         data = side_data(dataset, side, "test", model.config.sensor_keys)
         latents[role] = encode(model.encoder, data["sensors"], model.config.sensor_keys)
-    if stitcher is not None:  # a checkpoint, or a chain of them
-        with torch.no_grad():
-            latents["tested"] = load_stitcher(stitcher)[0](latents["tested"])
     actions = rows["action"].float()
     native_out = policy_outputs(native, latents["native"], actions, starts)
-    tested_out = policy_outputs(tested, latents["tested"], actions, starts)
-    return {
-        **action_discrepancy(native_out, tested_out, tested.config.action),
-        "states": int(latents["native"].shape[0]),
-    }
+    out = {}
+    for name, stitcher in stitchers.items():
+        z = latents["tested"] if stitcher is None else load_stitcher(stitcher)[0](latents["tested"])
+        tested_out = policy_outputs(tested, z, actions, starts)
+        out[name] = {
+            **action_discrepancy(native_out, tested_out, tested.config.action),
+            "states": int(latents["native"].shape[0]),
+        }
+    return out
 
 
 # ---------------------------------------------------------------------------- training
