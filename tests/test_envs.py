@@ -12,6 +12,7 @@ from torchrl_stitch.envs import (
     MODALITIES,
     SUITES,
     TRAIN_ROUTE_LIMIT,
+    VALIDATION_ROUTES,
     make_env,
     route_state,
     train_routes,
@@ -72,6 +73,9 @@ def test_frame_stack_shifts_frames():
 
 def test_eval_routes_are_fixed_and_disjoint_from_training():
     assert len(EVAL_ROUTES) >= 20 and min(EVAL_ROUTES) >= TRAIN_ROUTE_LIMIT
+    # the validation routes (learning curves, model selection) are neither
+    assert min(VALIDATION_ROUTES) >= TRAIN_ROUTE_LIMIT
+    assert not set(VALIDATION_ROUTES) & set(EVAL_ROUTES)
     assert max(train_routes(0, 1000)) < TRAIN_ROUTE_LIMIT
     env = make_env(routes="eval", labels=False, modality="lidar")
     seeds = [int(env.reset()["info", "route_seed"]) for _ in range(3)]

@@ -235,7 +235,6 @@ def test_model_selection_keeps_the_best_validation_point(
     record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
     last = parameter_hash(ds)
     assert driven == [list(VALIDATION_ROUTES[:1])] * 3
-    assert not set(VALIDATION_ROUTES) & set(EVAL_ROUTES)
     assert record["selected"]["frames"] == selected == load_selected(ds, tmp_path)["frames"]
     assert parameter_hash(ds) == weights[selected]
     assert (parameter_hash(ds) == last) == (selected == 60)

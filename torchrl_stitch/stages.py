@@ -146,16 +146,22 @@ class Outcome:
     log: str | None
 
 
+def _keyed(stages: Sequence[Stage]):
+    """Each stage in dependency order with its key and its record (read as it is reached, so
+    after the stages before it ran)."""
+    keys: dict[str, str] = {}
+    for stage in order(stages):
+        key = keys[stage.name] = stage_key(stage, keys)
+        yield stage, key, read_record(stage)
+
+
 def plan(stages: Sequence[Stage]) -> list[tuple[Stage, str, float | None]]:
     """What :func:`run_stages` would do with each stage, in its order, without running any:
     ``(stage, status, seconds)``, the status ``cached`` (its record holds its key; seconds:
     what it took), ``resume`` (a folder without a record: the trainer resumes from its own
     checkpoints), ``stale`` (made by another config or inputs: reruns) or ``new``."""
-    keys: dict[str, str] = {}
     planned = []
-    for stage in order(stages):
-        key = keys[stage.name] = stage_key(stage, keys)
-        record = read_record(stage)
+    for stage, key, record in _keyed(stages):
         if record is not None:
             cached = record["key"] == key
             planned.append(
@@ -173,12 +179,9 @@ def run_stages(stages: Sequence[Stage], log_dir: str | Path, progress=None) -> l
     ``progress(stage, status)`` is called before (``running``) and after (``ran``,
     ``cached``) each stage. Raises :class:`StageFailed` on the first failing stage."""
     log_dir = Path(log_dir)
-    keys: dict[str, str] = {}
     outcomes = []
-    for stage in order(stages):
-        key = keys[stage.name] = stage_key(stage, keys)
+    for stage, key, record in _keyed(stages):
         output = Path(stage.output)
-        record = read_record(stage)
         if record is not None and record["key"] == key:
             outcomes.append(Outcome(stage.name, key, "cached", 0.0, str(output), None))
             if progress:
