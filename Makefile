@@ -32,7 +32,7 @@ test: lint
 # Main job on a small embedded default: the experiment on cases 1 and 5 at the quick preset
 # (every stage trained here; prints Tables 1 and 2, writes runs/experiment/quick_discrete/).
 demo: setup
-	$(BIN)/python trainers/experiment.py preset=quick cases=[case1,case5]
+	$(BIN)/python trainers/experiment.py preset=quick
 
 bench: setup
 	$(BIN)/python benchmarks/env_speed.py

@@ -181,7 +181,7 @@ def test_alignment_only_case_reports_stitchers_that_do_not_apply():
         aligned=["case7"],
         stitchers={"case7": ["conv"]},
         not_applicable={"case7": {"linear": "too large"}},
-        baselines=[],
+        baselines={},
         blind=False,
     )
     case = results["cases"]["case7"]
@@ -242,7 +242,7 @@ def test_seeds_pool_into_the_tables_as_computed_by_hand():
             metrics[stage] = drive(seed, scores[method], d_a)
         metrics[stitch_stage("case1", "linear", seed)] = fitted(seed, 0.8 + seed / 10)
     results = build_results(
-        metrics, ["case1"], ["case1"], {"case1": ["linear"]}, {}, [], False, seeds=[0, 1]
+        metrics, ["case1"], ["case1"], {"case1": ["linear"]}, {}, {"case1": []}, False, [0, 1]
     )
     linear = results["cases"]["case1"]["driving"]["linear"]
     assert linear["ds"]["mean"] == pytest.approx(470 / 6) and linear["ds"]["n"] == 6
@@ -273,7 +273,7 @@ def test_every_seed_gets_its_own_stages(tmp_path):
     stages = {s.name: s for s in runner.make_stages(cfg, ["case1"], ["case1"])}
     kinds = runner.case_stitchers(cfg, "case1")[0]
     for seed in (0, 1):
-        names = stage_names("case1", kinds, cfg.baselines, seed)
+        names = stage_names("case1", kinds, runner.case_baselines(cfg, "case1"), seed)
         fit = stages[stitch_stage("case1", "linear", seed)]
         assert fit.config["seed"] == seed
         for method, name in names.items():
@@ -283,3 +283,39 @@ def test_every_seed_gets_its_own_stages(tmp_path):
         assert ("record" in stages[names["linear"]].config) == (seed == 0)  # videos: one seed
     outputs = [s.output for s in stages.values()]
     assert len(set(outputs)) == len(outputs)  # no two stages share a folder
+
+
+def test_baselines_run_only_for_baseline_cases_and_after_every_stitched_row(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(ROOT / "trainers"))
+    import experiment as runner  # trainers/experiment.py
+
+    overrides = [
+        "preset=tiny",
+        "cases=[case1,case2]",
+        "baseline_cases=[case1]",
+        "seeds=[0,1]",
+        f"root={tmp_path}",
+    ]
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=overrides)
+        full = compose("experiment", overrides=["preset=full"])
+        with pytest.raises(ValueError, match=r"baseline_cases \['case6'\] are not driven"):
+            runner.check_cfg(
+                compose("experiment", overrides=[*overrides, "baseline_cases=[case6]"])
+            )
+    names = [s.name for s in runner.make_stages(cfg, ["case1", "case2"], ["case1", "case2"])]
+    baselines = [n for n in names if n.startswith(("retrain/", "finetune/"))]
+    assert baselines == [  # seed by seed, none for case2
+        "retrain/case1",
+        "finetune/case1",
+        "retrain/case1/s1",
+        "finetune/case1/s1",
+    ]
+    first_baseline = names.index(baselines[0])
+    assert all(not n.startswith("eval/") for n in names[first_baseline:])  # long runs last
+    # the full preset names the paper's set: cases 1, 5, 6 with baselines, 2-4 stitched only
+    assert list(full.cases) == ["case1", "case2", "case3", "case4", "case5", "case6"]
+    assert [c for c in full.cases if runner.case_baselines(full, c)] == ["case1", "case5", "case6"]
+    assert len(full.alignment_cases) == 7 and list(full.seeds) == [0, 1, 2]

@@ -128,14 +128,14 @@ def build_results(
     aligned: Sequence[str],
     stitchers: Mapping[str, Sequence[str]],
     not_applicable: Mapping[str, Mapping[str, str]],
-    baselines: Sequence[str],
+    baselines: Mapping[str, Sequence[str]],
     blind: bool,
     seeds: Sequence[int] = (0,),
 ) -> dict:
     """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``) of
     every seed; ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why
-    the others were not. Driving figures pool the seeds x routes; costs and alignment are
-    means over seeds."""
+    the others were not, ``baselines`` the baselines run for each driven case. Driving figures
+    pool the seeds x routes; costs and alignment are means over seeds."""
     cases = {}
     for name in (c for c in CASES if c in {*driven, *aligned}):
         case, kinds = CASES[name], stitchers[name]
@@ -152,7 +152,7 @@ def build_results(
             "not_applicable": dict(not_applicable.get(name, {})),
         }
         if name in driven:
-            methods = {s: stage_names(name, kinds, baselines, s) for s in seeds}
+            methods = {s: stage_names(name, kinds, baselines[name], s) for s in seeds}
             entry["driving"] = {
                 m: _driving([metrics[methods[s][m]] for s in seeds]) for m in methods[seeds[0]]
             }

@@ -1,7 +1,7 @@
 """The experiment: does stitching keep a frozen driving stack working, and at what cost?
 
-    python trainers/experiment.py preset=quick cases=[case1,case5]        # make demo
-    python trainers/experiment.py preset=full cases=[case1,case5,case6]
+    python trainers/experiment.py preset=quick    # make demo: cases 1 and 5, one seed
+    python trainers/experiment.py preset=full     # the paper's set: the preset's ``experiment``
 
 Runs every stage the cases need through the other trainers: collect the paired datasets, train
 the perception models, train the native downstream stack on each target, then per case drive
@@ -48,7 +48,7 @@ from torchrl_stitch.layout import (
 from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
-from torchrl_stitch.stitching import not_applicable
+from torchrl_stitch.stitching import not_applicable, stitcher_class
 from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancies
 from torchrl_stitch.updates import case_update
 
@@ -59,12 +59,16 @@ VERSIONS = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "torch
 
 
 def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str]]:
-    """The configured stitchers that apply to ``case``, and why the others do not."""
+    """The configured stitchers that apply to ``case``, and why the others do not (a policy
+    stitcher is fitted through the target's native stack: only where one is driven)."""
     spec = get_case(case)
     shapes = [MODELS[m].config.latent_shape for m in (spec.source, spec.target)]
+    stacks = {get_case(c).target for c in cfg.cases}
     kinds, skipped = [], {}
     for kind in [*cfg.stitchers, *cfg.extra_stitchers]:
         reason = not_applicable(kind, *shapes)
+        if reason is None and stitcher_class(kind).through_policy and spec.target not in stacks:
+            reason = f"{kind} is fitted through a native stack, and none is driven on {spec.target}"
         if reason is None:
             kinds.append(kind)
         else:
@@ -72,10 +76,19 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
     return kinds, skipped
 
 
+def case_baselines(cfg: DictConfig, case: str) -> list[str]:
+    """The baselines (retrain, finetune) run for a driven ``case``: none outside
+    ``baseline_cases``."""
+    if cfg.baseline_cases is None or case in cfg.baseline_cases:
+        return list(cfg.baselines)
+    return []
+
+
 def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[Stage]:
     """Every stage the cases need for every seed (:mod:`prerequisites`), each naming the stages
     it reads: per env seed a native stack, its blind control, a stitcher fitted on the pairs
-    that seed samples, and every driven pipeline and baseline."""
+    that seed samples, and every driven pipeline and baseline. The baselines (the long
+    trainings) come last, seed by seed, so an interrupted run has every stitched row first."""
     cases = [get_case(c) for c in dict.fromkeys([*driven, *aligned])]
     stages = [
         prerequisites.stitch_stage(cfg, case.name, kind, seed=seed)
@@ -85,25 +98,32 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     ]
     for seed in cfg.seeds:
         stages += seed_stages(cfg, driven, seed, video=seed == cfg.seeds[0])
+    for seed in cfg.seeds:
+        stages += baseline_stages(cfg, driven, seed)
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
 
+def _downstream(cfg, seed, name, mode, transform, native, updated=None, stitcher=None, **kw):
+    return prerequisites.downstream_stage(
+        cfg, name, mode, transform, native, updated, stitcher, seed=seed, action=cfg.action, **kw
+    )
+
+
 def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> list[Stage]:
-    """The downstream runs of one env seed (with the videos of ``record_routes`` if
-    ``video``)."""
+    """The native stacks and driven pipelines of one env seed (with the videos of
+    ``record_routes`` if ``video``)."""
     routes = list(cfg.record_routes) if video else []
 
     def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=(), rec=()):
-        return prerequisites.downstream_stage(
+        return _downstream(
             cfg,
+            seed,
             name,
             mode,
             transform,
             native,
             updated,
             stitcher,
-            seed=seed,
-            action=cfg.action,
             needs=needs,
             record_routes=rec,
         )
@@ -122,7 +142,7 @@ def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> l
         case = get_case(name)
         s, t = case.source, case.target
         kinds = case_stitchers(cfg, name)[0]
-        names = stage_names(name, kinds, cfg.baselines, seed)
+        names = stage_names(name, kinds, [], seed)
         native = [native_stage(t, seed)]
         stages.append(
             downstream(names[NO_ACTION], "eval", "direct", t, s, needs=native, rec=routes)
@@ -132,8 +152,28 @@ def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> l
             stages.append(
                 downstream(names[kind], "eval", "stitched", t, s, kind, needs=needs, rec=routes)
             )
-        for mode in cfg.baselines:
-            stages.append(downstream(names[mode], mode, "direct", t, s, needs=native))
+    return stages
+
+
+def baseline_stages(cfg: DictConfig, driven: list[str], seed: int) -> list[Stage]:
+    """The retrain / finetune runs of one env seed, for the cases that have them."""
+    stages = []
+    for name in driven:
+        case, modes = get_case(name), case_baselines(cfg, name)
+        names = stage_names(name, [], modes, seed)
+        for mode in modes:
+            stages.append(
+                _downstream(
+                    cfg,
+                    seed,
+                    names[mode],
+                    mode,
+                    "direct",
+                    case.target,
+                    case.source,
+                    needs=[native_stage(case.target, seed)],
+                )
+            )
     return stages
 
 
@@ -149,6 +189,12 @@ def check_cfg(cfg: DictConfig) -> None:
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
+    undriven = set(cfg.baseline_cases or []) - set(cfg.cases)
+    if undriven:
+        raise ValueError(
+            f"baseline_cases {sorted(undriven)} are not driven: every baseline case must be in "
+            f"cases {list(cfg.cases)}"
+        )
 
 
 def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: list) -> None:
@@ -226,7 +272,8 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                 f"figures/{name}"
             )
         if "driving" in entry:
-            names = stage_names(case, kinds, cfg.baselines, seed)
+            modes = case_baselines(cfg, case)
+            names = stage_names(case, kinds, modes, seed)
             clips = {"native": record_stage(entry["target"], seed), NO_ACTION: names[NO_ACTION]}
             clips.update({kind: names[kind] for kind in kinds})
             videos = [stages[stage].output / "drive.gif" for stage in clips.values()]
@@ -236,7 +283,7 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                 figures[f"{case}: {' / '.join(clips)} on the same route, one above the other"] = (
                     f"figures/{name}"
                 )
-            curves = {mode: metrics[names[mode]]["learning_curve"] for mode in cfg.baselines}
+            curves = {mode: metrics[names[mode]]["learning_curve"] for mode in modes}
             native = results["native"][entry["target"]]
             if curves:
                 name = f"{case}_adaptation.png"
@@ -299,7 +346,7 @@ def main(cfg: DictConfig) -> None:
         aligned,
         {c: a[0] for c, a in applicable.items()},
         {c: a[1] for c, a in applicable.items() if a[1]},
-        list(cfg.baselines),
+        {c: case_baselines(cfg, c) for c in driven},
         cfg.blind,
         list(cfg.seeds),
     )

@@ -1,27 +1,32 @@
-# python trainers/experiment.py preset=quick cases=[case1,case5]
+# python trainers/experiment.py preset=quick   (make demo; preset=full: the paper's Tables 1-3)
 defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
   - _self_
 
-cases: [case1, case5]  # the perception updates driven in closed loop (case1 ... case7)
-alignment_cases: null  # cases whose alignment row (Table 3) is also measured, without driving
-                       # (null: the driven cases; e.g. [case1,case2,case3,case4,case5,case6,case7])
+cases: ${preset.experiment.cases}  # the perception updates driven in closed loop
+                     # (case1 ... case6; the preset's experiment.cases by default)
+baseline_cases: ${preset.experiment.baseline_cases}  # driven cases that are also retrained
+                     # and fine-tuned (null: every driven case; []: none)
+alignment_cases: ${preset.experiment.alignment_cases}  # cases whose alignment row (Table 3)
+                     # is measured, driven or not (null: the driven cases; e.g.
+                     # [case1,case2,case3,case4,case5,case6,case7])
 stitchers: [linear, conv]  # the paper's stitchers: fitted, aligned and driven for every case
                      # (n/a where one does not apply: linear on case7's detection maps)
-extra_stitchers: [conv_ls, conv_long, spatial_linear, policy, policy_conv]  # beyond the paper,
-                     # measured the same way (conv_ls: conv warm-started by least squares;
-                     # conv_long: conv trained to convergence, 1024 steps; policy*:
-                     # fitted through the frozen downstream; procrustes, ...)
+extra_stitchers: [conv_ls, conv_long, spatial_linear, procrustes, policy, policy_conv]
+                     # beyond the paper, measured the same way (conv_ls: conv warm-started by
+                     # least squares; conv_long: conv trained to convergence, 1024 steps;
+                     # procrustes: a scaled rotation; policy*: fitted through the frozen
+                     # downstream)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
 ridge: 0.0           # ridge term of linear / spatial_linear stitchers
 record_routes: [1000000]  # eval routes each case's native / no action / stitched pipelines
                      # drive again on video (figures/<case>_drive.gif; []: no videos)
-seeds: [0]           # env seeds: per seed a native stack, its stitchers (pairs sampled
-                     # by the seed), every driven pipeline and baseline; tables pool them
+seeds: ${preset.experiment.seeds}  # env seeds: per seed a native stack, its stitchers (pairs
+                     # sampled by the seed), every driven pipeline and baseline; tables pool them
 plan: false          # true: list every stage and what a run would do with it (cached, resume,
                      # stale, new), then stop without running any
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers

@@ -34,3 +34,9 @@ sac:                 # downstream (world model + SAC)
   buffer_size: 100000  # replay capacity (capped at the run's budget)
   heads: 4           # world-model attention heads per layer
   hidden: 256        # width of the SAC actor and critic MLPs and of the world-model heads
+experiment:          # what `python trainers/experiment.py preset=full` runs (the paper's Tables 1-3)
+  cases: [case1, case2, case3, case4, case5, case6]  # driven in closed loop
+  baseline_cases: [case1, case5, case6]  # driven cases also retrained / fine-tuned (the others:
+                     # no action and the stitchers only, to keep the compute bounded)
+  alignment_cases: [case1, case2, case3, case4, case5, case6, case7]  # Table 3's rows
+  seeds: [0, 1, 2]   # env seeds: per seed every downstream run and a stitcher fitted on its pairs

@@ -35,3 +35,8 @@ sac:                 # downstream (world model + SAC)
   buffer_size: 100000  # replay capacity (capped at the run's budget)
   heads: 4           # world-model attention heads per layer
   hidden: 256        # width of the SAC actor and critic MLPs and of the world-model heads
+experiment:          # what `python trainers/experiment.py preset=quick` runs (make demo)
+  cases: [case1, case5]  # driven in closed loop
+  baseline_cases: [case1, case5]  # driven cases also retrained / fine-tuned
+  alignment_cases: null  # Table 3's rows (null: the driven cases)
+  seeds: [0]         # env seeds
