@@ -103,27 +103,22 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
 
-def _downstream(cfg, seed, name, mode, transform, native, updated=None, stitcher=None, **kw):
-    return prerequisites.downstream_stage(
-        cfg, name, mode, transform, native, updated, stitcher, seed=seed, action=cfg.action, **kw
-    )
-
-
 def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> list[Stage]:
     """The native stacks and driven pipelines of one env seed (with the videos of
     ``record_routes`` if ``video``)."""
     routes = list(cfg.record_routes) if video else []
 
     def downstream(name, mode, transform, native, updated=None, stitcher=None, needs=(), rec=()):
-        return _downstream(
+        return prerequisites.downstream_stage(
             cfg,
-            seed,
             name,
             mode,
             transform,
             native,
             updated,
             stitcher,
+            seed=seed,
+            action=cfg.action,
             needs=needs,
             record_routes=rec,
         )
@@ -163,14 +158,15 @@ def baseline_stages(cfg: DictConfig, driven: list[str], seed: int) -> list[Stage
         names = stage_names(name, [], modes, seed)
         for mode in modes:
             stages.append(
-                _downstream(
+                prerequisites.downstream_stage(
                     cfg,
-                    seed,
                     names[mode],
                     mode,
                     "direct",
                     case.target,
                     case.source,
+                    seed=seed,
+                    action=cfg.action,
                     needs=[native_stage(case.target, seed)],
                 )
             )
