@@ -5,7 +5,7 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from torchrl_stitch.stages import stage_key
+from torchrl_stitch.stages import order, stage_key
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "trainers"))
@@ -42,3 +42,18 @@ def test_a_given_stitcher_checkpoint_gets_a_folder_of_its_own():
     assert own.run_dir.endswith("m1_quick_eval_stitched_m6_linear_s0")
     assert "_stitched_m6_file_" in given.run_dir and "_stitched_m6_file_" in chain.run_dir
     assert len({own.run_dir, given.run_dir, chain.run_dir}) == 3
+
+
+def test_a_trainer_given_only_perception_stages_gets_each_model_s_own_dataset():
+    # trainers/stitch.py hands its source's and target's perception stages; m8 (case 6's
+    # source) trains on the real-domain dataset, which no case pairs on
+    cfg = sac_config()
+    graph = prerequisites.with_prerequisites(
+        cfg, [prerequisites.perception_stage(cfg, m) for m in ("m8", "m6")]
+    )
+    assert [s.name for s in order(graph)] == [
+        "collect/real",
+        "collect/sim",
+        "perception/m8",
+        "perception/m6",
+    ]

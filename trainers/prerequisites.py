@@ -281,6 +281,7 @@ def with_prerequisites(
     stages = list(stages)
     wanted = {n for s in stages for n in s.needs}
     models = {n.split("/", 1)[1] for n in wanted if n.startswith("perception/")}
+    models |= {s.config["model"] for s in stages if s.name.startswith("perception/")}
     models |= {get_case(s.config["case"]).source for s in stages if "case" in s.config}
     models |= {get_case(s.config["case"]).target for s in stages if "case" in s.config}
     datasets = {MODELS[m].dataset.name for m in models} | {CASE_DOMAIN}
