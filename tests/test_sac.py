@@ -22,6 +22,7 @@ from torchrl_stitch.training.sac import (
     TrainSettings,
     action_discrepancy,
     check_latent_shape,
+    curve_target_ds,
     evaluate_downstream,
     load_downstream,
     load_selected,
@@ -264,6 +265,13 @@ def test_model_selection_switched_off_on_resume_selects_nothing(encoder_checkpoi
         downstream(eval_env), lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {}
     )
     assert again["frames"] == 40 and again["selected"] is None
+
+
+def test_curves_are_measured_against_the_native_curve_point_not_its_final_ds():
+    curve = [{"frames": 10, "ds": 40.0}, {"frames": 20, "ds": 70.0}, {"frames": 30, "ds": 60.0}]
+    native = {"driving": {"ds": {"mean": 90.0}}, "learning_curve": curve, "selected": None}
+    assert curve_target_ds(native) == 60.0  # the last point, not the eval routes' 90
+    assert curve_target_ds({**native, "selected": curve[1]}) == 70.0
 
 
 def test_a_pipeline_drives_the_routes_it_names_in_any_order(encoder_checkpoints):

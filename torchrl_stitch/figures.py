@@ -113,27 +113,30 @@ def _finish_plot(
 
 
 def learning_curve(path: str | Path, curve: Sequence[Mapping], title: str = "") -> Path:
-    """DS and RC of the evaluations during training, against environment steps."""
+    """DS and RC of the evaluations during training (on the validation routes), against
+    environment steps."""
     fig, ax = plt.subplots(figsize=(5, 3.2))
     ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label="DS")
     ax.plot([p["frames"] for p in curve], [p["rc"] for p in curve], "s--", label="RC")
     return _finish_plot(
-        fig, ax, path, "environment steps", "score (eval routes)", title, score_axis=True
+        fig, ax, path, "environment steps", "score (validation routes)", title, score_axis=True
     )
 
 
 def adaptation_curves(
     path: str | Path, curves: Mapping[str, Sequence[Mapping]], native_ds: float, title: str = ""
 ) -> Path:
-    """DS against environment steps of several training runs (native, retrain, finetune),
-    with the native stack's final DS and the 90 % line that counts as recovered."""
+    """DS on the validation routes against environment steps of several training runs
+    (native, retrain, finetune), with ``native_ds``, the native DS on those same routes
+    (:func:`~torchrl_stitch.training.sac.curve_target_ds`), and the 90 % line that counts as
+    recovered."""
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     for label, curve in curves.items():
         ax.plot([p["frames"] for p in curve], [p["ds"] for p in curve], "o-", label=label)
-    ax.axhline(native_ds, color="k", lw=0.8, label="native DS")
+    ax.axhline(native_ds, color="k", lw=0.8, label="native DS (its curve point)")
     ax.axhline(0.9 * native_ds, color="k", lw=0.8, ls=":", label="90 % of native")
     return _finish_plot(
-        fig, ax, path, "environment steps", "DS (eval routes)", title, score_axis=True
+        fig, ax, path, "environment steps", "DS (validation routes)", title, score_axis=True
     )
 
 

@@ -49,7 +49,7 @@ from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stages import Stage, StageFailed, run_stages
 from torchrl_stitch.stitching import not_applicable, stitcher_class
-from torchrl_stitch.training.sac import load_downstream, pipeline_discrepancies
+from torchrl_stitch.training.sac import curve_target_ds, load_downstream, pipeline_discrepancies
 from torchrl_stitch.updates import case_update
 
 import prerequisites  # trainers/prerequisites.py: the one build path
@@ -280,14 +280,14 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                     f"figures/{name}"
                 )
             curves = {mode: metrics[names[mode]]["learning_curve"] for mode in modes}
-            native = results["native"][entry["target"]]
+            native = metrics[native_stage(entry["target"], seed)]
             if curves:
                 name = f"{case}_adaptation.png"
                 adaptation_curves(
                     figures_dir / name,
                     {"native": native["learning_curve"], **curves},
-                    native["ds"]["mean"],
-                    title=f"{case}: retraining and fine-tuning",
+                    curve_target_ds(native),
+                    title=f"{case}: retraining and fine-tuning (seed {seed})",
                 )
                 figures[f"{case}: learning curves of retraining and fine-tuning"] = (
                     f"figures/{name}"

@@ -49,6 +49,7 @@ from torchrl_stitch.training.sac import (
     Downstream,
     TrainSettings,
     check_latent_shape,
+    curve_target_ds,
     evaluate_downstream,
     load_downstream,
     load_selected,
@@ -271,7 +272,7 @@ def native_target_ds(cfg: DictConfig, routes) -> float | None:
             f"{native.get('curve_routes')}, not on these {list(routes)}: retrain it with this "
             "preset's eval_routes"
         )
-    return (native.get("selected") or native["learning_curve"][-1])["ds"]
+    return curve_target_ds(native)
 
 
 # ---------------------------------------------------------------------------- the run

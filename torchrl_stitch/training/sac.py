@@ -859,6 +859,13 @@ def load_selected(downstream: Downstream, run_dir: str | Path) -> dict:
     return load_state(checkpoints.latest() / "state.pt")["record"]["selected"]
 
 
+def curve_target_ds(native_metrics: Mapping) -> float:
+    """The native DS that a retrain / finetune learning curve is measured against: the native
+    run's own curve point on the same curve routes, the selected one or else the last (its
+    ``metrics.json``; the final DS is on other routes, the eval routes)."""
+    return (native_metrics.get("selected") or native_metrics["learning_curve"][-1])["ds"]
+
+
 def parameter_hash(downstream: Downstream) -> str:
     """A fingerprint of every downstream weight (to prove evaluation changes none)."""
     h = hashlib.sha256()
