@@ -475,8 +475,9 @@ def render_report(
         "the fit. Peak host memory: the run's peak for retrain / finetune, the fit's own for a "
         "stitcher (above the loaded dataset). Steps to 90 % native DS: the first evaluation "
         "during training (on the `eval_routes` validation routes) at or above 90 % of the "
-        "native stack's DS on the same routes (its selected curve point); for a method without "
-        "interaction, 0 if its DS on the eval routes reaches 90 % of the native one's there.",
+        "native stack's DS on the same routes (its selected curve point, or else its last); "
+        "for a method without interaction, 0 if its DS on the eval routes reaches 90 % of the "
+        "native one's there.",
         "",
         efficiency_table(results),
         "",
