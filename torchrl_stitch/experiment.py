@@ -174,7 +174,6 @@ def build_results(
                 **_driving(runs),
                 "interaction_steps": runs[0]["interaction_steps"],
                 "training_time_s": sum(m["training_time_s"] for m in runs) / len(runs),
-                "learning_curve": runs[0]["learning_curve"],
                 "learning_curves": {
                     str(s): m["learning_curve"] for s, m in zip(seeds, runs, strict=True)
                 },
