@@ -261,6 +261,57 @@ def test_seeds_pool_into_the_tables_as_computed_by_hand():
     assert "| case1 | linear |" in driving_table(results)
 
 
+def test_baselines_on_fewer_seeds_pool_and_pair_on_their_own_seeds():
+    per_seed = {  # retrain on seed 1 only; the other rows on both seeds
+        0: {"no shift": [80, 90, 100], "no action": [20, 30, 40], "linear": [70, 90, 100]},
+        1: {"no shift": [60, 90, 90], "no action": [10, 30, 20], "linear": [60, 60, 90]},
+    }
+    metrics = {}
+    for seed, scores in per_seed.items():
+        for method, stage in stage_names("case1", ["linear"], [], seed).items():
+            metrics[stage] = drive(seed, scores[method])
+        metrics[stitch_stage("case1", "linear", seed)] = fitted(seed, 0.8)
+    metrics[stage_names("case1", [], ["retrain"], 1)["retrain"]] = drive(1, [70, 100, 90])
+    results = build_results(
+        metrics, ["case1"], ["case1"], {"case1": ["linear"]}, {}, {"case1": ["retrain"]},
+        False, [0, 1], baseline_seeds=[1],
+    )  # fmt: skip
+    driving = results["cases"]["case1"]["driving"]
+    assert list(driving) == ["no shift", "no action", "retrain", "linear"]
+    retrain = driving["retrain"]
+    assert retrain["ds"]["mean"] == pytest.approx(260 / 3) and retrain["ds"]["ci"]["seeds"] == 1
+    # paired to seed 1's no shift only: +10, +10, 0
+    assert retrain["ds_minus_no_shift"]["mean"] == pytest.approx(20 / 3)
+    assert driving["linear"]["ds"]["n"] == 6  # the stitched rows keep both seeds
+    cost = results["cases"]["case1"]["efficiency"]
+    assert list(cost) == ["no action", "retrain", "linear"]
+    assert cost["retrain"]["runtime_s"] == pytest.approx(11.0)  # seed 1's training
+    # the linear fits' mean (1 s, 2 s) against seed 1's retraining
+    assert cost["linear"]["runtime_s_pct_of_retrain"] == pytest.approx(100 * 1.5 / 11.0)
+    assert results["baseline_seeds"] == [1]
+
+
+def test_baseline_seeds_choose_which_seeds_retrain(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(ROOT / "trainers"))
+    import experiment as runner  # trainers/experiment.py
+
+    overrides = ["preset=tiny", "cases=[case1]", "seeds=[0,1]", f"root={tmp_path}"]
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=[*overrides, "baseline_seeds=[1]"])
+        bad = compose("experiment", overrides=[*overrides, "baseline_seeds=[2]"])
+    runner.check_cfg(cfg)
+    with pytest.raises(ValueError, match=r"baseline_seeds must list distinct seeds out of"):
+        runner.check_cfg(bad)
+    names = [s.name for s in runner.make_stages(cfg, ["case1"], ["case1"])]
+    assert [n for n in names if n.startswith(("retrain/", "finetune/"))] == [
+        "retrain/case1/s1",
+        "finetune/case1/s1",
+    ]
+    assert "eval/case1/linear" in names and "eval/case1/linear/s1" in names
+
+
 def test_every_seed_gets_its_own_stages(tmp_path):
     from hydra import compose, initialize_config_dir
 

@@ -114,12 +114,16 @@ def _units(by_route: Mapping[str, float]) -> dict[tuple[int, int], float]:
 
 def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]:
     """Each method's DS minus the no-shift DS on the same seeds and routes, with its paired
-    bootstrap 95 % interval (``None`` for no shift itself)."""
+    bootstrap 95 % interval (``None`` for no shift itself). A method driven on fewer seeds
+    (a baseline run on ``baseline_seeds``) is paired on its own seeds."""
     reference = _units(driving["no shift"]["ds_by_route"])
-    return {
-        m: None if m == "no shift" else paired_difference(_units(d["ds_by_route"]), reference)
-        for m, d in driving.items()
-    }
+    paired = {}
+    for method, d in driving.items():
+        tested = _units(d["ds_by_route"])
+        seeds = {seed for seed, _ in tested}
+        same_seeds = {unit: ds for unit, ds in reference.items() if unit[0] in seeds}
+        paired[method] = None if method == "no shift" else paired_difference(tested, same_seeds)
+    return paired
 
 
 def build_results(
@@ -131,11 +135,14 @@ def build_results(
     baselines: Mapping[str, Sequence[str]],
     blind: bool,
     seeds: Sequence[int] = (0,),
+    baseline_seeds: Sequence[int] | None = None,
 ) -> dict:
     """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``) of
     every seed; ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why
-    the others were not, ``baselines`` the baselines run for each driven case. Driving figures
-    pool the seeds x routes; costs and alignment are means over seeds."""
+    the others were not, ``baselines`` the baselines run for each driven case, on
+    ``baseline_seeds`` (a subset of ``seeds``; ``None``: all of them). Driving figures pool
+    the seeds x routes a method ran on; costs and alignment are means over those seeds."""
+    baseline_seeds = list(seeds if baseline_seeds is None else baseline_seeds)
     cases = {}
     for name in (c for c in CASES if c in {*driven, *aligned}):
         case, kinds = CASES[name], stitchers[name]
@@ -152,14 +159,25 @@ def build_results(
             "not_applicable": dict(not_applicable.get(name, {})),
         }
         if name in driven:
-            methods = {s: stage_names(name, kinds, baselines[name], s) for s in seeds}
+            methods = {
+                s: stage_names(name, kinds, baselines[name] if s in baseline_seeds else [], s)
+                for s in seeds
+            }
+            every_method = stage_names(name, kinds, baselines[name], seeds[0])
+            ran_on = {m: [s for s in seeds if m in methods[s]] for m in every_method}
+            ran_on = {m: on for m, on in ran_on.items() if on}
             entry["driving"] = {
-                m: _driving([metrics[methods[s][m]] for s in seeds]) for m in methods[seeds[0]]
+                m: _driving([metrics[methods[s][m]] for s in on]) for m, on in ran_on.items()
             }
             for method, diff in paired_to_no_shift(entry["driving"]).items():
                 entry["driving"][method]["ds_minus_no_shift"] = diff
-            entry["efficiency"] = _mean_over_seeds(
-                [_efficiency(metrics, name, methods[s], kinds, s) for s in seeds]
+            costs = {s: _costs(metrics, name, methods[s], kinds, s) for s in seeds}
+            entry["efficiency"] = _with_shares_of_retrain(
+                {
+                    m: _mean_over_seeds([costs[s][m] for s in on])
+                    for m, on in ran_on.items()
+                    if m != "no shift"  # the reference, at no cost
+                }
             )
             native_ds = entry["driving"]["no shift"]["ds"]["mean"]
             for method in (NO_ACTION, *kinds):  # no interaction: recovered or not at all
@@ -185,6 +203,7 @@ def build_results(
         else {},
         "cases": cases,
         "seeds": list(seeds),
+        "baseline_seeds": baseline_seeds,
     }
 
 
@@ -204,10 +223,11 @@ def _alignment(metrics: Mapping, case: str, stitchers: Sequence[str], seed: int 
     }
 
 
-def _efficiency(
+def _costs(
     metrics: Mapping, case: str, methods: Mapping[str, str], stitchers: Sequence[str], seed: int = 0
 ) -> dict:
-    """What each method costs: parameters trained, memory, runtime, interaction steps."""
+    """What each method costs on one seed: parameters trained, memory, runtime, interaction
+    steps."""
     native = metrics[methods["no shift"]]
     downstream = native["downstream_parameters"]
     rows = {
@@ -256,6 +276,12 @@ def _efficiency(
             "interaction_steps": 0,
             "expert_steps": fit["pairs_cost"]["expert_steps"],
         }
+    return rows
+
+
+def _with_shares_of_retrain(rows: dict) -> dict:
+    """``rows`` (method -> its costs, means over the seeds it ran on) with each cost as a
+    percentage of retraining's (``None`` without a retrain row)."""
     reference = rows.get("retrain")
 
     def share(row, ref):
@@ -423,6 +449,14 @@ def alignment_table(results: Mapping, stitchers: Sequence[str]) -> str:
     )
 
 
+def _baseline_seeds_note(meta: Mapping) -> str:
+    """Which seeds retrain / finetune ran on, where not every seed."""
+    chosen = list(meta["baseline_seeds"])
+    if chosen == list(meta["seeds"]):
+        return ""
+    return f" (retrain / finetune: seed {', '.join(map(str, chosen))})"
+
+
 def render_report(
     results: Mapping, stitchers: Sequence[str], figures: Mapping[str, str], meta: Mapping
 ) -> str:
@@ -431,7 +465,8 @@ def render_report(
         "# torchrl-stitch experiment report",
         "",
         f"Preset `{meta['preset']}`, {meta['action']} actions, cases "
-        f"{', '.join(meta['cases'])}; env seeds {', '.join(map(str, meta['seeds']))}. "
+        f"{', '.join(meta['cases'])}; env seeds {', '.join(map(str, meta['seeds']))}"
+        f"{_baseline_seeds_note(meta)}. "
         f"Wall time {meta['wall_time_s'] / 60:.1f} min ({meta['stages_ran']} stages ran, "
         f"{meta['stages_cached']} cached). Finished {meta['finished']} on {meta['machine']}.",
         "",

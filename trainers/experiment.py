@@ -98,9 +98,14 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     ]
     for seed in cfg.seeds:
         stages += seed_stages(cfg, driven, seed, video=seed == cfg.seeds[0])
-    for seed in cfg.seeds:
+    for seed in baseline_seeds(cfg):
         stages += baseline_stages(cfg, driven, seed)
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
+
+
+def baseline_seeds(cfg: DictConfig) -> list[int]:
+    """The env seeds whose retrain / finetune run: ``baseline_seeds``, or every seed."""
+    return list(cfg.seeds if cfg.baseline_seeds is None else cfg.baseline_seeds)
 
 
 def seed_stages(cfg: DictConfig, driven: list[str], seed: int, video: bool) -> list[Stage]:
@@ -185,6 +190,12 @@ def check_cfg(cfg: DictConfig) -> None:
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
+    chosen = baseline_seeds(cfg)
+    if not chosen or len(set(chosen)) != len(chosen) or not set(chosen) <= set(cfg.seeds):
+        raise ValueError(
+            f"baseline_seeds must list distinct seeds out of seeds {list(cfg.seeds)} (or be "
+            f"null: every seed); got {chosen}"
+        )
     undriven = set(cfg.baseline_cases or []) - set(cfg.cases)
     if undriven:
         raise ValueError(
@@ -269,7 +280,7 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
             )
         if "driving" in entry:
             modes = case_baselines(cfg, case)
-            names = stage_names(case, kinds, modes, seed)
+            names = stage_names(case, kinds, [], seed)
             clips = {"native": record_stage(entry["target"], seed), NO_ACTION: names[NO_ACTION]}
             clips.update({kind: names[kind] for kind in kinds})
             videos = [stages[stage].output / "drive.gif" for stage in clips.values()]
@@ -279,15 +290,17 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                 figures[f"{case}: {' / '.join(clips)} on the same route, one above the other"] = (
                     f"figures/{name}"
                 )
-            curves = {mode: metrics[names[mode]]["learning_curve"] for mode in modes}
-            native = metrics[native_stage(entry["target"], seed)]
-            if curves:
+            if modes:
+                first = baseline_seeds(cfg)[0]  # the first seed the baselines ran on
+                trained = stage_names(case, [], modes, first)
+                curves = {mode: metrics[trained[mode]]["learning_curve"] for mode in modes}
+                native = metrics[native_stage(entry["target"], first)]
                 name = f"{case}_adaptation.png"
                 adaptation_curves(
                     figures_dir / name,
                     {"native": native["learning_curve"], **curves},
                     curve_target_ds(native),
-                    title=f"{case}: retraining and fine-tuning (seed {seed})",
+                    title=f"{case}: retraining and fine-tuning (seed {first})",
                 )
                 figures[f"{case}: learning curves of retraining and fine-tuning"] = (
                     f"figures/{name}"
@@ -345,6 +358,7 @@ def main(cfg: DictConfig) -> None:
         {c: case_baselines(cfg, c) for c in driven},
         cfg.blind,
         list(cfg.seeds),
+        baseline_seeds(cfg),
     )
     add_curve_discrepancy(cfg, results, by_name, driven)
     roots = prerequisites.roots_of(cfg)
@@ -353,6 +367,7 @@ def main(cfg: DictConfig) -> None:
         "cases": driven,
         "alignment_cases": aligned,
         "seeds": list(cfg.seeds),
+        "baseline_seeds": baseline_seeds(cfg),
         "machine": machine(),
         "wall_time_s": time.perf_counter() - start,
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

@@ -27,6 +27,9 @@ record_routes: [1000000]  # eval routes each case's native / no action / stitche
                      # drive again on video (figures/<case>_drive.gif; []: no videos)
 seeds: ${preset.experiment.seeds}  # env seeds: per seed a native stack, its stitchers (pairs
                      # sampled by the seed), every driven pipeline and baseline; tables pool them
+baseline_seeds: null # the seeds whose retrain / finetune run (null: every seed; e.g. [0]: one
+                     # seed's baselines, every other row on all seeds); a baseline's row pools
+                     # its own seeds and is paired to no shift on them
 plan: false          # true: list every stage and what a run would do with it (cached, resume,
                      # stale, new), then stop without running any
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
