@@ -119,10 +119,13 @@ def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]
     reference = _units(driving["no shift"]["ds_by_route"])
     paired = {}
     for method, d in driving.items():
+        if method == "no shift":
+            paired[method] = None
+            continue
         tested = _units(d["ds_by_route"])
         seeds = {seed for seed, _ in tested}
         same_seeds = {unit: ds for unit, ds in reference.items() if unit[0] in seeds}
-        paired[method] = None if method == "no shift" else paired_difference(tested, same_seeds)
+        paired[method] = paired_difference(tested, same_seeds)
     return paired
 
 
