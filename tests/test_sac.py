@@ -1,6 +1,7 @@
 """The downstream stack and its trainer on tiny configs."""
 
 import json
+import shutil
 import subprocess
 import sys
 from functools import partial
@@ -182,6 +183,17 @@ def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, t
     longer = TrainSettings(**{**settings.__dict__, "total_frames": 40})
     again = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, longer, {})
     assert again["frames"] == 40 and again["demo_s"] == record["demo_s"]  # not collected twice
+    # a process killed after the demonstrations, before its first checkpoint: the next one
+    # loads them and still counts what collecting them cost
+    for checkpoint in tmp_path.glob("step-*"):
+        shutil.rmtree(checkpoint)
+    resumed = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings, {})
+    assert resumed["demo_frames"] == 15 and resumed["demo_s"] == record["demo_s"] > 0
+    (tmp_path / "demos" / "COMPLETE").write_text("15\n")  # as written before costs were kept
+    for checkpoint in tmp_path.glob("step-*"):
+        shutil.rmtree(checkpoint)
+    older = train_downstream(downstream(eval_env), factory, eval_env, tmp_path, settings, {})
+    assert older["demo_frames"] == 15 and older["demo_s"] == 0.0  # its seconds unknown
 
 
 def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):

@@ -10,6 +10,7 @@ the critic).
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import time
 from collections.abc import Hashable, Mapping, Sequence
@@ -642,18 +643,26 @@ class _Checkpoints:
             return None
         return load_checkpoint(latest / "best", kind=KIND)[0]
 
-    def demos(self) -> TensorDict | None:
+    def demos(self) -> tuple[TensorDict, float | None] | None:
+        """The demonstrations and the seconds their collection took (``None`` in a folder
+        written before that was kept), or ``None`` if none are complete."""
         folder = self.run_dir / "demos"
         if not (folder / "COMPLETE").exists():
             return None
-        return TensorDict.load_memmap(folder / "data").clone()
+        written = json.loads((folder / "COMPLETE").read_text())
+        seconds = written["seconds"] if isinstance(written, dict) else None  # (was: the count)
+        return TensorDict.load_memmap(folder / "data").clone(), seconds
 
-    def save_demos(self, demos: TensorDict) -> None:
+    def save_demos(self, demos: TensorDict, seconds: float) -> None:
+        """``demos`` with what collecting them took, so a run resumed by another process
+        still counts their cost."""
         folder = self.run_dir / "demos"
         if folder.exists():
             shutil.rmtree(folder)
         demos.memmap(folder / "data")
-        (folder / "COMPLETE").write_text(f"{demos.shape[0]}\n")
+        (folder / "COMPLETE").write_text(
+            json.dumps({"frames": int(demos.shape[0]), "seconds": seconds}) + "\n"
+        )
 
 
 def _check_resumable(saved: dict, now: dict, where: Path) -> None:
@@ -744,13 +753,17 @@ def train_downstream(
     # -- demonstrations: the expert through the same pipeline, once ----------------------
     demo_rb = None
     if settings.demo_frames > 0:
-        demos = checkpoints.demos()
-        if demos is None:
+        saved = checkpoints.demos()
+        if saved is None:
             t0 = time.perf_counter()
             demos = collect_demonstrations(env_factory, settings.demo_frames, settings.seed)
-            checkpoints.save_demos(demos)
-            record["demo_s"] = time.perf_counter() - t0
-            record["demo_frames"] = int(demos.shape[0])
+            seconds = time.perf_counter() - t0
+            checkpoints.save_demos(demos, seconds)
+        else:  # collected by this run before, maybe by a process killed before a checkpoint
+            demos, seconds = saved
+        record["demo_frames"] = int(demos.shape[0])
+        if seconds is not None:
+            record["demo_s"] = seconds
         demo_rb = ReplayBuffer(storage=LazyTensorStorage(demos.shape[0], device=device))
         demo_rb.extend(demos)
     n_demo = int(round(settings.demo_ratio * settings.batch_size)) if demo_rb else 0
