@@ -95,6 +95,20 @@ def test_layerwise_cka_mlp_with_itself():
     np.testing.assert_allclose(matrix, matrix.T, atol=1e-12)
 
 
+@pytest.mark.parametrize("debiased", [True, False])
+def test_layerwise_cka_equals_pairwise_linear_cka(debiased):
+    # the Gram-matrix path of layerwise_cka against linear_cka's, layers narrower and wider
+    # than the number of samples
+    x = _gaussian(30, 5)
+    a = {"narrow": x, "wide": np.hstack([x, _gaussian(30, 60, 1)])}
+    b = {"mixed": x @ _gaussian(5, 5, 2) + 0.5 * _gaussian(30, 5, 3), "other": _gaussian(30, 40, 4)}
+    names_a, names_b, matrix = layerwise_cka(a, b, debiased)
+    expected = [[linear_cka(a[i], b[j], debiased) for j in names_b] for i in names_a]
+    np.testing.assert_allclose(matrix, expected, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match=r"features_a\['narrow'\] and features_b\['x'\] must"):
+        layerwise_cka(a, {"x": _gaussian(31, 5)})
+
+
 def test_feature_maps_removes_hooks_and_survives_inplace():
     model = torch.nn.Sequential(torch.nn.Linear(4, 6), torch.nn.ReLU(inplace=True))
     x = torch.randn(32, 4)

@@ -72,11 +72,56 @@ def _hsic(x: np.ndarray, y: np.ndarray, debiased: bool) -> float:
     k_ones = x @ x.sum(0) - diag_k
     l_ones = y @ y.sum(0) - diag_l
     trace = _trace_product(x, y) - float(diag_k @ diag_l)
+    return _debias(trace, k_ones, l_ones, n)
+
+
+def _hsic_gram(gram_x: np.ndarray, gram_y: np.ndarray, debiased: bool) -> float:
+    """:func:`_hsic` from the Gram matrices ``X X^T`` and ``Y Y^T`` of centred features (the
+    same value, in O(n^2) once the Gram matrices are formed)."""
+    if not debiased:
+        return float(np.sum(gram_x * gram_y))
+    diag_k, diag_l = np.diag(gram_x), np.diag(gram_y)
+    trace = float(np.sum(gram_x * gram_y)) - float(diag_k @ diag_l)
+    return _debias(trace, gram_x.sum(1) - diag_k, gram_y.sum(1) - diag_l, gram_x.shape[0])
+
+
+def _debias(trace: float, k_ones: np.ndarray, l_ones: np.ndarray, n: int) -> float:
+    """The U-statistic of the module docstring from ``tr(K~ L~)``, ``K~ 1`` and ``L~ 1``."""
     return (
         trace
         + float(k_ones.sum()) * float(l_ones.sum()) / ((n - 1) * (n - 2))
         - 2.0 / (n - 2) * float(k_ones @ l_ones)
     ) / (n * (n - 3))
+
+
+def _centred(x: np.ndarray, name: str, debiased: bool) -> np.ndarray:
+    """``x`` (a :func:`to_matrix`) centred, refusing what CKA is undefined on."""
+    n = x.shape[0]
+    min_n = 4 if debiased else 2
+    if n < min_n:
+        raise ValueError(
+            f"{'debiased' if debiased else 'biased'} CKA needs at least {min_n} samples, got {n}"
+        )
+    if x.shape[1] == 0 or np.ptp(x, axis=0).max() == 0:
+        raise ValueError(
+            f"{name} has zero variance: every feature is constant across the "
+            f"{n} samples, so CKA is undefined"
+        )
+    return x - x.mean(0)
+
+
+def _normalise(hsic_xy: float, hsic_xx: float, hsic_yy: float, n: int, names: str) -> float:
+    if hsic_xx <= 0 or hsic_yy <= 0:
+        raise ValueError(
+            f"debiased self-HSIC is not positive ({names}: {hsic_xx:.3g}, {hsic_yy:.3g}) "
+            f"with n = {n}: use more samples or debiased=False"
+        )
+    return hsic_xy / float(np.sqrt(hsic_xx * hsic_yy))
+
+
+def _same_n(n_x: int, n_y: int, names: str = "x and y") -> None:
+    if n_x != n_y:
+        raise ValueError(f"{names} must hold the same number of samples, got {n_x} and {n_y}")
 
 
 def linear_cka(
@@ -86,28 +131,15 @@ def linear_cka(
     inputs in the same order (see the module docstring for both estimators). 1 for
     representations equal up to an orthogonal transform, isotropic scaling and translation."""
     x, y = to_matrix(x, "x"), to_matrix(y, "y")
-    n = x.shape[0]
-    if y.shape[0] != n:
-        raise ValueError(f"x and y must hold the same number of samples, got {n} and {y.shape[0]}")
-    min_n = 4 if debiased else 2
-    if n < min_n:
-        raise ValueError(
-            f"{'debiased' if debiased else 'biased'} CKA needs at least {min_n} samples, got {n}"
-        )
-    for name, z in (("x", x), ("y", y)):
-        if z.shape[1] == 0 or np.ptp(z, axis=0).max() == 0:
-            raise ValueError(
-                f"{name} has zero variance: every feature is constant across the "
-                f"{n} samples, so CKA is undefined"
-            )
-    x, y = x - x.mean(0), y - y.mean(0)
-    hsic_xx, hsic_yy = _hsic(x, x, debiased), _hsic(y, y, debiased)
-    if hsic_xx <= 0 or hsic_yy <= 0:
-        raise ValueError(
-            f"debiased self-HSIC is not positive (x: {hsic_xx:.3g}, y: "
-            f"{hsic_yy:.3g}) with n = {n}: use more samples or debiased=False"
-        )
-    return _hsic(x, y, debiased) / float(np.sqrt(hsic_xx * hsic_yy))
+    _same_n(x.shape[0], y.shape[0])
+    x, y = _centred(x, "x", debiased), _centred(y, "y", debiased)
+    return _normalise(
+        _hsic(x, y, debiased),
+        _hsic(x, x, debiased),
+        _hsic(y, y, debiased),
+        x.shape[0],
+        "x, y",
+    )
 
 
 def layerwise_cka(
@@ -117,17 +149,41 @@ def layerwise_cka(
 ) -> tuple[list[str], list[str], np.ndarray]:
     """CKA between every layer of model A and every layer of model B, each value a (n, ...)
     representation of the same n inputs. Returns the layer names of A and of B and the
-    (len(names_a), len(names_b)) matrix, row i column j being CKA(A[i], B[j])."""
+    (len(names_a), len(names_b)) matrix, row i column j being CKA(A[i], B[j]).
+
+    Each layer's n x n Gram matrix is formed once (n is a few hundred inputs for a figure),
+    so the whole matrix costs one pass over every layer's features, not one per pair."""
     if not features_a or not features_b:
         raise ValueError(
             f"layerwise_cka needs at least one layer per model, got "
             f"{len(features_a)} and {len(features_b)}"
         )
     names_a, names_b = list(features_a), list(features_b)
-    mats_a = {k: to_matrix(v, f"features_a[{k!r}]") for k, v in features_a.items()}
-    mats_b = {k: to_matrix(v, f"features_b[{k!r}]") for k, v in features_b.items()}
+    first = f"features_a[{names_a[0]!r}]"
+    grams = {}
+    for side, features in (("a", features_a), ("b", features_b)):
+        for layer, value in features.items():
+            name = f"features_{side}[{layer!r}]"
+            x = to_matrix(value, name)
+            n = grams["a", names_a[0]].shape[0] if grams else x.shape[0]
+            _same_n(n, x.shape[0], f"{first} and {name}")
+            x = _centred(x, name, debiased)
+            grams[side, layer] = x @ x.T
+    self_hsic = {key: _hsic_gram(gram, gram, debiased) for key, gram in grams.items()}
     matrix = np.array(
-        [[linear_cka(mats_a[a], mats_b[b], debiased) for b in names_b] for a in names_a]
+        [
+            [
+                _normalise(
+                    _hsic_gram(grams["a", a], grams["b", b], debiased),
+                    self_hsic["a", a],
+                    self_hsic["b", b],
+                    n,
+                    f"{a!r}, {b!r}",
+                )
+                for b in names_b
+            ]
+            for a in names_a
+        ]
     )
     return names_a, names_b, matrix
 
