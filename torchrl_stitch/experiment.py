@@ -307,6 +307,11 @@ def _fmt(value, digits: int = 1, suffix: str = "") -> str:
     return f"{value:.{digits}f}{suffix}"
 
 
+def _count(value) -> str:
+    """A step count, or a mean of counts over seeds, as a whole number."""
+    return "-" if value is None else f"{round(value):,}"
+
+
 def _interval(ci: Mapping) -> str:
     return f"[{ci['ci_low']:.1f}, {ci['ci_high']:.1f}]"
 
@@ -390,9 +395,9 @@ def efficiency_table(results: Mapping) -> str:
                     _fmt(e["runtime_s_pct_of_retrain"], 3, " %"),
                     _fmt(e["end_to_end"]["total_s"], 1),
                     _fmt(e["end_to_end_pct_of_retrain"], 2, " %"),
-                    _fmt(e["interaction_steps"]),
-                    _fmt(e["expert_steps"]),
-                    _fmt(e["steps_to_90pct_native"])
+                    _count(e["interaction_steps"]),
+                    _count(e["expert_steps"]),
+                    _count(e["steps_to_90pct_native"])
                     if e["steps_to_90pct_native"] is not None
                     else "not reached",
                 ]
