@@ -18,8 +18,8 @@ For two representations ``X`` (n, p) and ``Y`` (n, q) of the same n inputs, with
   score 0); the debiased one stays near 0 for independent data.
 
 Both are invariant to orthogonal transforms, isotropic scaling and translation of either
-representation. Everything is computed in float64, without forming an n x n matrix when the
-feature dimensions are smaller than n.
+representation. Everything is computed in float64; :func:`linear_cka` forms no n x n matrix
+when the feature dimensions are smaller than n, :func:`layerwise_cka` forms one per layer.
 """
 
 from __future__ import annotations
