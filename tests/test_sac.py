@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from functools import partial
 from pathlib import Path
 
@@ -101,11 +102,16 @@ def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
             logger=KillAt(30),
         )
     ds = downstream(eval_env)
+    entered = time.perf_counter()
     record = train_downstream(
         ds, lambda: make(enc), eval_env, tmp_path, TrainSettings(**SETTINGS), {}
     )
+    this_process_s = time.perf_counter() - entered
     assert record["frames"] == 40 and record["updates"] > 0
     assert [p["frames"] for p in record["curve"]] == [20, 40]  # counters continued
+    # the run's cost counts the killed process's work up to its checkpoint too
+    parts = record["collect_s"] + record["train_s"] + record["eval_s"]
+    assert record["run_s"] > this_process_s and record["run_s"] >= parts
     save_downstream(tmp_path / "downstream", ds, {"perception": str(enc)})
     loaded, meta = load_downstream(tmp_path / "downstream", eval_env.action_spec)
     assert parameter_hash(loaded) == parameter_hash(ds) and meta["perception"] == str(enc)

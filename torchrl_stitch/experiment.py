@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference
 from torchrl_stitch.registry import CASES
-from torchrl_stitch.reporting import markdown_table, mean_std
+from torchrl_stitch.reporting import end_to_end, markdown_table, mean_std
 
 NO_ACTION = "no action"
 """The method that plugs the updated encoder in as it is (``env.transform=direct``)."""
@@ -96,7 +96,7 @@ def _mean_over_seeds(rows: Sequence[Mapping]) -> dict:
     as it is, one a seed lacks (``None``) is ``None``."""
     out = {}
     for key, first in rows[0].items():
-        values = [r[key] for r in rows]
+        values = [r.get(key) for r in rows]
         if isinstance(first, Mapping):
             out[key] = _mean_over_seeds(values)
         elif all(v == first for v in values):
@@ -255,8 +255,9 @@ def _costs(
             "peak_host_memory_gb": m["peak_host_memory_gb"],
             "peak_cuda_memory_gb": m["peak_cuda_memory_gb"],
             "runtime_s": m["training_time_s"],
-            # the whole run: demonstrations, collection, updates, evaluations, d_A
-            "end_to_end": {"total_s": m["wall_time_s"]},
+            # the whole run, by part (a metrics.json written before 2026-12-17 holds only the
+            # wall time of the process that finished it)
+            "end_to_end": m.get("end_to_end") or {"total_s": m["wall_time_s"]},
             "interaction_steps": m["interaction_steps"],
             "expert_steps": m.get("expert_demo_steps", 0),
             "steps_to_90pct_native": m["frames_to_90pct_native"],
@@ -268,14 +269,13 @@ def _costs(
             "encode_s": fit["encode_s"],
             "fit_s": fit["fit_time_s"],
         }
-        known = None not in parts.values()  # a dataset collected before its time was kept
         rows[kind] = {
             "parameters_trained": fit["stitcher_parameters"],
             "parameters_pct_of_downstream": 100.0 * fit["stitcher_parameters"] / downstream,
             "peak_host_memory_gb": fit["fit_peak_host_memory_gb"],  # the fit's own
             "peak_cuda_memory_gb": fit.get("peak_cuda_memory_gb"),
             "runtime_s": fit["fit_time_s"],
-            "end_to_end": {**parts, "total_s": sum(parts.values()) if known else None},
+            "end_to_end": end_to_end(parts),
             "interaction_steps": 0,
             "expert_steps": fit["pairs_cost"]["expert_steps"],
         }

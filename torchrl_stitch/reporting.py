@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 LOGGER_BACKENDS = ("csv", "wandb", "none")
@@ -20,6 +20,13 @@ def write_json(path: str | Path, payload: dict) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def end_to_end(parts: Mapping[str, float | None]) -> dict:
+    """A method's end-to-end cost: its seconds by part and their ``total_s`` (``None`` when
+    a part is unknown, e.g. a dataset collected before its collection time was kept)."""
+    known = None not in parts.values()
+    return {**parts, "total_s": sum(parts.values()) if known else None}
 
 
 def markdown_table(headers: Sequence[str], rows: Sequence[Sequence]) -> str:

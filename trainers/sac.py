@@ -42,7 +42,7 @@ from torchrl_stitch.layout import register_resolvers, stitch_dir
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASE_DOMAIN, CASES, DATASETS, MODELS, get_model
-from torchrl_stitch.reporting import make_logger, write_json
+from torchrl_stitch.reporting import end_to_end, make_logger, write_json
 from torchrl_stitch.stitching import ConstantStitcher, save_stitcher
 from torchrl_stitch.training.perception import encode, side_data
 from torchrl_stitch.training.sac import (
@@ -290,6 +290,7 @@ def main(cfg: DictConfig) -> None:
         + f" preset={cfg.preset.name} -> {run_dir}"
     )
     prerequisites.build(prerequisite_stages(cfg), cfg.build_logs)
+    started = time.perf_counter()  # this run's own cost (its prerequisites are other stages')
 
     # -- the pipeline and the stack
     torch.manual_seed(cfg.env.seed)
@@ -305,11 +306,13 @@ def main(cfg: DictConfig) -> None:
         cfg.logger.backend, run_dir, f"sac_{cfg.mode}_{cfg.env.transform}", cfg.logger.project
     )
     before = parameter_hash(downstream)
+    setup_s = time.perf_counter() - started
 
     # -- training (not for a frozen evaluation)
     final_routes = EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
     record = {"frames": 0, "curve": [], "frames_to_target": None}
     last_score = None  # the last weights' score, where model selection kept an earlier point
+    training_here_s = 0.0  # this process's time in train_downstream
     if cfg.mode != "eval":
         schedule, _, _ = split_preset(cfg.preset.sac)
         settings = TrainSettings(
@@ -333,9 +336,11 @@ def main(cfg: DictConfig) -> None:
             "scenario": cfg.env.scenario,
             "action": cfg.env.action,
         }
+        entered = time.perf_counter()
         record = train_downstream(
             downstream, train_env_factory, eval_env, run_dir, settings, meta, logger
         )
+        training_here_s = time.perf_counter() - entered
         if settings.keep_best and record["selected"]["frames"] != record["frames"]:
             # the last weights too, on the same routes: what model selection changed
             last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
@@ -351,6 +356,16 @@ def main(cfg: DictConfig) -> None:
     after = parameter_hash(downstream)
     if cfg.mode == "eval" and before != after:
         raise RuntimeError("evaluation changed downstream weights")
+    action_discrepancy = d_a(cfg, downstream, pipeline, native_downstream)
+    # the whole run by part, each summed over the processes of a resumed run where it spans them
+    costs = end_to_end(
+        {
+            "setup_s": setup_s,
+            "expert_demos_s": record.get("demo_s", 0.0),
+            "training_s": record.get("run_s", 0.0),
+            "final_evaluation_s": time.perf_counter() - started - setup_s - training_here_s,
+        }
+    )
     n_params = downstream.num_parameters()
     updated = n_params if cfg.mode != "eval" else 0
     metrics = {
@@ -364,8 +379,9 @@ def main(cfg: DictConfig) -> None:
         "driving": score,
         "selected": record.get("selected"),
         "driving_last": last_score,
-        "d_A": d_a(cfg, downstream, pipeline, native_downstream),
+        "d_A": action_discrepancy,
         "wall_time_s": time.perf_counter() - start,
+        "end_to_end": costs,
         "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),
         "expert_demo_steps": record.get("demo_frames", 0),
         "expert_demo_s": record.get("demo_s", 0.0),

@@ -697,7 +697,15 @@ def train_downstream(
 
     ``env_factory()`` builds a training env; ``env_factory(privileged=True)`` the same env
     with the privileged state, for the expert's demonstrations (``settings.demo_frames``).
+
+    The record's costs add up across the processes of a resumed run: ``demo_s`` (collecting
+    the demonstrations, wherever it happened), ``collect_s`` / ``train_s`` / ``eval_s``, and
+    ``run_s``, all the time spent in this function that the run kept (every process's up to
+    the checkpoint the next one resumed from, the demonstrations apart): start-up, collection,
+    updates, curve evaluations, checkpoints. ``run_s`` is ``None`` for a run resumed from a
+    checkpoint written before it was kept.
     """
+    entered = time.perf_counter()
     run_dir = Path(run_dir)
     checkpoints = _Checkpoints(run_dir)
     fingerprint = {k: v for k, v in asdict(settings).items() if k != "target_ds"}
@@ -718,6 +726,7 @@ def train_downstream(
         "train_s": 0.0,
         "eval_s": 0.0,
         "demo_s": 0.0,
+        "run_s": 0.0,
     }
 
     # -- resume: the last complete checkpoint, if its settings are these ------------------
@@ -734,6 +743,7 @@ def train_downstream(
         downstream.load_state_dict(weights)
         downstream.load_optim_state(state["optim"])
         record = state["record"]
+        record.setdefault("run_s", None)  # a checkpoint written before this was kept
         saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
@@ -752,12 +762,13 @@ def train_downstream(
 
     # -- demonstrations: the expert through the same pipeline, once ----------------------
     demo_rb = None
+    demos_here_s = 0.0  # collected by this process (counted in demo_s, not in run_s)
     if settings.demo_frames > 0:
         saved = checkpoints.demos()
         if saved is None:
             t0 = time.perf_counter()
             demos = collect_demonstrations(env_factory, settings.demo_frames, settings.seed)
-            seconds = time.perf_counter() - t0
+            seconds = demos_here_s = time.perf_counter() - t0
             checkpoints.save_demos(demos, seconds)
         else:  # collected by this run before, maybe by a process killed before a checkpoint
             demos, seconds = saved
@@ -767,6 +778,14 @@ def train_downstream(
         demo_rb = ReplayBuffer(storage=LazyTensorStorage(demos.shape[0], device=device))
         demo_rb.extend(demos)
     n_demo = int(round(settings.demo_ratio * settings.batch_size)) if demo_rb else 0
+    kept_before_s = record["run_s"]  # earlier processes' work up to their last checkpoint
+
+    def kept_s() -> float | None:
+        """Seconds of the run's kept work so far: earlier processes' up to the checkpoint this
+        one resumed, and all of this one's (the demonstrations apart)."""
+        if kept_before_s is None:
+            return None
+        return kept_before_s + time.perf_counter() - entered - demos_here_s
 
     def sample() -> TensorDict:
         if n_demo == 0:
@@ -848,6 +867,7 @@ def train_downstream(
             next_eval += period
         # checkpoint
         if record["frames"] >= next_ckpt or record["frames"] >= settings.total_frames:
+            record["run_s"] = kept_s()
             checkpoints.save(downstream, rb, record, fingerprint, meta, best)
             next_ckpt += settings.checkpoint_every_frames
         if record["frames"] >= settings.total_frames:
@@ -855,6 +875,7 @@ def train_downstream(
         start = time.perf_counter()
     bar.close()
     collector.shutdown()
+    record["run_s"] = kept_s()
     return record
 
 
