@@ -13,7 +13,9 @@ on one batch of real transitions, in the same process and thread setting:
 
 Then ``--train-frames`` steps of :func:`train_downstream` at one update per step, with the
 trainer's collector settings (a worker process collecting while the trainer updates, one torch
-thread each), reporting environment steps per second of wall time. Prints a table.
+thread each), reporting environment steps per second of wall time: over the whole call, and
+steady, from the end of its first round of updates to the last (without the start-up that a
+24,000-step training pays once). Prints a table.
 """
 
 from __future__ import annotations
@@ -127,6 +129,24 @@ class PlainUpdate:
                 torch._foreach_lerp_(list(t.parameters()), list(c.parameters()), self.tau)
 
 
+class RoundClock:
+    """A logger that notes when each round of updates ends (the trainer logs its losses once a
+    round), so that the loop's steady rate can be read apart from its start-up (spawning the
+    collector's worker, the first batch)."""
+
+    def __init__(self):
+        self.marks: list[tuple[float, int]] = []
+
+    def log_scalar(self, name, value, step=None):
+        if name == "train/loss_wm":
+            self.marks.append((time.perf_counter(), step))
+
+    def steady_rate(self) -> float:
+        """Environment steps per second from the end of the first round to the last."""
+        (t0, s0), (t1, s1) = self.marks[0], self.marks[-1]
+        return (s1 - s0) / (t1 - t0)
+
+
 def as_plain(batch) -> dict:
     return {
         "context": batch["context"],
@@ -237,15 +257,24 @@ def main() -> None:
             num_workers=1,
             collector_sync=False,
         )
+        clock = RoundClock()
         with tempfile.TemporaryDirectory() as run_dir:
             start = time.perf_counter()
-            record = train_downstream(downstream, factory, env, run_dir, settings, {})
+            record = train_downstream(downstream, factory, env, run_dir, settings, {}, clock)
             wall = time.perf_counter() - start - record["eval_s"]
         rows.append(
             [
                 f"training loop, 1 update/step, async collector ({record['frames']} steps)",
                 f"{record['frames'] / wall:.1f} env steps/s",
-                f"{record['updates']} updates",
+                f"{record['updates']} updates, start-up included",
+            ]
+        )
+        first, last = clock.marks[0][1], clock.marks[-1][1]
+        rows.append(
+            [
+                f"the same loop, steady (steps {first:,} to {last:,})",
+                f"{clock.steady_rate():.1f} env steps/s",
+                f"start-up and first round: {clock.marks[0][0] - start:.1f} s",
             ]
         )
     print(markdown_table(["what", "speed", ""], rows))
