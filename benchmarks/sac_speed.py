@@ -84,8 +84,8 @@ class PlainUpdate:
             *(p for c in self.critics for p in c.parameters()),
             self.log_alpha,
         ]
-        self.optim_wm = torch.optim.Adam(wm_params, lr=lr, foreach=True)
-        self.optim_sac = torch.optim.Adam(sac_params, lr=lr, foreach=True)
+        self.optim_wm = torch.optim.Adam(wm_params, lr=lr, fused=True)
+        self.optim_sac = torch.optim.Adam(sac_params, lr=lr, fused=True)
         self.latent_dims = len(downstream.config.latent_shape)
 
     def __call__(self, b: dict) -> None:
