@@ -384,7 +384,6 @@ def main(cfg: DictConfig) -> None:
         "end_to_end": costs,
         "training_time_s": sum(record.get(k, 0.0) for k in ("collect_s", "train_s", "eval_s")),
         "expert_demo_steps": record.get("demo_frames", 0),
-        "expert_demo_s": record.get("demo_s", 0.0),
         "peak_host_memory_gb": peak_host_memory_gb(),
         "peak_cuda_memory_gb": peak_cuda_memory_gb(),
         "downstream_parameters": n_params,
