@@ -7,13 +7,14 @@ import sys
 import time
 from functools import partial
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_stitch.checkpoints import save_checkpoint
-from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv
+from torchrl_stitch.checkpoints import load_state, save_checkpoint
+from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv, action_spec_for
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
@@ -22,10 +23,12 @@ from torchrl_stitch.training.sac import (
     TRANSITION_KEYS,
     Downstream,
     TrainSettings,
+    WeightAverage,
     action_discrepancy,
     check_latent_shape,
     curve_target_ds,
     evaluate_downstream,
+    load_averaged,
     load_downstream,
     load_selected,
     make_driving_env,
@@ -257,6 +260,66 @@ def test_model_selection_keeps_the_best_validation_point(
     assert record["selected"]["frames"] == selected == load_selected(ds, tmp_path)["frames"]
     assert parameter_hash(ds) == weights[selected]
     assert (parameter_hash(ds) == last) == (selected == 60)
+
+
+def test_weight_average_moves_towards_the_live_weights_and_deploys_in_a_block():
+    ds = downstream(SimpleNamespace(action_spec=action_spec_for("discrete")))
+    average = WeightAverage(ds, decay=0.5)
+    start = {k: v.clone() for k, v in ds.state_dict().items()}
+    with torch.no_grad():  # an "update": every live float moves by 1
+        for v in ds.state_dict().values():
+            v.add_(1.0)
+    live = parameter_hash(ds)
+    average.update()
+    step = 1 - min(0.5, 2 / 11)  # the warm-up's factor after one update
+    for k, v in average.average.items():
+        assert torch.allclose(v - start[k], torch.full_like(v, step)), k
+    with average.deployed(ds):
+        assert all(torch.equal(v, average.average[k]) for k, v in ds.state_dict().items())
+    assert parameter_hash(ds) == live
+    with pytest.raises(ValueError, match=r"ema_decay must be in \(0, 1\)"):
+        WeightAverage(ds, decay=1.0)
+    with pytest.raises(ValueError, match="set one of them"):
+        TrainSettings(**{**SETTINGS, "keep_best": True, "ema_decay": 0.9})
+
+
+def test_weight_averaging_drives_the_curve_and_resumes_with_the_run(
+    encoder_checkpoints, tmp_path, monkeypatch
+):
+    """The curve points drive the averaged weights; a killed run resumes its average (its
+    update count is the run's), and load_averaged deploys what the last point drove."""
+    import torchrl_stitch.training.sac as sac
+
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    driven = []
+    real_evaluate = sac.evaluate_downstream
+
+    def hashing(ds, env, routes, desc="eval"):
+        driven.append(parameter_hash(ds))
+        return real_evaluate(ds, env, routes, desc)
+
+    monkeypatch.setattr(sac, "evaluate_downstream", hashing)
+    settings = TrainSettings(**{**SETTINGS, "ema_decay": 0.9})
+    with pytest.raises(KeyboardInterrupt):
+        train_downstream(
+            downstream(eval_env),
+            lambda: make(enc),
+            eval_env,
+            tmp_path,
+            settings,
+            {},
+            logger=KillAt(30),
+        )
+    ds = downstream(eval_env)
+    record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
+    last = parameter_hash(ds)
+    state = load_state(sorted(tmp_path.glob("step-*"))[-1] / "state.pt")
+    assert state["average"]["updates"] == record["updates"] > 0
+    load_averaged(ds, tmp_path)
+    assert parameter_hash(ds) == driven[-1] != last
+    with pytest.raises(FileNotFoundError, match="train it with ema_decay"):
+        load_averaged(ds, tmp_path / "elsewhere")
 
 
 def test_model_selection_cannot_start_half_way(encoder_checkpoints, tmp_path):

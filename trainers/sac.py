@@ -51,6 +51,7 @@ from torchrl_stitch.training.sac import (
     check_latent_shape,
     curve_target_ds,
     evaluate_downstream,
+    load_averaged,
     load_downstream,
     load_selected,
     make_driving_env,
@@ -311,7 +312,7 @@ def main(cfg: DictConfig) -> None:
     # -- training (not for a frozen evaluation)
     final_routes = EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
     record = {"frames": 0, "curve": [], "frames_to_target": None}
-    last_score = None  # the last weights' score, where model selection kept an earlier point
+    last_score = None  # the last weights' score, where averaging or selection deploys others
     training_here_s = 0.0  # this process's time in train_downstream
     if cfg.mode != "eval":
         schedule, _, _ = split_preset(cfg.preset.sac)
@@ -341,7 +342,11 @@ def main(cfg: DictConfig) -> None:
             downstream, train_env_factory, eval_env, run_dir, settings, meta, logger
         )
         training_here_s = time.perf_counter() - entered
-        if settings.keep_best and record["selected"]["frames"] != record["frames"]:
+        if settings.ema_decay is not None:
+            # the last weights too, on the same routes: what averaging changed
+            last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
+            load_averaged(downstream, run_dir)
+        elif settings.keep_best and record["selected"]["frames"] != record["frames"]:
             # the last weights too, on the same routes: what model selection changed
             last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
             load_selected(downstream, run_dir)

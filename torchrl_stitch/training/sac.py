@@ -14,6 +14,7 @@ import json
 import shutil
 import time
 from collections.abc import Hashable, Mapping, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -481,6 +482,55 @@ def pipeline_discrepancies(
     return out
 
 
+class WeightAverage:
+    """A running exponential average of a downstream's weights (Polyak averaging of the
+    iterates): the weights a run deploys when ``TrainSettings.ema_decay`` is set, while the
+    collector acts and the optimisers step with the live ones.
+
+    After each update every floating-point tensor of the downstream's state moves towards the
+    live one, ``avg <- avg + (1 - d) (live - avg)`` with ``d = min(decay, (1 + n) / (10 + n))``
+    after ``n`` updates (the warm-up of TensorFlow's ``ExponentialMovingAverage``: the first
+    averages forget the random initial weights quickly). With ``decay = 0.9995`` it averages
+    over the last ~2,000 updates.
+    """
+
+    def __init__(self, downstream: Downstream, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1), got {decay}")
+        self.decay = decay
+        self.updates = 0
+        # state_dict() tensors share storage with the live weights: read them in place
+        self._live = downstream.state_dict()
+        self.average = {k: v.detach().clone() for k, v in self._live.items()}
+        self._floats = [k for k, v in self._live.items() if v.is_floating_point()]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        torch._foreach_lerp_(
+            [self.average[k] for k in self._floats], [self._live[k] for k in self._floats], 1 - d
+        )
+
+    def state(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "average": self.average}
+
+    def load(self, state: dict) -> None:
+        self.updates = int(state["updates"])
+        for k, v in state["average"].items():
+            self.average[k].copy_(v)
+
+    @contextmanager
+    def deployed(self, downstream: Downstream):
+        """``downstream`` holds the averaged weights inside the block, its live ones after."""
+        live = {k: v.detach().clone() for k, v in self._live.items()}
+        downstream.load_state_dict(self.average)
+        try:
+            yield downstream
+        finally:
+            downstream.load_state_dict(live)
+
+
 # ---------------------------------------------------------------------------- training
 TRANSITION_KEYS = (
     "context",
@@ -535,6 +585,10 @@ class TrainSettings:
     keep_best: bool = False
     """Model selection: the run's result is the curve point with the best validation DS (the
     later one on a tie) instead of the last weights; :func:`load_selected` loads it."""
+    ema_decay: float | None = None
+    """Weight averaging: the run deploys a running average of its weights with this Polyak
+    factor (:class:`WeightAverage`; the curve points drive it, :func:`load_averaged` loads it)
+    instead of the last weights; ``None``: the last weights."""
     checkpoint_every_frames: int = 1000
     """Checkpoint period: a killed run loses at most this many steps."""
     collector_backend: str = "direct"
@@ -554,6 +608,10 @@ class TrainSettings:
     def __post_init__(self):
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo_ratio must be in [0, 1), got {self.demo_ratio}")
+        if self.ema_decay is not None and self.keep_best:
+            raise ValueError(
+                "keep_best and ema_decay both choose the weights a run deploys: set one of them"
+            )
 
     @property
     def curve_routes(self) -> tuple[int, ...]:
@@ -585,11 +643,11 @@ def collect_demonstrations(env_factory, frames: int, seed: int) -> TensorDict:
 
 class _Checkpoints:
     """A run's checkpoints: each a folder ``step-<frames>`` (weights, optimiser state,
-    counters, RNG, replay buffer, and in ``best`` the weights of the best curve point so far
-    under model selection) whose ``COMPLETE`` file is written last. A kill at any instant
-    leaves the previous complete checkpoint (and maybe an incomplete one, ignored and later
-    removed); a new complete one replaces the older ones. The demonstrations, written once,
-    live in ``demos`` with their own ``COMPLETE`` file."""
+    counters, RNG, the averaged weights under weight averaging, replay buffer, and in ``best``
+    the weights of the best curve point so far under model selection) whose ``COMPLETE`` file
+    is written last. A kill at any instant leaves the previous complete checkpoint (and maybe
+    an incomplete one, ignored and later removed); a new complete one replaces the older ones.
+    The demonstrations, written once, live in ``demos`` with their own ``COMPLETE`` file."""
 
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
@@ -609,6 +667,7 @@ class _Checkpoints:
         settings: dict,
         meta: dict,
         best: dict | None = None,
+        average: WeightAverage | None = None,
     ) -> Path:
         folder = self.run_dir / f"step-{record['frames']:09d}"
         if folder.exists():
@@ -622,6 +681,7 @@ class _Checkpoints:
                 "record": record,
                 "rng": torch.get_rng_state(),
                 "settings": settings,
+                **({"average": average.state()} if average is not None else {}),
             },
         )
         save_downstream(folder / "downstream", downstream, meta)
@@ -694,7 +754,8 @@ def train_downstream(
     ``eval_every_frames``; checkpoint every ``checkpoint_every_frames`` (atomically, see
     :class:`_Checkpoints`) and resume from the last checkpoint. Returns the training record;
     ``downstream`` holds the last weights (``settings.keep_best``: ``record["selected"]`` names
-    the best curve point, and :func:`load_selected` loads its weights).
+    the best curve point, and :func:`load_selected` loads its weights; ``settings.ema_decay``:
+    the curve points drive the averaged weights, and :func:`load_averaged` loads them).
 
     ``env_factory()`` builds a training env; ``env_factory(privileged=True)`` the same env
     with the privileged state, for the expert's demonstrations (``settings.demo_frames``).
@@ -748,6 +809,9 @@ def train_downstream(
         saved = ReplayBuffer(storage=LazyTensorStorage(record["buffer_capacity"]))
         saved.loads(latest / "buffer")
         rb.extend(saved[: len(saved)][-capacity:])  # a longer run gets a larger buffer
+    average = WeightAverage(downstream, settings.ema_decay) if settings.ema_decay else None
+    if average is not None and latest is not None:
+        average.load(state["average"])
     best = checkpoints.best() if settings.keep_best else None
     if not settings.keep_best:  # (a run resumed with model selection switched off)
         record["selected"] = None
@@ -831,6 +895,8 @@ def train_downstream(
             for _ in range(max(1, int(round(settings.updates_per_frame * frames)))):
                 losses = downstream.update(sample())
                 record["updates"] += 1
+                if average is not None:
+                    average.update()
             if logger is not None:
                 for k, v in losses.items():
                     logger.log_scalar(f"train/{k}", float(v), step=record["frames"])
@@ -843,7 +909,8 @@ def train_downstream(
         # evaluate, on the same curve routes every time
         if record["frames"] >= next_eval or record["frames"] >= settings.total_frames:
             t0 = time.perf_counter()
-            score = evaluate_downstream(downstream, eval_env, settings.curve_routes, "eval")
+            with average.deployed(downstream) if average else nullcontext():
+                score = evaluate_downstream(downstream, eval_env, settings.curve_routes, "eval")
             record["eval_s"] += time.perf_counter() - t0
             point = {
                 "frames": record["frames"],
@@ -869,7 +936,7 @@ def train_downstream(
         # checkpoint
         if record["frames"] >= next_ckpt or record["frames"] >= settings.total_frames:
             record["run_s"] = kept_s()
-            checkpoints.save(downstream, rb, record, fingerprint, meta, best)
+            checkpoints.save(downstream, rb, record, fingerprint, meta, best, average)
             next_ckpt += settings.checkpoint_every_frames
         if record["frames"] >= settings.total_frames:
             break
@@ -892,6 +959,18 @@ def load_selected(downstream: Downstream, run_dir: str | Path) -> dict:
         )
     downstream.load_state_dict(best)
     return load_state(checkpoints.latest() / "state.pt")["record"]["selected"]
+
+
+def load_averaged(downstream: Downstream, run_dir: str | Path) -> None:
+    """Load into ``downstream`` the averaged weights that ``run_dir``'s latest checkpoint keeps
+    (a run trained with ``ema_decay``)."""
+    latest = _Checkpoints(Path(run_dir)).latest()
+    state = load_state(latest / "state.pt") if latest is not None else {}
+    if "average" not in state:
+        raise FileNotFoundError(
+            f"{run_dir} holds no checkpoint with averaged weights: train it with ema_decay set"
+        )
+    downstream.load_state_dict(state["average"]["average"])
 
 
 def curve_target_ds(native_metrics: Mapping) -> float:

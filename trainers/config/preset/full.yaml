@@ -19,6 +19,7 @@ sac:                 # downstream (world model + SAC)
   eval_every_frames: 2000
   eval_routes: 20    # validation routes of each evaluation during training (the same ones each time)
   keep_best: false   # true: keep the curve point with the best validation DS (20 routes pick noise: see docs/results/model_selection.md)
+  ema_decay: null    # deploy a running average of the weights with this Polyak factor (null: the last weights)
   final_eval_routes: 100  # routes of the final evaluation (all eval routes)
   checkpoint_every_frames: 2000
   context: 4         # steps of (latent, last action) the world model attends over

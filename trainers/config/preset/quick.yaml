@@ -20,6 +20,7 @@ sac:                 # downstream (world model + SAC)
   eval_every_frames: 500
   eval_routes: 5     # validation routes of each evaluation during training (the same ones each time)
   keep_best: false   # true: keep the curve point with the best validation DS (off: see docs/results/model_selection.md)
+  ema_decay: null    # deploy a running average of the weights with this Polyak factor (null: the last weights)
   final_eval_routes: 10  # routes of the final evaluation (eval has 100)
   checkpoint_every_frames: 500
   context: 4         # steps of (latent, last action) the world model attends over

@@ -19,6 +19,7 @@ sac:                 # downstream (world model + SAC)
   eval_every_frames: 30
   eval_routes: 1     # validation routes of each evaluation during training (the same ones each time)
   keep_best: true   # true: keep the curve point with the best validation DS (on here, so the tests drive it)
+  ema_decay: null    # deploy a running average of the weights with this Polyak factor (null: the last weights)
   final_eval_routes: 2  # routes of the final evaluation (eval has 100)
   checkpoint_every_frames: 30
   context: 2         # steps of (latent, last action) the world model attends over
