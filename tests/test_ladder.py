@@ -71,3 +71,22 @@ def test_the_last_weights_are_paired_with_the_selected_ones(runs):
     _, figures = ladder.ladder_table(runs)
     # seed 0's first route drove 20 points lower with the last weights; nothing else moved
     assert figures["native_last"]["paired_to_native"]["mean"] == pytest.approx(-20 / 6)
+
+
+def test_averaged_weights_are_paired_with_the_last_ones(runs):
+    native = runs["native"]
+    last = [run([60, 90, 100], [70, 95, 100]), run([70, 80, 80], [80, 90, 85])]
+    for seed, m in native.items():
+        m |= {
+            "selected": None,
+            "driving_last": last[seed]["driving"],
+            "config": {"preset": {"sac": {"ema_decay": 0.9995}}},
+        }
+    runs["native_last"] = ladder.last_weights(native)
+    _, figures = ladder.ladder_table(runs)
+    # seed 0's first route 20 lower, seed 1's second 10 lower with the last weights
+    assert figures["native_last"]["paired_to_native"]["mean"] == pytest.approx(-30 / 6)
+    assert "running average of its weights (Polyak factor 0.9995" in ladder.deployed(native)
+    native[0]["config"]["preset"]["sac"]["ema_decay"] = None  # model selection's sentence
+    native[0]["selected"] = native[1]["selected"] = {"frames": 2000, "ds": 95.0}
+    assert "seed 0: 2,000 steps (validation DS 95.0)" in ladder.deployed(native)

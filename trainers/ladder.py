@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_stitch.figures import seed_curves
@@ -37,7 +38,7 @@ LABELS = {
     "bev_label": "(b) true BEV label, pooled to 5x8x8",
     "native": "(c) m1's latent (the native stack)",
     "blind": "native stack, constant latent (perception-blind control)",
-    "native_last": "(c) m1's latent, the last weights (no model selection)",
+    "native_last": "(c) m1's latent, the last weights (not the deployed ones)",
 }
 
 
@@ -128,12 +129,32 @@ def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") ->
 
 
 def last_weights(by_seed: dict[int, dict]) -> dict[int, dict] | None:
-    """Runs trained with model selection, scored with their last weights instead (the same
-    routes; where the selected point is the last one, its own score): what selection changed.
-    ``None`` for runs without model selection."""
-    if not all(m.get("selected") for m in by_seed.values()):
+    """Runs that deploy other weights than their last (model selection's curve point, or the
+    running average of ``ema_decay``), scored with their last weights instead (the same
+    routes; where the selected point is the last one, its own score): what the choice
+    changed. ``None`` for runs that deploy their last weights."""
+    if not all(m.get("selected") or m.get("driving_last") for m in by_seed.values()):
         return None
     return {s: {**m, "driving": m["driving_last"] or m["driving"]} for s, m in by_seed.items()}
+
+
+def deployed(by_seed: dict[int, dict]) -> str:
+    """The report's sentence on what runs that do not deploy their last weights deploy."""
+    decays = {m["config"]["preset"]["sac"].get("ema_decay") for m in by_seed.values()}
+    if None not in decays:
+        return (
+            " Each run's result is the running average of its weights (Polyak factor "
+            f"{', '.join(map(str, sorted(decays)))}, `preset.sac.ema_decay`), driven beside "
+            "its last weights."
+        )
+    chosen = ", ".join(
+        f"seed {s}: {m['selected']['frames']:,} steps (validation DS {m['selected']['ds']:.1f})"
+        for s, m in by_seed.items()
+    )
+    return (
+        " Each run's result is its curve point with the best DS on the validation routes "
+        f"(disjoint from the eval routes): {chosen}."
+    )
 
 
 def ladder_curves(path: Path, runs: dict[str, dict[int, dict]]) -> Path:
@@ -198,18 +219,9 @@ def main(cfg: DictConfig) -> None:
         f"resampled together), the difference paired on the same seeds and routes."
     )
     if last is not None:
-        chosen = ", ".join(
-            f"seed {s}: {m['selected']['frames']:,} steps (validation DS {m['selected']['ds']:.1f})"
-            for s, m in runs["native"].items()
-        )
-        header += (
-            " Each run's result is its curve point with the best DS on the validation routes "
-            f"(disjoint from the eval routes): {chosen}."
-        )
-    seeds = ",".join(map(str, cfg.seeds))
-    rungs = ",".join(cfg.rungs)
-    command = (
-        f'python trainers/ladder.py preset={cfg.preset.name} "seeds=[{seeds}]" "rungs=[{rungs}]"'
+        header += deployed(runs["native"])
+    command = "python trainers/ladder.py " + " ".join(
+        f'"{o}"' if any(c in o for c in "[], ") else o for o in HydraConfig.get().overrides.task
     )
     (out / "ladder.md").write_text(
         f"{header}\n\n{table}\n\n![learning curves](ladder.png)\n\nMade by `{command}`.\n"
