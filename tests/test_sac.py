@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_stitch.checkpoints import load_state, save_checkpoint
+from torchrl_stitch.checkpoints import load_checkpoint, load_state, save_checkpoint
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv, action_spec_for
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
@@ -33,6 +33,7 @@ from torchrl_stitch.training.sac import (
     load_selected,
     make_driving_env,
     parameter_hash,
+    perception_weights,
     policy_outputs,
     save_downstream,
     train_downstream,
@@ -173,6 +174,43 @@ def test_a_resume_with_other_settings_is_refused_naming_them(encoder_checkpoints
             TrainSettings(**SETTINGS),
             {"scenario": "highway"},
         )
+
+
+def test_a_moved_perception_resumes_and_other_weights_are_refused(encoder_checkpoints, tmp_path):
+    """A run resumes where its encoder checkpoint moved (a cache under another root), not
+    where the checkpoint holds other weights."""
+    enc = encoder_checkpoints["m1"]
+    moved = tmp_path / "elsewhere" / "m1"
+    moved.parent.mkdir()
+    for suffix in (".safetensors", ".json"):
+        shutil.copy(enc.with_name(enc.name + suffix), moved.with_name(moved.name + suffix))
+    other = tmp_path / "other" / "m1"
+    save_checkpoint(
+        other,
+        {k: v + 1.0 for k, v in load_checkpoint(enc)[0].items()},
+        load_checkpoint(enc)[1],
+    )
+
+    def meta(path):
+        pipeline = {"encoder": str(path), "stitcher": None}
+        return {"perception": pipeline, "perception_weights": perception_weights(pipeline)}
+
+    assert meta(moved)["perception_weights"] == meta(enc)["perception_weights"]
+    assert meta(other)["perception_weights"] != meta(enc)["perception_weights"]
+    assert perception_weights({"encoder": "privileged", "stitcher": None})["encoder"] == (
+        "privileged"
+    )
+    eval_env = make(enc, "eval")
+    run = tmp_path / "run"
+    short = TrainSettings(**{**SETTINGS, "total_frames": 20})
+    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, run, short, meta(enc))
+    with pytest.raises(ValueError, match="perception_weights"):
+        train_downstream(downstream(eval_env), lambda: make(enc), eval_env, run, short, meta(other))
+    longer = TrainSettings(**SETTINGS)
+    record = train_downstream(
+        downstream(eval_env), lambda: make(moved), eval_env, run, longer, meta(moved)
+    )
+    assert record["frames"] == 40
 
 
 def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, tmp_path):

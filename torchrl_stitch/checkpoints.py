@@ -8,6 +8,7 @@ Training state that is not weights (optimizer moments, counters) goes through
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -36,6 +37,17 @@ def checkpoint_exists(path: str | Path) -> bool:
         path.with_name(path.name + ".safetensors").exists()
         and path.with_name(path.name + ".json").exists()
     )
+
+
+def weights_digest(path: str | Path) -> str:
+    """A hash of the checkpoint's weights file: the same for the same weights wherever the
+    checkpoint lives (a moved cache), different for any other weights."""
+    path = Path(path)
+    h = hashlib.sha256()
+    with open(path.with_name(path.name + ".safetensors"), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
 
 
 def read_description(path: str | Path, kind: str | None = None) -> dict:

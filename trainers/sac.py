@@ -56,6 +56,7 @@ from torchrl_stitch.training.sac import (
     load_selected,
     make_driving_env,
     parameter_hash,
+    perception_weights,
     pipeline_discrepancy,
     save_downstream,
     train_downstream,
@@ -331,6 +332,7 @@ def main(cfg: DictConfig) -> None:
         meta = {
             "mode": cfg.mode,
             "perception": pipeline,
+            "perception_weights": perception_weights(pipeline),
             "native": cfg.native,
             "updated": updated_model(cfg),
             "latent_shape": list(downstream.config.latent_shape),

@@ -47,6 +47,7 @@ from torchrl_stitch.checkpoints import (
     load_state,
     save_checkpoint,
     save_state,
+    weights_digest,
 )
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, action_spec_for, make_env
@@ -532,6 +533,22 @@ class WeightAverage:
 
 
 # ---------------------------------------------------------------------------- training
+def perception_weights(pipeline: Mapping) -> dict[str, str | list[str] | None]:
+    """What a pipeline (``{"encoder", "stitcher"[, "stitchers"]}``: checkpoint paths, or an
+    oracle's name) reads, by content: the weights digest of each checkpoint, the name of an
+    oracle. A resumed run must read the same weights; their paths may move."""
+
+    def digest(ref):
+        if ref is None or not checkpoint_exists(ref):
+            return None if ref is None else str(ref)
+        return weights_digest(ref)
+
+    out = {"encoder": digest(pipeline["encoder"]), "stitcher": digest(pipeline["stitcher"])}
+    if pipeline.get("stitchers") is not None:
+        out["stitchers"] = [digest(ref) for ref in pipeline["stitchers"]]
+    return out
+
+
 TRANSITION_KEYS = (
     "context",
     "z",
@@ -544,6 +561,7 @@ TRANSITION_KEYS = (
 )
 """What a replay buffer stores of a step: everything both losses read, nothing else."""
 RESUMABLE = (
+    "perception",
     "total_frames",
     "eval_every_frames",
     "checkpoint_every_frames",
@@ -553,8 +571,9 @@ RESUMABLE = (
     "keep_best",
 )
 """Settings a resumed run may change (a longer run, other bookkeeping: model selection reads
-the curve, it does not change training); any other difference from the checkpoint's settings
-is a different run, and refused."""
+the curve, it does not change training; ``perception``, where the checkpoints the env reads
+live, so a moved cache resumes: their weights, ``perception_weights``, must be the same); any
+other difference from the checkpoint's settings is a different run, and refused."""
 
 
 @dataclass
