@@ -211,6 +211,18 @@ def test_a_moved_perception_resumes_and_other_weights_are_refused(encoder_checkp
         downstream(eval_env), lambda: make(moved), eval_env, run, longer, meta(moved)
     )
     assert record["frames"] == 40
+    # a checkpoint written before the weights were kept: the paths must match
+    old = tmp_path / "old"
+    path_only = {"perception": meta(enc)["perception"]}
+    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, old, short, path_only)
+    with pytest.raises(ValueError, match="perception: "):
+        train_downstream(
+            downstream(eval_env), lambda: make(moved), eval_env, old, longer, meta(moved)
+        )
+    record = train_downstream(
+        downstream(eval_env), lambda: make(enc), eval_env, old, longer, meta(enc)
+    )
+    assert record["frames"] == 40
 
 
 def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, tmp_path):

@@ -747,8 +747,13 @@ class _Checkpoints:
 
 def _check_resumable(saved: dict, now: dict, where: Path) -> None:
     """Refuse to resume a checkpoint made with other settings, naming each difference."""
+    resumable = set(RESUMABLE)
+    if "perception_weights" in now and "perception_weights" not in saved:
+        # a checkpoint written before the weights were kept: their paths stand for them
+        now = {k: v for k, v in now.items() if k != "perception_weights"}
+        resumable.discard("perception")
     differ = sorted(
-        k for k in now.keys() | saved.keys() if k not in RESUMABLE and now.get(k) != saved.get(k)
+        k for k in now.keys() | saved.keys() if k not in resumable and now.get(k) != saved.get(k)
     )
     if differ:
         detail = ", ".join(
