@@ -91,20 +91,24 @@ class KillAt:
             raise KeyboardInterrupt
 
 
+def killed_run(enc, eval_env, run_dir, settings, frames):
+    """Train a fresh stack into ``run_dir`` and kill it once ``frames`` steps are logged."""
+    with pytest.raises(KeyboardInterrupt):
+        train_downstream(
+            downstream(eval_env),
+            lambda: make(enc),
+            eval_env,
+            run_dir,
+            settings,
+            {},
+            logger=KillAt(frames),
+        )
+
+
 def test_train_resume_after_a_kill_and_reload(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
-    ds = downstream(eval_env)
-    with pytest.raises(KeyboardInterrupt):
-        train_downstream(
-            ds,
-            lambda: make(enc),
-            eval_env,
-            tmp_path,
-            TrainSettings(**SETTINGS),
-            {},
-            logger=KillAt(30),
-        )
+    killed_run(enc, eval_env, tmp_path, TrainSettings(**SETTINGS), 30)
     ds = downstream(eval_env)
     entered = time.perf_counter()
     record = train_downstream(
@@ -293,16 +297,7 @@ def test_model_selection_keeps_the_best_validation_point(
     monkeypatch.setattr(sac, "evaluate_downstream", scripted)
     settings = TrainSettings(**{**SETTINGS, "total_frames": 60, "keep_best": True})
     if kill_at is not None:
-        with pytest.raises(KeyboardInterrupt):
-            train_downstream(
-                downstream(eval_env),
-                lambda: make(enc),
-                eval_env,
-                tmp_path,
-                settings,
-                {},
-                logger=KillAt(kill_at),
-            )
+        killed_run(enc, eval_env, tmp_path, settings, kill_at)
     ds = downstream(eval_env)
     record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
     last = parameter_hash(ds)
@@ -351,16 +346,7 @@ def test_weight_averaging_drives_the_curve_and_resumes_with_the_run(
 
     monkeypatch.setattr(sac, "evaluate_downstream", hashing)
     settings = TrainSettings(**{**SETTINGS, "ema_decay": 0.9})
-    with pytest.raises(KeyboardInterrupt):
-        train_downstream(
-            downstream(eval_env),
-            lambda: make(enc),
-            eval_env,
-            tmp_path,
-            settings,
-            {},
-            logger=KillAt(30),
-        )
+    killed_run(enc, eval_env, tmp_path, settings, 30)
     ds = downstream(eval_env)
     record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
     last = parameter_hash(ds)

@@ -344,14 +344,11 @@ def main(cfg: DictConfig) -> None:
             downstream, train_env_factory, eval_env, run_dir, settings, meta, logger
         )
         training_here_s = time.perf_counter() - entered
-        if settings.ema_decay is not None:
-            # the last weights too, on the same routes: what averaging changed
+        averaged = settings.ema_decay is not None
+        if averaged or (settings.keep_best and record["selected"]["frames"] != record["frames"]):
+            # the last weights too, on the same routes: what averaging or selection changed
             last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
-            load_averaged(downstream, run_dir)
-        elif settings.keep_best and record["selected"]["frames"] != record["frames"]:
-            # the last weights too, on the same routes: what model selection changed
-            last_score = evaluate_downstream(downstream, eval_env, final_routes, "eval last")
-            load_selected(downstream, run_dir)
+            (load_averaged if averaged else load_selected)(downstream, run_dir)
         save_downstream(
             run_dir / "downstream",
             downstream,

@@ -514,7 +514,7 @@ class WeightAverage:
         )
 
     def state(self) -> dict:
-        return {"decay": self.decay, "updates": self.updates, "average": self.average}
+        return {"updates": self.updates, "average": self.average}
 
     def load(self, state: dict) -> None:
         self.updates = int(state["updates"])
