@@ -9,7 +9,10 @@ on one batch of real transitions, in the same process and thread setting:
 - ``torchrl``: :meth:`Downstream.update` (``WorldModelLoss`` + ``DiscreteSACLoss``, Adam,
   ``SoftUpdate``);
 - ``plain``: the same networks (copies of the same weights) and the same losses written with
-  plain tensors: no TensorDict, no vmap, the two critics called in turn.
+  plain tensors: no TensorDict, no vmap, the two critics called in turn;
+
+each as the preset trains: a world-model update with every ``--wm-update-every``-th SAC update
+(the times are per SAC update, the world model's cost shared among them).
 
 Then ``--train-frames`` steps of :func:`train_downstream` at one update per step, with the
 trainer's collector settings (a worker process collecting while the trainer updates, one torch
@@ -50,7 +53,8 @@ FULL = OmegaConf.load(
 
 class PlainUpdate:
     """One world-model step and one discrete-SAC step, as :meth:`Downstream.update`, on plain
-    tensors. It holds its own copies of ``downstream``'s modules and weights."""
+    tensors, compiled where ``compile`` (as ``Downstream(compile=True)`` compiles its losses).
+    It holds its own copies of ``downstream``'s modules and weights."""
 
     def __init__(
         self,
@@ -59,6 +63,7 @@ class PlainUpdate:
         gamma: float = 0.95,
         tau: float = 0.005,
         target_entropy_weight: float = 0.3,
+        compile: bool = False,
     ):
         wm = downstream.world_model
         self.transformer = copy.deepcopy(wm.encoder.module)
@@ -87,20 +92,25 @@ class PlainUpdate:
         self.optim_wm = torch.optim.Adam(wm_params, lr=lr, fused=True)
         self.optim_sac = torch.optim.Adam(sac_params, lr=lr, fused=True)
         self.latent_dims = len(downstream.config.latent_shape)
+        # compiled as Downstream compiles: the losses, not the optimisers' steps
+        self._world_model_loss, self._sac_loss = self.world_model_loss, self.sac_loss
+        if compile:
+            self._world_model_loss = torch.compile(self.world_model_loss, dynamic=False)
+            self._sac_loss = torch.compile(self.sac_loss, dynamic=False)
 
-    def __call__(self, b: dict) -> None:
-        # world model: next latent, reward and done from (summary, action)
+    def world_model_loss(self, b: dict) -> torch.Tensor:
+        """Next latent, reward and done from (summary, action)."""
         summary = self.transformer(b["context"])
         hidden, pred_z = self.dynamics(summary, b["action"])
-        loss_wm = (
+        return (
             F.mse_loss(pred_z, b["next_z"])
             + F.mse_loss(self.reward_head(hidden), b["reward"])
             + F.mse_loss(self.done_head(hidden), b["done"].float())
         )
-        self.optim_wm.zero_grad(set_to_none=True)
-        loss_wm.backward()
-        self.optim_wm.step()
-        # SAC on (z, summary), the summaries (one pass over both contexts) without gradients
+
+    def sac_loss(self, b: dict) -> torch.Tensor:
+        """SAC on (z, summary), the summaries (one pass over both contexts) without
+        gradients."""
         with torch.no_grad():
             h, h2 = self.transformer(torch.cat([b["context"], b["next_context"]])).chunk(2)
             s = torch.cat([b["z"].flatten(-self.latent_dims), h], -1)
@@ -121,8 +131,17 @@ class PlainUpdate:
         loss_actor = (logp.exp() * (alpha * logp - min_q)).sum(-1).mean()
         entropy_term = (logp.exp() * logp).sum(-1).detach()
         loss_alpha = (-self.log_alpha * (entropy_term + self.target_entropy)).mean()
+        return loss_q + loss_actor + loss_alpha
+
+    def __call__(self, b: dict, world_model: bool = True) -> None:
+        if world_model:
+            loss_wm = self._world_model_loss(b)
+            self.optim_wm.zero_grad(set_to_none=True)
+            loss_wm.backward()
+            self.optim_wm.step()
+        loss = self._sac_loss(b)
         self.optim_sac.zero_grad(set_to_none=True)
-        (loss_q + loss_actor + loss_alpha).backward()
+        loss.backward()
         self.optim_sac.step()
         with torch.no_grad():
             for c, t in zip(self.critics, self.targets, strict=True):
@@ -185,6 +204,18 @@ def main() -> None:
     parser.add_argument("--d-model", type=int, default=FULL.d_model)
     parser.add_argument("--layers", type=int, default=FULL.layers)
     parser.add_argument("--hidden", type=int, default=FULL.hidden)
+    parser.add_argument(
+        "--wm-update-every",
+        type=int,
+        default=FULL.wm_update_every,
+        help="one world-model update every this many SAC updates (the preset's by default)",
+    )
+    parser.add_argument(
+        "--compile",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="compile the losses (the preset's setting by default; eager is timed beside)",
+    )
     parser.add_argument("--updates", type=int, default=20, help="updates per timing round")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
@@ -208,41 +239,72 @@ def main() -> None:
         heads=FULL.heads,
         layer_norm=FULL.layer_norm,
     )
-    torch.manual_seed(0)
     learning = {k: FULL[k] for k in ("gamma", "target_eps", "alpha_init", "target_entropy_weight")}
-    downstream = Downstream(config, env.action_spec, lr=FULL.lr, wm_lr=FULL.wm_lr, **learning)
+    compiled = FULL.compile if args.compile is None else args.compile
+
+    def build(compile: bool) -> Downstream:
+        torch.manual_seed(0)  # every path starts from the same weights
+        return Downstream(
+            config, env.action_spec, lr=FULL.lr, wm_lr=FULL.wm_lr, compile=compile, **learning
+        )
+
+    downstream = build(compiled)
     batch = env.rollout(args.batch, downstream.policy(False), break_when_any_done=False)
     # dense, as the replay buffer samples it (env.rollout stacks lazily: each read would
     # gather from 128 step TensorDicts and time TensorDict bookkeeping, not the update)
     batch = batch.select(*TRANSITION_KEYS).contiguous()
-    plain = PlainUpdate(
-        downstream,
-        lr=FULL.lr,
-        gamma=FULL.gamma,
-        tau=1.0 - FULL.target_eps,
-        target_entropy_weight=FULL.target_entropy_weight,
-    )
+    plain_kwargs = {
+        "lr": FULL.lr,
+        "gamma": FULL.gamma,
+        "tau": 1.0 - FULL.target_eps,
+        "target_entropy_weight": FULL.target_entropy_weight,
+    }
+    every = args.wm_update_every
+
+    def cycle(update):  # one world-model update and ``every`` SAC updates, as training runs
+        def run():
+            for i in range(every):
+                update(i == 0)
+
+        return run
+
+    # the preset's setting, and eager beside it where the preset compiles
+    settings_timed = [True, False] if compiled else [False]
+    paths, first_call_s = {}, {}
+    for compile in settings_timed:
+        ds = downstream if compile == compiled else build(compile)
+        plain = PlainUpdate(ds, compile=compile, **plain_kwargs)
+        mode = "compiled" if compile else "eager"
+        paths[("torchrl", mode)] = cycle(lambda wm, ds=ds: ds.update(batch, wm))
+        paths[("plain", mode)] = cycle(lambda wm, plain=plain: plain(as_plain(batch), wm))
+    for key, run in paths.items():  # the first call compiles (with the world model's step)
+        t0 = time.perf_counter()
+        run()
+        first_call_s[key] = time.perf_counter() - t0
+    t = timings(paths, max(1, args.updates // every))
+    t = {key: {k: v / every for k, v in times.items()} for key, times in t.items()}
     rows = []
-    t = timings(
-        {"torchrl": lambda: downstream.update(batch), "plain": lambda: plain(as_plain(batch))},
-        args.updates,
-    )
-    for name, label in (("torchrl", "TorchRL losses"), ("plain", "plain PyTorch")):
+    for (path, mode), times in t.items():
+        label = "TorchRL losses" if path == "torchrl" else "plain PyTorch"
         rows.append(
             [
-                f"update, {label} (batch {args.batch})",
-                f"{1 / t[name]['wall']:.1f} updates/s",
-                f"{1000 * t[name]['wall']:.1f} ms wall, {1000 * t[name]['cpu']:.1f} ms CPU",
+                f"update, {label}, {mode} (batch {args.batch})",
+                f"{1 / times['wall']:.1f} updates/s",
+                f"{1000 * times['wall']:.1f} ms wall, {1000 * times['cpu']:.1f} ms CPU"
+                + (f"; first call {first_call_s[path, mode]:.1f} s" if mode == "compiled" else ""),
             ]
         )
-    rows.append(
-        [
-            "TorchRL / plain",
-            "",
-            f"{t['torchrl']['wall'] / t['plain']['wall']:.2f}x wall, "
-            f"{t['torchrl']['cpu'] / t['plain']['cpu']:.2f}x CPU",
-        ]
-    )
+    for compile in settings_timed:
+        mode = "compiled" if compile else "eager"
+        torchrl, plain = t["torchrl", mode], t["plain", mode]
+        rows.append(
+            [
+                f"TorchRL / plain, {mode}",
+                "",
+                f"{torchrl['wall'] / plain['wall']:.2f}x wall, "
+                f"{torchrl['cpu'] / plain['cpu']:.2f}x CPU",
+            ]
+        )
     if args.train_frames > 0:
         settings = TrainSettings(
             total_frames=args.train_frames,
@@ -250,6 +312,7 @@ def main() -> None:
             init_random_frames=FULL.frames_per_batch,
             batch_size=args.batch,
             updates_per_frame=1.0,
+            wm_update_every=every,
             eval_every_frames=10**9,
             eval_routes=1,
             checkpoint_every_frames=10**9,
@@ -279,7 +342,9 @@ def main() -> None:
         )
     print(markdown_table(["what", "speed", ""], rows))
     print(
-        f"\n(d_model {args.d_model}, {args.layers} layers, hidden {args.hidden}; torch "
+        f"\n(d_model {args.d_model}, {args.layers} layers, hidden {args.hidden}; a world-model "
+        f"update every {every} SAC update(s), the times per SAC update; the loop "
+        f"{'compiled' if compiled else 'eager'}; torch "
         f"{torch.__version__}, {args.threads} thread(s) per process, "
         f"{os.cpu_count()} cores)"
     )

@@ -426,6 +426,51 @@ def test_updates_change_weights_and_eval_does_not(encoder_checkpoints):
     assert parameter_hash(ds) != before
 
 
+def test_an_update_without_the_world_model_changes_only_sac(encoder_checkpoints):
+    env = make(encoder_checkpoints["m1"], "eval")
+    ds = downstream(env)
+    batch = env.rollout(6, ds.policy(deterministic=False), break_when_any_done=False)
+    wm_before = [p.detach().clone() for p in ds.world_model.parameters()]
+    sac_before = [p.detach().clone() for p in ds.sac_loss.parameters()]
+    losses = ds.update(batch, world_model=False)
+    assert "loss_wm" not in losses and "loss_qvalue" in losses
+    assert all(torch.equal(a, b) for a, b in zip(wm_before, ds.world_model.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(sac_before, ds.sac_loss.parameters()))
+    assert "loss_wm" in ds.update(batch)
+
+
+def world_model_steps(ds) -> int:
+    """How many steps the world model's Adam has taken."""
+    return int(next(iter(ds.optim_wm.state.values()))["step"])
+
+
+def test_the_world_model_updates_every_nth_update_across_a_resume(
+    encoder_checkpoints, tmp_path
+):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    settings = TrainSettings(
+        **{
+            **SETTINGS,
+            "total_frames": 50,
+            "init_random_frames": 20,
+            "checkpoint_every_frames": 10,
+            "wm_update_every": 2,
+        }
+    )
+    killed_run(enc, eval_env, tmp_path, settings, 30)  # resumes after 3 updates (an odd count)
+    ds = downstream(eval_env)
+    record = train_downstream(ds, lambda: make(enc), eval_env, tmp_path, settings, {})
+    # 3 updates a round, 4 rounds: the world model stepped on the run's updates 0, 2, ... 10
+    # (counting this process's updates from 0 would have stepped it 7 times)
+    assert record["updates"] == 12
+    assert world_model_steps(ds) == 6
+    assert int(next(iter(ds.optim_sac.state.values()))["step"]) == 12
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match="wm_update_every must be an integer >= 1"):
+            TrainSettings(**{**SETTINGS, "wm_update_every": bad})
+
+
 def test_continuous_stack_updates(encoder_checkpoints):
     env = make_driving_env(encoder_checkpoints["m1"], None, context=2, action="continuous")
     ds = downstream(env, action="continuous")

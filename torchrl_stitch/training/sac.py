@@ -168,6 +168,11 @@ class Downstream:
             policy's (``DiscreteSACLoss``'s ``target_entropy_weight``).
         device: where the networks, the losses and the batches live (the env's tensors stay
             where the env puts them; the acting policy moves them).
+        compile: run the update's two losses and the summaries SAC reads through
+            ``torch.compile`` (the same computation, fused: on this 2-core CPU an update takes
+            ~20 % less, see ``benchmarks/sac_speed.py``; a process's first update compiles,
+            ~15 s). The SAC loss then calls its two critics through ``vmap``, which compiles
+            into one graph; eager, a loop over them is the faster.
     """
 
     def __init__(
@@ -181,6 +186,7 @@ class Downstream:
         alpha_init: float = 1.0,
         target_entropy_weight: float = 0.3,
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ):
         self.config = config
         self.device = torch.device(device)
@@ -199,7 +205,7 @@ class Downstream:
                 num_actions=config.action_size,
                 target_entropy_weight=target_entropy_weight,
                 alpha_init=alpha_init,
-                deactivate_vmap=True,  # two small critics: a loop is faster than vmap on CPU
+                deactivate_vmap=not compile,  # eager, a loop over two small critics is faster
             )
         else:
             self.sac_loss = SACLoss(
@@ -207,7 +213,7 @@ class Downstream:
                 self.qvalue,
                 num_qvalue_nets=2,
                 alpha_init=alpha_init,
-                deactivate_vmap=True,
+                deactivate_vmap=not compile,
             )
         self.sac_loss.to(self.device)
         self.sac_loss.make_value_estimator(gamma=gamma)
@@ -217,6 +223,14 @@ class Downstream:
         # fused: one kernel for every parameter's step (12 % off a CPU update against foreach)
         self.optim_sac = torch.optim.Adam(self.sac_loss.parameters(), lr=lr, fused=True)
         self.optim_wm = torch.optim.Adam(self.world_model.parameters(), lr=wm_lr, fused=True)
+        # what an update calls: the loss modules, or compiled views of them (sharing their
+        # weights; the optimisers, the target update and the acting policy stay eager)
+        self._wm_loss, self._sac_loss = self.wm_loss, self.sac_loss
+        self._summarizer = self.world_model.encoder.module
+        if compile:
+            self._wm_loss = torch.compile(self.wm_loss, dynamic=False)
+            self._sac_loss = torch.compile(self.sac_loss, dynamic=False)
+            self._summarizer = torch.compile(self._summarizer, dynamic=False)
 
     # the parameters that make up the downstream (what an update may change)
     def parameters(self) -> list[torch.nn.Parameter]:
@@ -230,33 +244,35 @@ class Downstream:
         """Write M's summary ``wm_state`` of ``context`` and of the next context into
         ``batch`` (one pass of the transformer over both), without gradients: the SAC losses
         read it from there."""
-        transformer = self.world_model.encoder.module
         context = torch.cat([batch["context"], batch["next", "context"]])
-        summary = transformer(context).split(batch.shape[0])
+        summary = self._summarizer(context).split(batch.shape[0])
         batch.set("wm_state", summary[0])
         batch.set(("next", "wm_state"), summary[1])
         return batch
 
-    def update(self, batch: TensorDict) -> dict[str, torch.Tensor]:
-        """One world-model step and one SAC step on ``batch``; returns the losses (detached
-        scalar tensors: reading them synchronises, so the trainer reads them only to log)."""
-        wm = self.wm_loss(batch)
-        loss_wm = sum(wm.values())
-        self.optim_wm.zero_grad(set_to_none=True)
-        loss_wm.backward()
-        self.optim_wm.step()
-        out = self.sac_loss(self.summarize(batch))
+    def update(self, batch: TensorDict, world_model: bool = True) -> dict[str, torch.Tensor]:
+        """One world-model step (unless ``world_model`` is false) and one SAC step on
+        ``batch``; returns the losses of the steps taken (detached scalar tensors: reading
+        them synchronises, so the trainer reads them only to log)."""
+        losses = {}
+        if world_model:
+            wm = self._wm_loss(batch)
+            loss_wm = sum(wm.values())
+            self.optim_wm.zero_grad(set_to_none=True)
+            loss_wm.backward()
+            self.optim_wm.step()
+            losses = {"loss_wm": loss_wm.detach(), **{k: v.detach() for k, v in wm.items()}}
+        out = self._sac_loss(self.summarize(batch))
         loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         self.optim_sac.zero_grad(set_to_none=True)
         loss.backward()
         self.optim_sac.step()
         self.updater.step()
         return {
-            "loss_wm": loss_wm.detach(),
+            **losses,
             "loss_actor": out["loss_actor"].detach(),
             "loss_qvalue": out["loss_qvalue"].detach(),
             "alpha": out["alpha"],
-            **{k: v.detach() for k, v in wm.items()},
         }
 
     def policy(self, deterministic: bool):
@@ -587,7 +603,11 @@ class TrainSettings:
     batch_size: int = 128
     """Transitions per update."""
     updates_per_frame: float = 1.0
-    """World-model + SAC updates per collected step."""
+    """SAC updates per collected step."""
+    wm_update_every: int = 1
+    """One world-model update every this many SAC updates (the first update's, then every
+    ``wm_update_every``-th; 2 takes ~20 % off the update loop's time, see
+    ``benchmarks/sac_speed.py``). SAC reads the world model's summary on every update."""
     buffer_size: int = 100_000
     """Replay capacity (capped at ``total_frames``)."""
     demo_frames: int = 0
@@ -627,6 +647,11 @@ class TrainSettings:
     def __post_init__(self):
         if not 0.0 <= self.demo_ratio < 1.0:
             raise ValueError(f"demo_ratio must be in [0, 1), got {self.demo_ratio}")
+        if not isinstance(self.wm_update_every, int) or self.wm_update_every < 1:
+            raise ValueError(
+                f"wm_update_every must be an integer >= 1 (1: a world-model update with every "
+                f"SAC update), got {self.wm_update_every!r}"
+            )
         if self.ema_decay is not None and self.keep_best:
             raise ValueError(
                 "keep_best and ema_decay both choose the weights a run deploys: set one of them"
@@ -915,9 +940,10 @@ def train_downstream(
         # update
         t0 = time.perf_counter()
         if record["frames"] >= settings.init_random_frames:
-            losses = {}
+            losses = {}  # the round's last losses of each kind
             for _ in range(max(1, int(round(settings.updates_per_frame * frames)))):
-                losses = downstream.update(sample())
+                world_model = record["updates"] % settings.wm_update_every == 0
+                losses.update(downstream.update(sample(), world_model))
                 record["updates"] += 1
                 if average is not None:
                     average.update()

@@ -17,6 +17,8 @@ sac:                 # downstream (world model + SAC)
   demo_frames: 1000  # expert demonstration steps (RLPD: a buffer of their own), before training
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 1.0
+  wm_update_every: 1  # one world-model update every this many SAC updates
+  compile: false  # torch.compile the update's losses (pays off over long runs only: ~15 s to compile)
   eval_every_frames: 500
   eval_routes: 5     # validation routes of each evaluation during training (the same ones each time)
   keep_best: false   # true: keep the curve point with the best validation DS (off: see docs/results/model_selection.md)
