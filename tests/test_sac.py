@@ -434,8 +434,12 @@ def test_an_update_without_the_world_model_changes_only_sac(encoder_checkpoints)
     sac_before = [p.detach().clone() for p in ds.sac_loss.parameters()]
     losses = ds.update(batch, world_model=False)
     assert "loss_wm" not in losses and "loss_qvalue" in losses
-    assert all(torch.equal(a, b) for a, b in zip(wm_before, ds.world_model.parameters()))
-    assert not all(torch.equal(a, b) for a, b in zip(sac_before, ds.sac_loss.parameters()))
+    assert all(
+        torch.equal(a, b) for a, b in zip(wm_before, ds.world_model.parameters(), strict=True)
+    )
+    assert not all(
+        torch.equal(a, b) for a, b in zip(sac_before, ds.sac_loss.parameters(), strict=True)
+    )
     assert "loss_wm" in ds.update(batch)
 
 
@@ -444,9 +448,7 @@ def world_model_steps(ds) -> int:
     return int(next(iter(ds.optim_wm.state.values()))["step"])
 
 
-def test_the_world_model_updates_every_nth_update_across_a_resume(
-    encoder_checkpoints, tmp_path
-):
+def test_the_world_model_updates_every_nth_update_across_a_resume(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
     settings = TrainSettings(
