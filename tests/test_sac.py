@@ -72,12 +72,12 @@ def make(encoder, routes="train", **kwargs):
     return make_driving_env(encoder, None, context=2, routes=routes, **kwargs)
 
 
-def downstream(env, action="discrete"):
+def downstream(env, action="discrete", compile=False):
     torch.manual_seed(0)
     config = DownstreamConfig(
         latent_shape=(32, 4, 4), action=action, context=2, d_model=16, layers=1, hidden=32
     )
-    return Downstream(config, env.action_spec)
+    return Downstream(config, env.action_spec, compile=compile)
 
 
 class KillAt:
@@ -441,6 +441,32 @@ def test_an_update_without_the_world_model_changes_only_sac(encoder_checkpoints)
         torch.equal(a, b) for a, b in zip(sac_before, ds.sac_loss.parameters(), strict=True)
     )
     assert "loss_wm" in ds.update(batch)
+
+
+def test_a_compiled_update_is_the_eager_update(encoder_checkpoints):
+    """The same losses and weights, to float rounding, update after update (a compiled graph
+    that read stale weights, or skipped the world model's step, would drift apart)."""
+    env = make(encoder_checkpoints["m1"], "eval")
+    eager, compiled = downstream(env), downstream(env, compile=True)
+    batch = env.rollout(8, eager.policy(deterministic=False), break_when_any_done=False)
+    batch = batch.select(*TRANSITION_KEYS).contiguous()
+    for i, world_model in enumerate((True, False, True)):
+        torch.manual_seed(i)
+        expected = eager.update(batch.clone(), world_model)
+        torch.manual_seed(i)
+        got = compiled.update(batch.clone(), world_model)
+        assert expected.keys() == got.keys()
+        for k in expected:
+            assert torch.allclose(got[k], expected[k], rtol=1e-4, atol=1e-5), k
+    weights = compiled.state_dict()
+    diffs = torch.cat(
+        [(weights[k].float() - v.float()).abs().flatten() for k, v in eager.state_dict().items()]
+    )
+    # all but a few weights agree to 1e-6; those few (the attention's key bias, whose exact
+    # gradient is 0) follow float noise, which Adam scales up to at most ~lr a step
+    assert (diffs > 1e-6).float().mean() < 1e-3
+    assert diffs.max() <= 2 * 3e-4 * 3
+    assert parameter_hash(compiled) != parameter_hash(downstream(env))  # it did learn
 
 
 def world_model_steps(ds) -> int:
