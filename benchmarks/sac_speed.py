@@ -12,7 +12,9 @@ on one batch of real transitions, in the same process and thread setting:
   plain tensors: no TensorDict, no vmap, the two critics called in turn;
 
 each as the preset trains: a world-model update with every ``--wm-update-every``-th SAC update
-(the times are per SAC update, the world model's cost shared among them).
+(the times are per SAC update, the world model's cost shared among them), and, where the
+preset compiles (``--compile``), both compiled (the losses through ``torch.compile``, as
+``Downstream(compile=True)``) and eager, so each ratio compares like with like.
 
 Then ``--train-frames`` steps of :func:`train_downstream` at one update per step, with the
 trainer's collector settings (a worker process collecting while the trainer updates, one torch
