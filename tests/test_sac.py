@@ -467,6 +467,15 @@ def test_a_compiled_update_is_the_eager_update(encoder_checkpoints):
     assert (diffs > 1e-6).float().mean() < 1e-3
     assert diffs.max() <= 2 * 3e-4 * 3
     assert parameter_hash(compiled) != parameter_hash(downstream(env))  # it did learn
+    # weights changed in place (as SoftUpdate and Adam change them) reach the compiled graph
+    losses = []
+    for ds in (eager, compiled):
+        with torch.no_grad():
+            for p in ds.sac_loss.target_qvalue_network_params.values(True, True):
+                p.mul_(3.0)
+            out = ds._sac_loss(ds.summarize(batch.clone()))
+        losses.append(out["loss_qvalue"])
+    assert torch.allclose(losses[1], losses[0], rtol=1e-4)
 
 
 def world_model_steps(ds) -> int:
