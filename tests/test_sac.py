@@ -478,9 +478,9 @@ def test_a_compiled_update_is_the_eager_update(encoder_checkpoints):
     assert torch.allclose(losses[1], losses[0], rtol=1e-4)
 
 
-def world_model_steps(ds) -> int:
-    """How many steps the world model's Adam has taken."""
-    return int(next(iter(ds.optim_wm.state.values()))["step"])
+def adam_steps(optim) -> int:
+    """How many steps an Adam optimiser has taken."""
+    return int(next(iter(optim.state.values()))["step"])
 
 
 def test_the_world_model_updates_every_nth_update_across_a_resume(encoder_checkpoints, tmp_path):
@@ -501,8 +501,8 @@ def test_the_world_model_updates_every_nth_update_across_a_resume(encoder_checkp
     # 3 updates a round, 4 rounds: the world model stepped on the run's updates 0, 2, ... 10
     # (counting this process's updates from 0 would have stepped it 7 times)
     assert record["updates"] == 12
-    assert world_model_steps(ds) == 6
-    assert int(next(iter(ds.optim_sac.state.values()))["step"]) == 12
+    assert adam_steps(ds.optim_wm) == 6
+    assert adam_steps(ds.optim_sac) == 12
     for bad in (0, 1.5):
         with pytest.raises(ValueError, match="wm_update_every must be an integer >= 1"):
             TrainSettings(**{**SETTINGS, "wm_update_every": bad})
