@@ -465,7 +465,8 @@ def test_a_compiled_update_is_the_eager_update(encoder_checkpoints):
     # all but a few weights agree to 1e-6; those few (the attention's key bias, whose exact
     # gradient is 0) follow float noise, which Adam scales up to at most ~lr a step
     assert (diffs > 1e-6).float().mean() < 1e-3
-    assert diffs.max() <= 2 * 3e-4 * 3
+    lr, updates = 3e-4, 3  # Downstream's default learning rate, the updates above
+    assert diffs.max() <= 2 * lr * updates
     assert parameter_hash(compiled) != parameter_hash(downstream(env))  # it did learn
     # weights changed in place (as SoftUpdate and Adam change them) reach the compiled graph
     losses = []

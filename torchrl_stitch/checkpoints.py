@@ -8,7 +8,6 @@ Training state that is not weights (optimizer moments, counters) goes through
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -17,6 +16,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from torchrl_stitch.reporting import write_json
+from torchrl_stitch.stages import file_digest
 
 
 def save_checkpoint(path: str | Path, state_dict: dict, meta: dict) -> Path:
@@ -43,11 +43,7 @@ def weights_digest(path: str | Path) -> str:
     """A hash of the checkpoint's weights file: the same for the same weights wherever the
     checkpoint lives (a moved cache), different for any other weights."""
     path = Path(path)
-    h = hashlib.sha256()
-    with open(path.with_name(path.name + ".safetensors"), "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
+    return file_digest(path.with_name(path.name + ".safetensors"))
 
 
 def read_description(path: str | Path, kind: str | None = None) -> dict:

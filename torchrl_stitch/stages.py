@@ -90,11 +90,12 @@ def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
         "needs": {name: upstream[name] for name in sorted(stage.needs)},
     }
     if stage.files:  # (a stage without files keeps the key it always had)
-        payload["files"] = sorted(_file_hash(f) for f in stage.files)
+        payload["files"] = sorted(file_digest(f) for f in stage.files)
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _file_hash(path: str | Path) -> str:
+def file_digest(path: str | Path) -> str:
+    """A hash of the file's contents (the same wherever the file lives)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
