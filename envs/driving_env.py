@@ -58,8 +58,11 @@ controller (the scripted expert; actions are ignored); ``cruise`` keeps its lane
 ``cruise_speed`` blind to other cars (actions are ignored)."""
 
 PROGRESS_REWARD = 10.0
+"""Reward of a whole route's progress (paid per metre driven along it)."""
 COLLISION_PENALTY = 5.0
+"""Default reward lost on a collision (the presets set `DrivingEnv(collision_penalty=...)`)."""
 OFFROAD_PENALTY = 5.0
+"""Reward lost on leaving the road."""
 EXPERT_IDM = {
     "target_speed": 30.0,
     "TIME_WANTED": 1.0,
@@ -127,6 +130,8 @@ class DrivingEnv(EnvBase):
         ego: who drives (see :data:`EGO_DRIVERS`); ``cruise_speed`` for ``ego="cruise"``.
         expert_noise: in [0, 1], for ``ego="idm"``: each route draws a less ideal expert (lower
             desired speed, other time gap, some politeness), a behaviour policy for datasets.
+        collision_penalty: reward lost on a collision (the route's whole progress is worth
+            :data:`PROGRESS_REWARD`); a training recipe's choice, the metrics ignore it.
         device: where the output tensors live.
     """
 
@@ -151,6 +156,7 @@ class DrivingEnv(EnvBase):
         ego: str = "agent",
         cruise_speed: float = 20.0,
         expert_noise: float = 0.0,
+        collision_penalty: float = COLLISION_PENALTY,
         device: str | torch.device = "cpu",
     ):
         self.scenario = get_scenario(scenario)
@@ -162,12 +168,17 @@ class DrivingEnv(EnvBase):
             raise ValueError(f"cruise_speed must be positive, got {cruise_speed}")
         if not 0.0 <= expert_noise <= 1.0:
             raise ValueError(f"expert_noise must be in [0, 1], got {expert_noise}")
+        if collision_penalty < 0:
+            raise ValueError(
+                f"collision_penalty is reward lost on a collision, >= 0; got {collision_penalty}"
+            )
         check_modality(modality)
         label_cfg = LabelConfig() if labels is True else (labels or None)
         super().__init__(device=device, batch_size=())
         self.action_kind, self.routes, self.ego_driver = action, routes, ego
         self.privileged = bool(privileged)
         self.cruise_speed, self.expert_noise = float(cruise_speed), float(expert_noise)
+        self.collision_penalty = float(collision_penalty)
         self._sim = make_simulator(self.scenario, self.domain.world, action, render=render)
         self._road_raster: RoadRaster | None = None
         self._view_rng = np.random.default_rng(0)
@@ -270,7 +281,7 @@ class DrivingEnv(EnvBase):
         collision, offroad = bool(ego.crashed), not ego.on_road
         complete = progress_m >= length
         reward = PROGRESS_REWARD * (progress_m - self._progress_m) / length
-        reward -= COLLISION_PENALTY * collision + OFFROAD_PENALTY * offroad
+        reward -= self.collision_penalty * collision + OFFROAD_PENALTY * offroad
         self._progress_m = progress_m
         terminated = collision or offroad or complete
         truncated = not terminated and self._sim.time >= self.scenario.time_limit_s - 1e-6
@@ -385,7 +396,7 @@ def make_env(
 
     Extra keyword arguments go to :class:`DrivingEnv` (``action``, ``routes``, ``pair_suite``,
     ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``render``, ``ego``,
-    ``cruise_speed``, ``expert_noise``).
+    ``cruise_speed``, ``expert_noise``, ``collision_penalty``).
     """
     return DrivingEnv(
         scenario=scenario,

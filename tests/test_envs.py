@@ -96,6 +96,25 @@ def test_reward_is_route_progress():
     assert bool(td["next", "truncated"][-1])  # 10 m/s cannot finish in time
 
 
+def test_a_collision_costs_the_penalty_asked_for():
+    # a cruise at 30 m/s, blind to the traffic, collides on route 7 within a few steps
+    rollouts = {}
+    for penalty in (5.0, 20.0):
+        env = make_env(
+            ego="cruise", cruise_speed=30.0, labels=False, modality="lidar",
+            collision_penalty=penalty,
+        )  # fmt: skip
+        rollouts[penalty] = env.rollout(
+            40, tensordict=env.reset(route_state(7), set_state=True), auto_reset=False
+        )
+    low, high = rollouts[5.0]["next"], rollouts[20.0]["next"]
+    assert bool(low["info", "collision"][-1]) and not low["info", "collision"][:-1].any()
+    assert torch.equal(low["reward"][:-1], high["reward"][:-1])  # progress: the same drive
+    assert float(low["reward"][-1] - high["reward"][-1]) == pytest.approx(15.0, abs=1e-4)
+    with pytest.raises(ValueError, match="collision_penalty.*>= 0"):
+        make_env(collision_penalty=-1.0)
+
+
 @pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
 def test_batched_rollout(batched):
     kwargs = {"pair_suite": "suite2", "labels": True}

@@ -36,6 +36,7 @@ def test_every_downstream_setting_is_in_every_preset(preset):
     assert set(architecture) == {f.name for f in fields(DownstreamConfig)} - FROM_THE_RUN
     signature = set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"}
     assert set(learning) == signature
+    assert script.OWN_KEYS <= set(values)  # and the keys the trainer reads itself
 
 
 def test_a_key_no_setting_reads_is_refused():
@@ -43,3 +44,14 @@ def test_a_key_no_setting_reads_is_refused():
     values.polyak = 0.99
     with pytest.raises(ValueError, match=r"keys no setting reads: \['polyak'\]"):
         script.split_preset(values)
+
+
+def test_the_presets_collision_penalty_is_the_training_envs_reward():
+    from hydra import compose, initialize_config_dir
+
+    overrides = ["preset=tiny", "env.transform=privileged", "preset.sac.collision_penalty=20"]
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("sac", overrides=overrides)
+    factory, _ = script.make_env_factory(cfg, routes="train")
+    for env in (factory(), factory(privileged=True)):  # online steps and the demonstrations
+        assert env.base_env.collision_penalty == 20.0

@@ -15,6 +15,7 @@ from tensordict import TensorDict
 
 from torchrl_stitch.checkpoints import load_checkpoint, load_state, save_checkpoint
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv, action_spec_for
+from torchrl_stitch.envs.driving_env import COLLISION_PENALTY
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
@@ -633,3 +634,29 @@ def test_trainer_refuses_runs_that_do_not_exist(tmp_path):
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "env.transform=telepathy")
     assert "unknown env.transform 'telepathy'; valid: ['native'" in err.value.stderr
+
+
+def test_a_resume_with_another_collision_penalty_is_refused(encoder_checkpoints, tmp_path):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    short = TrainSettings(**{**SETTINGS, "total_frames": 20})
+    # a run checkpointed before the penalty was a setting: it paid the default
+    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path, short, {})
+    with pytest.raises(ValueError, match="collision_penalty: 5.0 in the checkpoint, 20.0 now"):
+        train_downstream(
+            downstream(eval_env),
+            lambda: make(enc),
+            eval_env,
+            tmp_path,
+            TrainSettings(**SETTINGS),
+            {"collision_penalty": 20.0},
+        )
+    record = train_downstream(
+        downstream(eval_env),
+        lambda: make(enc),
+        eval_env,
+        tmp_path,
+        TrainSettings(**SETTINGS),
+        {"collision_penalty": COLLISION_PENALTY},
+    )
+    assert record["frames"] == SETTINGS["total_frames"] > 20  # resumed, not refused

@@ -77,7 +77,9 @@ RUNS = {
 """The valid runs: each ``env.transform`` and its modes, the first one its default."""
 BUDGETS = {"train": "total_frames", "retrain": "retrain_frames", "finetune": "finetune_frames"}
 """The preset's interaction budget of each training mode."""
-OWN_KEYS = {*BUDGETS.values(), "final_eval_routes"}
+OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", "collision_penalty"}
+"""The preset's ``sac`` keys this script reads itself: budgets, the final evaluation and the
+training env's reward."""
 
 
 def run_mode(mode: str | None, transform: str) -> str:
@@ -103,7 +105,7 @@ def split_preset(sac: DictConfig) -> tuple[dict, dict, dict]:
     """The preset's ``sac`` section as the keyword arguments of :class:`TrainSettings`,
     :class:`DownstreamConfig` and :class:`Downstream` (learning rates, discount, Polyak
     factor, temperature): every key goes to exactly one of them or is the trainer's own
-    (budgets, final evaluation), so the YAML and the dataclasses cannot drift apart."""
+    (:data:`OWN_KEYS`), so the YAML and the dataclasses cannot drift apart."""
     values = OmegaConf.to_container(sac)
     groups = (
         {f.name for f in fields(TrainSettings)},
@@ -206,6 +208,7 @@ def make_env_factory(cfg: DictConfig, routes: str):
         routes=routes,
         seed=cfg.env.seed,
         device=cfg.env.device,
+        collision_penalty=cfg.preset.sac.collision_penalty,
     ), {
         "encoder": str(encoder),
         "stitcher": None if stitcher is None or isinstance(stitcher, list) else str(stitcher),
@@ -338,6 +341,7 @@ def main(cfg: DictConfig) -> None:
             "latent_shape": list(downstream.config.latent_shape),
             "scenario": cfg.env.scenario,
             "action": cfg.env.action,
+            "collision_penalty": cfg.preset.sac.collision_penalty,
         }
         entered = time.perf_counter()
         record = train_downstream(
