@@ -63,6 +63,11 @@ COLLISION_PENALTY = 5.0
 """Default reward lost on a collision (the presets set `DrivingEnv(collision_penalty=...)`)."""
 OFFROAD_PENALTY = 5.0
 """Reward lost on leaving the road."""
+TTC_HORIZON_S = 2.0
+"""Time to collision below which ``DrivingEnv(ttc_penalty=...)`` charges for closing in."""
+REWARD_SETTINGS = {"collision_penalty": COLLISION_PENALTY, "ttc_penalty": 0.0}
+"""The training reward's settings (``DrivingEnv`` arguments, ``preset.sac`` keys) and their
+defaults: the reward every run paid before they were settings."""
 EXPERT_IDM = {
     "target_speed": 30.0,
     "TIME_WANTED": 1.0,
@@ -132,6 +137,9 @@ class DrivingEnv(EnvBase):
             desired speed, other time gap, some politeness), a behaviour policy for datasets.
         collision_penalty: reward lost on a collision (the route's whole progress is worth
             :data:`PROGRESS_REWARD`); a training recipe's choice, the metrics ignore it.
+        ttc_penalty: reward lost per second spent closing in on a car at a time to collision
+            of 0 (:func:`time_to_collision`), falling linearly to none at
+            :data:`TTC_HORIZON_S`; 0 (the default) charges nothing. A recipe's choice too.
         device: where the output tensors live.
     """
 
@@ -156,7 +164,8 @@ class DrivingEnv(EnvBase):
         ego: str = "agent",
         cruise_speed: float = 20.0,
         expert_noise: float = 0.0,
-        collision_penalty: float = COLLISION_PENALTY,
+        collision_penalty: float = REWARD_SETTINGS["collision_penalty"],
+        ttc_penalty: float = REWARD_SETTINGS["ttc_penalty"],
         device: str | torch.device = "cpu",
     ):
         self.scenario = get_scenario(scenario)
@@ -168,17 +177,16 @@ class DrivingEnv(EnvBase):
             raise ValueError(f"cruise_speed must be positive, got {cruise_speed}")
         if not 0.0 <= expert_noise <= 1.0:
             raise ValueError(f"expert_noise must be in [0, 1], got {expert_noise}")
-        if collision_penalty < 0:
-            raise ValueError(
-                f"collision_penalty is reward lost on a collision, >= 0; got {collision_penalty}"
-            )
+        for name, value in (("collision_penalty", collision_penalty), ("ttc_penalty", ttc_penalty)):
+            if value < 0:
+                raise ValueError(f"{name} is reward lost, >= 0; got {value}")
         check_modality(modality)
         label_cfg = LabelConfig() if labels is True else (labels or None)
         super().__init__(device=device, batch_size=())
         self.action_kind, self.routes, self.ego_driver = action, routes, ego
         self.privileged = bool(privileged)
         self.cruise_speed, self.expert_noise = float(cruise_speed), float(expert_noise)
-        self.collision_penalty = float(collision_penalty)
+        self.collision_penalty, self.ttc_penalty = float(collision_penalty), float(ttc_penalty)
         self._sim = make_simulator(self.scenario, self.domain.world, action, render=render)
         self._road_raster: RoadRaster | None = None
         self._view_rng = np.random.default_rng(0)
@@ -286,6 +294,9 @@ class DrivingEnv(EnvBase):
         terminated = collision or offroad or complete
         truncated = not terminated and self._sim.time >= self.scenario.time_limit_s - 1e-6
         out = self._observe(reset=False)
+        if self.ttc_penalty and not collision:
+            closeness = max(0.0, 1.0 - time_to_collision(self._last_scene) / TTC_HORIZON_S)
+            reward -= self.ttc_penalty * closeness / self._sim.config["policy_frequency"]
         out.update(self._info(collision, offroad, complete))
         out["reward"] = torch.tensor([reward], dtype=torch.float32)
         out["terminated"] = torch.tensor([terminated])
@@ -376,6 +387,20 @@ class DrivingEnv(EnvBase):
         )
 
 
+def time_to_collision(scene: Scene) -> float:
+    """Seconds until the ego's box meets the nearest car ahead or behind that overlaps it
+    sideways, at today's longitudinal speeds (``inf`` when no such car closes in)."""
+    ego, others = scene.ego, scene.vehicles
+    dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
+    in_line = np.abs(dy) < (ego[4] + others[:, 4]) / 2
+    gap = np.abs(dx) - (ego[3] + others[:, 3]) / 2
+    closing = (scene.ego_velocity[0] - scene.velocities[:, 0]) * np.sign(dx)
+    closing_in = in_line & (closing > 0)
+    if not closing_in.any():
+        return float("inf")
+    return float((np.maximum(gap[closing_in], 0.0) / closing[closing_in]).min())
+
+
 class CruiseVehicle(ControlledVehicle):
     """Keeps its lane and its target speed, blind to everything else (and to the actions)."""
 
@@ -396,7 +421,7 @@ def make_env(
 
     Extra keyword arguments go to :class:`DrivingEnv` (``action``, ``routes``, ``pair_suite``,
     ``pair_domain``, ``pair_modality``, ``labels``, ``privileged``, ``render``, ``ego``,
-    ``cruise_speed``, ``expert_noise``, ``collision_penalty``).
+    ``cruise_speed``, ``expert_noise``, ``collision_penalty``, ``ttc_penalty``).
     """
     return DrivingEnv(
         scenario=scenario,

@@ -2,6 +2,7 @@
 
 from functools import partial
 
+import numpy as np
 import pytest
 import torch
 from torchrl.envs import ParallelEnv, SerialEnv
@@ -17,7 +18,8 @@ from torchrl_stitch.envs import (
     route_state,
     train_routes,
 )
-from torchrl_stitch.envs.driving_env import PROGRESS_REWARD
+from torchrl_stitch.envs.driving_env import PROGRESS_REWARD, time_to_collision
+from torchrl_stitch.envs.sensors import Scene
 
 
 @pytest.mark.parametrize("scenario", ["merge", "highway"])
@@ -111,8 +113,41 @@ def test_a_collision_costs_the_penalty_asked_for():
     assert bool(low["info", "collision"][-1]) and not low["info", "collision"][:-1].any()
     assert torch.equal(low["reward"][:-1], high["reward"][:-1])  # progress: the same drive
     assert float(low["reward"][-1] - high["reward"][-1]) == pytest.approx(15.0, abs=1e-4)
-    with pytest.raises(ValueError, match="collision_penalty.*>= 0"):
-        make_env(collision_penalty=-1.0)
+    for name in ("collision_penalty", "ttc_penalty"):
+        with pytest.raises(ValueError, match=f"{name} is reward lost, >= 0"):
+            make_env(**{name: -1.0})
+
+
+def test_time_to_collision_by_hand():
+    def scene(*cars):  # cars: (x, y, vx); every box 5 m x 2 m
+        return Scene(
+            ego=np.array([0.0, 0.0, 0.0, 5.0, 2.0]),
+            ego_velocity=np.array([20.0, 0.0]),
+            vehicles=np.array([[x, y, 0.0, 5.0, 2.0] for x, y, _ in cars]).reshape(-1, 5),
+            velocities=np.array([[vx, 0.0] for *_, vx in cars]).reshape(-1, 2),
+            obstacles=np.zeros((0, 5)),
+        )
+
+    leader, other_lane, faster_behind = (30.0, 0.5, 10.0), (15.0, 4.0, 0.0), (-20.0, 0.0, 30.0)
+    assert time_to_collision(scene(leader)) == pytest.approx(25.0 / 10.0)  # gap / closing
+    assert time_to_collision(scene(leader, faster_behind)) == pytest.approx(15.0 / 10.0)
+    assert time_to_collision(scene(other_lane)) == float("inf")  # no sideways overlap
+    assert time_to_collision(scene((30.0, 0.0, 25.0))) == float("inf")  # pulling away
+
+
+def test_closing_in_costs_the_ttc_penalty_before_the_collision():
+    rewards = {}
+    for penalty in (0.0, 1.0):
+        env = make_env(
+            ego="cruise", cruise_speed=30.0, labels=False, modality="lidar",
+            ttc_penalty=penalty,
+        )  # fmt: skip
+        td = env.rollout(40, tensordict=env.reset(route_state(7), set_state=True), auto_reset=False)
+        rewards[penalty] = td["next", "reward"].squeeze(-1)
+    charged = rewards[0.0] - rewards[1.0]  # at most 1 a step (1 Hz decisions)
+    assert (charged >= 0).all() and (charged <= 1.0 + 1e-6).all()
+    assert charged[:-1].max() > 0.1  # it closed in before it collided
+    assert charged[-1] == 0  # the collision step pays the collision penalty alone
 
 
 @pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])

@@ -46,12 +46,17 @@ def test_a_key_no_setting_reads_is_refused():
         script.split_preset(values)
 
 
-def test_the_presets_collision_penalty_is_the_training_envs_reward():
+def test_the_presets_reward_terms_are_the_training_envs_reward():
     from hydra import compose, initialize_config_dir
 
-    overrides = ["preset=tiny", "env.transform=privileged", "preset.sac.collision_penalty=20"]
+    overrides = [
+        "preset=tiny",
+        "env.transform=privileged",
+        "preset.sac.collision_penalty=20",
+        "preset.sac.ttc_penalty=2",
+    ]
     with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
         cfg = compose("sac", overrides=overrides)
     factory, _ = script.make_env_factory(cfg, routes="train")
     for env in (factory(), factory(privileged=True)):  # online steps and the demonstrations
-        assert env.base_env.collision_penalty == 20.0
+        assert (env.base_env.collision_penalty, env.base_env.ttc_penalty) == (20.0, 2.0)

@@ -636,7 +636,7 @@ def test_trainer_refuses_runs_that_do_not_exist(tmp_path):
     assert "unknown env.transform 'telepathy'; valid: ['native'" in err.value.stderr
 
 
-def test_a_resume_with_another_collision_penalty_is_refused(encoder_checkpoints, tmp_path):
+def test_a_resume_with_another_reward_is_refused(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
     short = TrainSettings(**{**SETTINGS, "total_frames": 20})
@@ -657,6 +657,6 @@ def test_a_resume_with_another_collision_penalty_is_refused(encoder_checkpoints,
         eval_env,
         tmp_path,
         TrainSettings(**SETTINGS),
-        {"collision_penalty": COLLISION_PENALTY},
+        {"collision_penalty": COLLISION_PENALTY, "ttc_penalty": 0.0},
     )
     assert record["frames"] == SETTINGS["total_frames"] > 20  # resumed, not refused

@@ -36,6 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_stitch.checkpoints import checkpoint_exists
 from torchrl_stitch.devices import peak_cuda_memory_gb, resolve_device
 from torchrl_stitch.envs import EVAL_ROUTES
+from torchrl_stitch.envs.driving_env import REWARD_SETTINGS
 from torchrl_stitch.evaluation import record_routes
 from torchrl_stitch.figures import learning_curve
 from torchrl_stitch.layout import register_resolvers, stitch_dir
@@ -77,7 +78,7 @@ RUNS = {
 """The valid runs: each ``env.transform`` and its modes, the first one its default."""
 BUDGETS = {"train": "total_frames", "retrain": "retrain_frames", "finetune": "finetune_frames"}
 """The preset's interaction budget of each training mode."""
-OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", "collision_penalty"}
+OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", *REWARD_SETTINGS}
 """The preset's ``sac`` keys this script reads itself: budgets, the final evaluation and the
 training env's reward."""
 
@@ -208,12 +209,17 @@ def make_env_factory(cfg: DictConfig, routes: str):
         routes=routes,
         seed=cfg.env.seed,
         device=cfg.env.device,
-        collision_penalty=cfg.preset.sac.collision_penalty,
+        reward=training_reward(cfg),
     ), {
         "encoder": str(encoder),
         "stitcher": None if stitcher is None or isinstance(stitcher, list) else str(stitcher),
         **({"stitchers": stitcher} if isinstance(stitcher, list) else {}),
     }
+
+
+def training_reward(cfg: DictConfig) -> dict[str, float]:
+    """The preset's reward terms, for the env (the metrics ignore them)."""
+    return {k: float(cfg.preset.sac[k]) for k in REWARD_SETTINGS}
 
 
 def native_path(cfg: DictConfig) -> Path:
@@ -341,7 +347,7 @@ def main(cfg: DictConfig) -> None:
             "latent_shape": list(downstream.config.latent_shape),
             "scenario": cfg.env.scenario,
             "action": cfg.env.action,
-            "collision_penalty": cfg.preset.sac.collision_penalty,
+            **training_reward(cfg),
         }
         entered = time.perf_counter()
         record = train_downstream(

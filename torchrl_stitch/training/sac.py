@@ -51,7 +51,7 @@ from torchrl_stitch.checkpoints import (
 )
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, action_spec_for, make_env
-from torchrl_stitch.envs.driving_env import COLLISION_PENALTY
+from torchrl_stitch.envs.driving_env import REWARD_SETTINGS
 from torchrl_stitch.envs.experts import ExpertPolicy
 from torchrl_stitch.evaluation import evaluate_routes
 from torchrl_stitch.metrics import driving_score
@@ -115,7 +115,7 @@ def make_driving_env(
     device: str = "cpu",
     privileged: bool = False,
     render: bool = False,
-    collision_penalty: float = COLLISION_PENALTY,
+    reward: Mapping[str, float] | None = None,
 ) -> TransformedEnv:
     """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
 
@@ -123,7 +123,8 @@ def make_driving_env(
     (:data:`~torchrl_stitch.transforms.ORACLES`: the true state in place of a latent); a
     sequence of stitcher checkpoints is applied in order. ``privileged`` adds the true state
     (for the expert's demonstrations); ``render`` makes the base env render highway-env's top
-    view (for videos); ``collision_penalty`` is the reward a collision costs."""
+    view (for videos); ``reward`` sets the training reward's terms
+    (:data:`~torchrl_stitch.envs.driving_env.REWARD_SETTINGS`, their defaults where absent)."""
     stitcher = (
         StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
         if stitcher_checkpoint is not None
@@ -146,7 +147,7 @@ def make_driving_env(
         device=device,
         privileged=privileged,
         render=render,
-        collision_penalty=collision_penalty,
+        **(reward or {}),
         **sensors,
     )
     latent = stitcher.stitcher.target_shape if stitcher is not None else perception.latent_shape
@@ -780,9 +781,8 @@ def _check_resumable(saved: dict, now: dict, where: Path) -> None:
         # a checkpoint written before the weights were kept: their paths stand for them
         now = {k: v for k, v in now.items() if k != "perception_weights"}
         resumable.discard("perception")
-    if "collision_penalty" in now and "collision_penalty" not in saved:
-        # a checkpoint written before the penalty was a setting: every run then paid the default
-        saved = {**saved, "collision_penalty": COLLISION_PENALTY}
+    # a checkpoint written before a reward term was a setting paid its default
+    saved = {**{k: v for k, v in REWARD_SETTINGS.items() if k in now}, **saved}
     differ = sorted(
         k for k in now.keys() | saved.keys() if k not in resumable and now.get(k) != saved.get(k)
     )
