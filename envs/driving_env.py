@@ -240,6 +240,11 @@ class DrivingEnv(EnvBase):
         ).to(self.device)
 
     @property
+    def simulator(self):
+        """highway-env's env underneath, to read the true state (stepping it is the env's job)."""
+        return self._sim
+
+    @property
     def max_route_steps(self) -> int:
         """Env steps a route can last (its time limit at the decision frequency), plus one."""
         return int(round(self.scenario.time_limit_s * self._sim.config["policy_frequency"])) + 1
