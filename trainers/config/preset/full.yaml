@@ -33,7 +33,7 @@ sac:                 # downstream (world model + SAC)
   wm_lr: 3.0e-4      # Adam learning rate of the world model
   gamma: 0.95        # discount of the SAC value targets
   collision_penalty: 5.0  # reward a collision costs in training (a route's progress is worth 10; the metrics ignore it)
-  ttc_penalty: 0.0  # reward lost per second closing in on a car at time-to-collision 0, none from 2 s (0: no charge)
+  ttc_penalty: 2.0  # reward lost per second closing in on a car at time-to-collision 0, none from 2 s (0: no charge; 2: DS +4.1, RC +2.6 paired, docs/results/native_recipe_probes.md)
   target_eps: 0.995  # Polyak factor of the target critics (SoftUpdate's eps)
   target_entropy_weight: 0.3  # discrete SAC's target entropy, as a share of the uniform policy's
   buffer_size: 100000  # replay capacity (capped at the run's budget)
