@@ -60,7 +60,7 @@ controller (the scripted expert; actions are ignored); ``cruise`` keeps its lane
 PROGRESS_REWARD = 10.0
 """Reward of a whole route's progress (paid per metre driven along it)."""
 COLLISION_PENALTY = 5.0
-"""Default reward lost on a collision (the presets set `DrivingEnv(collision_penalty=...)`)."""
+"""Default reward lost on a collision (the presets set ``DrivingEnv(collision_penalty=)``)."""
 OFFROAD_PENALTY = 5.0
 """Reward lost on leaving the road."""
 TTC_HORIZON_S = 2.0
@@ -394,7 +394,7 @@ class DrivingEnv(EnvBase):
 
 def time_to_collision(scene: Scene) -> float:
     """Seconds until the ego's box meets the nearest car ahead or behind that overlaps it
-    sideways, at today's longitudinal speeds (``inf`` when no such car closes in)."""
+    sideways, at the current longitudinal speeds (``inf`` when no such car closes in)."""
     ego, others = scene.ego, scene.vehicles
     dx, dy = others[:, 0] - ego[0], others[:, 1] - ego[1]
     in_line = np.abs(dy) < (ego[4] + others[:, 4]) / 2
