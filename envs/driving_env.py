@@ -59,15 +59,14 @@ controller (the scripted expert; actions are ignored); ``cruise`` keeps its lane
 
 PROGRESS_REWARD = 10.0
 """Reward of a whole route's progress (paid per metre driven along it)."""
-COLLISION_PENALTY = 5.0
-"""Default reward lost on a collision (the presets set ``DrivingEnv(collision_penalty=)``)."""
 OFFROAD_PENALTY = 5.0
 """Reward lost on leaving the road."""
 TTC_HORIZON_S = 2.0
 """Time to collision below which ``DrivingEnv(ttc_penalty=...)`` charges for closing in."""
-REWARD_SETTINGS = {"collision_penalty": COLLISION_PENALTY, "ttc_penalty": 0.0}
+REWARD_SETTINGS = {"collision_penalty": 5.0, "ttc_penalty": 0.0}
 """The training reward's settings (``DrivingEnv`` arguments, ``preset.sac`` keys) and their
-defaults: the reward every run paid before they were settings."""
+defaults, the reward every run paid before they were settings: reward lost on a collision, and
+per second closing in on a car (see ``DrivingEnv``)."""
 EXPERT_IDM = {
     "target_speed": 30.0,
     "TIME_WANTED": 1.0,

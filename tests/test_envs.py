@@ -5,6 +5,7 @@ from functools import partial
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -98,18 +99,19 @@ def test_reward_is_route_progress():
     assert bool(td["next", "truncated"][-1])  # 10 m/s cannot finish in time
 
 
+def cruise_into_traffic(**reward) -> TensorDict:
+    """The steps of a cruise at 30 m/s, blind to the traffic, on route 7: it collides within
+    a few steps (``reward``: the env's reward settings)."""
+    env = make_env(ego="cruise", cruise_speed=30.0, labels=False, modality="lidar", **reward)
+    start = env.reset(route_state(7), set_state=True)
+    return env.rollout(40, tensordict=start, auto_reset=False)["next"]
+
+
 def test_a_collision_costs_the_penalty_asked_for():
-    # a cruise at 30 m/s, blind to the traffic, collides on route 7 within a few steps
-    rollouts = {}
-    for penalty in (5.0, 20.0):
-        env = make_env(
-            ego="cruise", cruise_speed=30.0, labels=False, modality="lidar",
-            collision_penalty=penalty,
-        )  # fmt: skip
-        rollouts[penalty] = env.rollout(
-            40, tensordict=env.reset(route_state(7), set_state=True), auto_reset=False
-        )
-    low, high = rollouts[5.0]["next"], rollouts[20.0]["next"]
+    low, high = (
+        cruise_into_traffic(collision_penalty=5.0),
+        cruise_into_traffic(collision_penalty=20.0),
+    )
     assert bool(low["info", "collision"][-1]) and not low["info", "collision"][:-1].any()
     assert torch.equal(low["reward"][:-1], high["reward"][:-1])  # progress: the same drive
     assert float(low["reward"][-1] - high["reward"][-1]) == pytest.approx(15.0, abs=1e-4)
@@ -136,15 +138,8 @@ def test_time_to_collision_by_hand():
 
 
 def test_closing_in_costs_the_ttc_penalty_before_the_collision():
-    rewards = {}
-    for penalty in (0.0, 1.0):
-        env = make_env(
-            ego="cruise", cruise_speed=30.0, labels=False, modality="lidar",
-            ttc_penalty=penalty,
-        )  # fmt: skip
-        td = env.rollout(40, tensordict=env.reset(route_state(7), set_state=True), auto_reset=False)
-        rewards[penalty] = td["next", "reward"].squeeze(-1)
-    charged = rewards[0.0] - rewards[1.0]  # at most 1 a step (1 Hz decisions)
+    free, paying = (cruise_into_traffic(ttc_penalty=c)["reward"].squeeze(-1) for c in (0.0, 1.0))
+    charged = free - paying  # at most 1 a step (1 Hz decisions)
     assert (charged >= 0).all() and (charged <= 1.0 + 1e-6).all()
     assert charged[:-1].max() > 0.1  # it closed in before it collided
     assert charged[-1] == 0  # the collision step pays the collision penalty alone

@@ -15,7 +15,7 @@ from tensordict import TensorDict
 
 from torchrl_stitch.checkpoints import load_checkpoint, load_state, save_checkpoint
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv, action_spec_for
-from torchrl_stitch.envs.driving_env import COLLISION_PENALTY
+from torchrl_stitch.envs.driving_env import REWARD_SETTINGS
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
@@ -152,33 +152,24 @@ def test_resume_restores_the_checkpoint_exactly_and_skips_an_incomplete_one(
 def test_a_resume_with_other_settings_is_refused_naming_them(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")
-    train_downstream(
-        downstream(eval_env),
-        lambda: make(enc),
-        eval_env,
-        tmp_path,
-        TrainSettings(**{**SETTINGS, "total_frames": 20}),
-        {"scenario": "merge"},
-    )
-    other = TrainSettings(**{**SETTINGS, "batch_size": 4})
+
+    def run(settings, meta):
+        return train_downstream(
+            downstream(eval_env), lambda: make(enc), eval_env, tmp_path, settings, meta
+        )
+
+    # checkpointed without the reward's settings, as every run before they were settings
+    run(TrainSettings(**{**SETTINGS, "total_frames": 20}), {"scenario": "merge"})
     with pytest.raises(ValueError, match="batch_size: 8 in the checkpoint, 4 now"):
-        train_downstream(
-            downstream(eval_env),
-            lambda: make(enc),
-            eval_env,
-            tmp_path,
-            other,
-            {"scenario": "merge"},
-        )
+        run(TrainSettings(**{**SETTINGS, "batch_size": 4}), {"scenario": "merge"})
     with pytest.raises(ValueError, match="scenario: 'merge' in the checkpoint, 'highway' now"):
-        train_downstream(
-            downstream(eval_env),
-            lambda: make(enc),
-            eval_env,
-            tmp_path,
-            TrainSettings(**SETTINGS),
-            {"scenario": "highway"},
-        )
+        run(TrainSettings(**SETTINGS), {"scenario": "highway"})
+    more = {"scenario": "merge", **REWARD_SETTINGS, "collision_penalty": 20.0}
+    with pytest.raises(ValueError, match="collision_penalty: 5.0 in the checkpoint, 20.0 now"):
+        run(TrainSettings(**SETTINGS), more)
+    # such a checkpoint paid the defaults: it resumes with them
+    record = run(TrainSettings(**SETTINGS), {"scenario": "merge", **REWARD_SETTINGS})
+    assert record["frames"] == SETTINGS["total_frames"] > 20
 
 
 def test_a_moved_perception_resumes_and_other_weights_are_refused(encoder_checkpoints, tmp_path):
@@ -634,29 +625,3 @@ def test_trainer_refuses_runs_that_do_not_exist(tmp_path):
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "env.transform=telepathy")
     assert "unknown env.transform 'telepathy'; valid: ['native'" in err.value.stderr
-
-
-def test_a_resume_with_another_reward_is_refused(encoder_checkpoints, tmp_path):
-    enc = encoder_checkpoints["m1"]
-    eval_env = make(enc, "eval")
-    short = TrainSettings(**{**SETTINGS, "total_frames": 20})
-    # a run checkpointed before the penalty was a setting: it paid the default
-    train_downstream(downstream(eval_env), lambda: make(enc), eval_env, tmp_path, short, {})
-    with pytest.raises(ValueError, match="collision_penalty: 5.0 in the checkpoint, 20.0 now"):
-        train_downstream(
-            downstream(eval_env),
-            lambda: make(enc),
-            eval_env,
-            tmp_path,
-            TrainSettings(**SETTINGS),
-            {"collision_penalty": 20.0},
-        )
-    record = train_downstream(
-        downstream(eval_env),
-        lambda: make(enc),
-        eval_env,
-        tmp_path,
-        TrainSettings(**SETTINGS),
-        {"collision_penalty": COLLISION_PENALTY, "ttc_penalty": 0.0},
-    )
-    assert record["frames"] == SETTINGS["total_frames"] > 20  # resumed, not refused
