@@ -74,6 +74,19 @@ DRIVERS: dict[str, Driver] = {
             "changes lane right at once, then speeds up",
             plan=(LANE_RIGHT, FASTER, FASTER, IDLE),
         ),
+        *(
+            Driver(
+                f"{side}_{when}",
+                "agent",
+                "plan",
+                True,
+                f"changes lane {side} {'at once' if wait == 0 else f'after {wait} s'}, "
+                "then keeps its speed",
+                plan=(IDLE,) * wait + (change, IDLE),
+            )
+            for side, change in (("left", LANE_LEFT), ("right", LANE_RIGHT))
+            for wait, when in ((0, "now"), (1, "at_1s"), (2, "at_2s"))
+        ),
     )
 }
 """The reference drivers, by name."""

@@ -45,3 +45,22 @@ def test_a_recorded_route_is_an_animated_gif_of_every_step(tmp_path):
     assert both.size == (frames[0].shape[1], 2 * frames[0].shape[0])
     with pytest.raises(RuntimeError, match="render=True"):
         make_env(labels=False, modality="lidar").render()
+
+
+def test_a_lane_change_plan_changes_lane_at_its_second():
+    from torchrl_stitch.envs.experts import IDLE, LANE_LEFT
+
+    driver = get_driver("left_at_1s")
+    assert driver.blind and driver.plan == (IDLE, LANE_LEFT, IDLE)
+    env = make_env(labels=False, modality="lidar")
+    target_lanes = []
+
+    def on_step(e, td):
+        target_lanes.append(e.simulator.vehicle.target_lane_index[2])
+
+    drive_route(env, driver_policy(driver, env.action_spec), EVAL_ROUTES[2], on_step=on_step)
+    start = target_lanes[0]
+    # reset, then the first decision (IDLE) keeps the lane, the second changes it (or, from
+    # the left lane, cannot), and it is kept from then on
+    assert target_lanes[1] == start
+    assert len(set(target_lanes[2:])) == 1 and target_lanes[2] == max(start - 1, 0)

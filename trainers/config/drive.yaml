@@ -3,8 +3,10 @@ defaults:
   - env: default
   - _self_
 
-drivers: [expert, idm, cruise10, cruise15, cruise20, cruise25, idle, random, left_fast, right_fast]
-                     # reference drivers to score (idm, left_fast, right_fast: discrete only)
+drivers: [expert, idm, cruise10, cruise15, cruise20, cruise25, idle, random, left_fast, right_fast,
+          left_now, left_at_1s, left_at_2s, right_now, right_at_1s, right_at_2s]
+                     # reference drivers to score (idm and the lane-change plans left_* /
+                     # right_*: discrete only)
 routes: eval         # eval (the fixed evaluation routes) | train
 n_routes: 100        # how many routes of that list (eval has 100)
 record: false        # true: write out_dir/drivers.gif, every driver on record_routes
