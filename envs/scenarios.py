@@ -11,6 +11,9 @@ Routes are seeds. ``eval`` routes are a fixed list disjoint from every training 
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -206,6 +209,38 @@ class _RouteTraffic:
                     self._new_car(lane, x, rng.uniform(speed_lo, speed_hi))
                 x += cfg["vehicle_size"][0] + rng.uniform(gap_lo, gap_hi)
         self._new_car(ego_lane, leader_x, rng.uniform(*cfg["leader_speed"]))
+
+
+def routes_digest() -> str:
+    """A hash of what a route seed drives: every scenario's definition, every domain's world
+    and the eval / validation route lists. It joins the keys of the stages that drive routes
+    (datasets, downstream runs; the rest read their outputs), so tightening a route makes the
+    cached datasets and everything built on them stale. The spawning code is not hashed."""
+    from .domains import DOMAINS
+
+    payload = {
+        "scenarios": {name: dataclasses.asdict(s) for name, s in sorted(SCENARIOS.items())},
+        "worlds": {name: dataclasses.asdict(d.world) for name, d in sorted(DOMAINS.items())},
+        "eval": list(EVAL_ROUTES),
+        "validation": list(VALIDATION_ROUTES),
+        "train_limit": TRAIN_ROUTE_LIMIT,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def vary_scenario(scenario: str | Scenario, overrides: dict) -> Scenario:
+    """``scenario`` with some of its fields replaced (a tighter route to try, for example
+    ``{"leader_speed": (4.0, 7.0)}``); it keeps its name, so its road is the same. Lists
+    become tuples, as the fields' ranges are."""
+    base = get_scenario(scenario)
+    fields = {f.name for f in dataclasses.fields(Scenario)} - {"name"}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(
+            f"unknown scenario field(s) {unknown} for {base.name!r}; valid fields: {sorted(fields)}"
+        )
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return dataclasses.replace(base, **values)
 
 
 def _route_config(scenario: Scenario, world: World, action: str) -> dict:

@@ -182,3 +182,15 @@ def test_unknown_names_list_the_valid_ones(kwargs, name):
 def test_bad_numbers_fail_cleanly(kwargs):
     with pytest.raises(ValueError, match="must be"):
         make_env(**kwargs)
+
+
+def test_a_scenario_variant_replaces_its_fields_and_refuses_unknown_ones():
+    from torchrl_stitch.envs import SCENARIOS, vary_scenario
+
+    tighter = vary_scenario("merge", {"leader_speed": [4.0, 7.0], "time_limit_s": 19.0})
+    assert tighter.leader_speed == (4.0, 7.0) and tighter.time_limit_s == 19.0
+    assert tighter.name == "merge" and tighter.lanes_count == SCENARIOS["merge"].lanes_count
+    env = make_env(scenario=tighter, labels=False, modality="lidar")
+    assert env.max_route_steps == 20  # 19 decisions of 1 s, and the reset
+    with pytest.raises(ValueError, match="leader_sped.*valid fields.*leader_speed"):
+        vary_scenario("merge", {"leader_sped": [4.0, 7.0]})

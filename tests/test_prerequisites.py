@@ -57,3 +57,20 @@ def test_a_trainer_given_only_perception_stages_gets_each_model_s_own_dataset():
         "perception/m8",
         "perception/m6",
     ]
+
+
+def test_a_tightened_route_makes_the_datasets_and_the_stacks_stale(monkeypatch):
+    from torchrl_stitch.envs import SCENARIOS, vary_scenario
+
+    cfg = sac_config("env.transform=native")
+    stages = [prerequisites.dataset_stage(cfg, "sim"), prerequisites.native_stage(cfg, "m1")]
+    upstream = {name: "same inputs" for s in stages for name in s.needs}
+    before = [stage_key(s, upstream) for s in stages]
+    tighter = vary_scenario("merge", {"leader_speed": [4.0, 7.0]})
+    monkeypatch.setitem(SCENARIOS, "merge", tighter)
+    after = [
+        stage_key(s, upstream)
+        for s in (prerequisites.dataset_stage(cfg, "sim"), prerequisites.native_stage(cfg, "m1"))
+    ]
+    assert all(b != a for b, a in zip(before, after, strict=True))
+    assert "routes" not in " ".join(stages[0].command())  # hashed, never passed

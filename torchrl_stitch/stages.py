@@ -44,6 +44,9 @@ class Stage:
     files: Sequence[str | Path] = ()
     """Files outside the graph that it reads (a user's checkpoint): their contents join its
     key, so a changed file makes the stage stale."""
+    definitions: Mapping[str, str] = field(default_factory=dict)
+    """Digests of definitions in code that decide what it computes (the routes it drives):
+    they join its key, and are never passed to its command."""
 
     def command(self) -> list[str]:
         overrides = {**self.config, **self.paths}
@@ -82,8 +85,8 @@ def _override(value) -> str:
 
 
 def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
-    """The hash of what a stage computes: its script's name, config, inputs' keys and the
-    contents of its outside files."""
+    """The hash of what a stage computes: its script's name, config, inputs' keys, the
+    contents of its outside files and its definitions' digests."""
     payload = {
         "script": Path(stage.script).name,
         "config": {k: _override(v) for k, v in sorted(stage.config.items())},
@@ -91,6 +94,8 @@ def stage_key(stage: Stage, upstream: Mapping[str, str]) -> str:
     }
     if stage.files:  # (a stage without files keeps the key it always had)
         payload["files"] = sorted(file_digest(f) for f in stage.files)
+    if stage.definitions:
+        payload["definitions"] = dict(sorted(stage.definitions.items()))
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from torchrl_stitch.envs import routes_digest
 from torchrl_stitch.experiment import native_stage as native_name
 from torchrl_stitch.experiment import stitch_stage as stitch_name
 from torchrl_stitch.layout import (
@@ -85,6 +86,7 @@ def dataset_stage(cfg: DictConfig, dataset: str, action: str = "discrete") -> St
         {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0, "env.action": action},
         out,
         paths={"out_dir": out, **logger},
+        definitions={"routes": routes_digest()},
     )
 
 
@@ -255,6 +257,7 @@ def downstream_stage(
         out,
         paths=paths,
         needs=[*datasets, *dict.fromkeys(models), *needs],
+        definitions={"routes": routes_digest()},
     )
 
 
