@@ -2,8 +2,9 @@
 
 They bound what a driving score means on our routes: the expert (IDM/MOBIL on the true state,
 acting through the env's own action interface) should score high, and every blind driver low,
-or the routes would not test perception. The blind drivers include open-loop overtakers, the
-kind of fixed plan a policy that cannot see (a constant latent) can still learn.
+or the routes would not test perception. The blind drivers include open-loop overtakers (a
+lane change at a fixed time, then speed or none), the kind of fixed plan a policy that cannot
+see (a constant latent) can still learn.
 """
 
 from __future__ import annotations

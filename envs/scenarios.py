@@ -76,13 +76,13 @@ SCENARIOS: dict[str, Scenario] = {
         name="merge",
         lanes_count=2,
         route_length_m=300.0,
-        time_limit_s=17.0,
+        time_limit_s=19.0,
         ego_start_m=40.0,
         ego_speeds=(20.0, 25.0),
-        traffic_gap_m=(35.0, 70.0),
+        traffic_gap_m=(20.0, 50.0),
         traffic_speed=(22.0, 27.0),
-        leader_ahead_m=(35.0, 90.0),
-        leader_speed=(8.0, 12.0),
+        leader_ahead_m=(50.0, 100.0),
+        leader_speed=(4.0, 7.0),
         merging_vehicles=2,
         simulation_frequency=5,
     ),
@@ -102,7 +102,12 @@ SCENARIOS: dict[str, Scenario] = {
     ),
 }
 """The scenarios, by name: ``merge`` is the headline (a ~300 m route with a merge into dense
-traffic, as the paper's EnterActorFlow route), ``highway`` a multi-lane straight road."""
+traffic, as the paper's EnterActorFlow route), ``highway`` a multi-lane straight road.
+
+``merge`` was tightened on 2026-12-18 (``python benchmarks/route_tightness.py``; it was a
+8-12 m/s leader 35-90 m ahead, gaps of 35-70 m and a 17 s limit, on which blind lane-change
+plans scored up to DS 48.5): a leader that a lane keeper must follow at 4-7 m/s, and denser
+traffic in the lane it must change into, with 2 s more to overtake."""
 
 
 def train_routes(seed: int, count: int) -> list[int]:
