@@ -66,7 +66,7 @@ def test_a_tightened_route_makes_the_datasets_and_the_stacks_stale(monkeypatch):
     stages = [prerequisites.dataset_stage(cfg, "sim"), prerequisites.native_stage(cfg, "m1")]
     upstream = {name: "same inputs" for s in stages for name in s.needs}
     before = [stage_key(s, upstream) for s in stages]
-    tighter = vary_scenario("merge", {"leader_speed": [4.0, 7.0]})
+    tighter = vary_scenario("merge", {"time_limit_s": SCENARIOS["merge"].time_limit_s - 1.0})
     monkeypatch.setitem(SCENARIOS, "merge", tighter)
     after = [
         stage_key(s, upstream)
