@@ -1,5 +1,6 @@
 """The one build path: what a trainer's run needs, keyed so nothing stale is reused."""
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -73,4 +74,6 @@ def test_a_tightened_route_makes_the_datasets_and_the_stacks_stale(monkeypatch):
         for s in (prerequisites.dataset_stage(cfg, "sim"), prerequisites.native_stage(cfg, "m1"))
     ]
     assert all(b != a for b, a in zip(before, after, strict=True))
-    assert "routes" not in " ".join(stages[0].command())  # hashed, never passed
+    # hashed, never passed: the command is the one the stage had without them
+    bare = dataclasses.replace(stages[0], definitions={})
+    assert stages[0].definitions and bare.command() == stages[0].command()
