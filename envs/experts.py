@@ -7,8 +7,9 @@ exactly what drove the car:
 - discrete: one of highway-env's meta-actions a second (LANE_LEFT, IDLE, LANE_RIGHT, FASTER,
   SLOWER), chosen as MOBIL (lane) and IDM (speed) would, then mapped onto the target speed the
   meta-action sets;
-- continuous: (acceleration, steering) at 5 Hz, IDM for the first and highway-env's
-  lane-keeping cascade (lateral position -> heading -> steering) for the second.
+- continuous: (acceleration, steering) at 5 Hz, the same speed command as the discrete
+  expert's (highway-env's speed controller towards where IDM would be in two seconds) and
+  highway-env's lane-keeping cascade (lateral position -> heading -> steering).
 
 The Intelligent Driver Model and MOBIL follow highway-env's ``IDMVehicle`` (same formulas and
 constants, set assertive); distances are between car centres, so the minimum gap ``s0``
@@ -25,16 +26,12 @@ from tensordict import TensorDictBase
 from torchrl.data import OneHot
 
 from .privileged import EGO_FEATURES, LANE_WIDTH_M, VEHICLE_FEATURES
+from .scenarios import ACCELERATION_RANGE_MS2, STEERING_RANGE_RAD, TARGET_SPEEDS_MS
 
 E = {name: i for i, name in enumerate(EGO_FEATURES)}
 V = {name: i for i, name in enumerate(VEHICLE_FEATURES)}
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 """highway-env's ``DiscreteMetaAction`` indices."""
-TARGET_SPEEDS = np.arange(0.0, 31.0, 5.0)
-"""The target speeds of our discrete action space (``scenarios._route_config``)."""
-ACCELERATION_RANGE = (-5.0, 3.0)
-STEERING_RANGE_RAD = np.deg2rad(8.0)
-"""The continuous action space's bounds (``scenarios._route_config``)."""
 OCCUPY_M = 3.0
 """A car whose centre is closer than this to a lane's centre line occupies that lane (a car
 changing lanes occupies both)."""
@@ -67,8 +64,8 @@ class ExpertParams:
     """The headway assumed for the other cars (highway-env's default IDM), to predict how a
     new follower reacts."""
     speed_horizon_s: float = 2.0
-    """The discrete expert picks the target speed nearest to where IDM would take it in this
-    long."""
+    """Both experts steer the speed towards where IDM would take it in this long (the discrete
+    one picks the nearest target speed)."""
 
     def perturbed(self, rng: np.random.Generator, noise: float) -> ExpertParams:
         """A less ideal driver (lower speed, other headway, some politeness), ``noise`` in
@@ -123,8 +120,10 @@ def expert_decision(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams) -> t
     best, best_gain, best_acc = 0, p.min_gain, acc_here
     heading_to = int(ego[E["target_lane"]] - ego[E["lane"]])
     lateral = float(ego[E["lateral_m"]])
-    if heading_to == 0 and abs(lateral) > 1.0 and lateral * ego[E["heading"]] > 0:
-        heading_to = int(np.sign(lateral))  # drifting away from its lane: a change under way
+    drift = int(np.sign(lateral))
+    room = ego[E["lanes_right"]] if drift > 0 else ego[E["lanes_left"]]
+    if heading_to == 0 and abs(lateral) > 1.0 and lateral * ego[E["heading"]] > 0 and room >= 1:
+        heading_to = drift  # drifting away from its lane towards another: a change under way
     if heading_to != 0 or abs(lateral) > 1.0:  # changing lanes: finish first
         front_there, _ = _lane_neighbours(ego, cars, heading_to or int(np.sign(lateral)))
         acc_there = idm_acceleration(speed, p.desired_speed, front_there, p)
@@ -164,24 +163,28 @@ def discrete_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParam
     if lane != 0 and ego[E["target_lane"]] == ego[E["lane"]]:
         return LANE_LEFT if lane < 0 else LANE_RIGHT
     speed, target = float(ego[E["speed"]]), float(ego[E["target_speed"]])
-    wanted = float(np.clip(speed + acc * p.speed_horizon_s, TARGET_SPEEDS[0], TARGET_SPEEDS[-1]))
-    index = int(np.clip(np.round((speed - TARGET_SPEEDS[0]) / 5.0), 0, len(TARGET_SPEEDS) - 1))
+    speeds = TARGET_SPEEDS_MS
+    wanted = float(np.clip(speed + acc * p.speed_horizon_s, speeds[0], speeds[-1]))
+    index = int(np.clip(np.round((speed - speeds[0]) / 5.0), 0, len(speeds) - 1))
     options = {
         IDLE: target,
-        FASTER: TARGET_SPEEDS[min(index + 1, len(TARGET_SPEEDS) - 1)],
-        SLOWER: TARGET_SPEEDS[max(index - 1, 0)],
+        FASTER: speeds[min(index + 1, len(speeds) - 1)],
+        SLOWER: speeds[max(index - 1, 0)],
     }
     return min(options, key=lambda a: (abs(options[a] - wanted), a != IDLE))
 
 
-KP_LATERAL, KP_HEADING, HALF_LENGTH_M = 1 / 0.6, 1 / 0.2, 2.5
-"""highway-env's ``ControlledVehicle`` steering gains and half car length."""
+KP_A, KP_LATERAL, KP_HEADING, HALF_LENGTH_M = 1 / 0.6, 1 / 0.6, 1 / 0.2, 2.5
+"""highway-env's ``ControlledVehicle`` speed and steering gains and half car length."""
 
 
 def continuous_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParams) -> np.ndarray:
-    """(acceleration, steering) in [-1, 1]^2: IDM's acceleration, and highway-env's steering
-    cascade towards the centre of MOBIL's lane."""
-    lane, acc = expert_decision(ego, vehicles, p)
+    """(acceleration, steering) in [-1, 1]^2: the discrete expert's speed command made
+    continuous (highway-env's speed controller ``KP_A`` towards where IDM would be in
+    ``speed_horizon_s``), and highway-env's steering cascade towards the centre of MOBIL's
+    lane."""
+    lane, idm_acc = expert_decision(ego, vehicles, p)
+    acc = KP_A * idm_acc * p.speed_horizon_s
     speed = max(float(ego[E["speed"]]), 1.0)
     lateral = float(ego[E["lateral_m"]]) - lane * LANE_WIDTH_M  # offset from the target lane
     heading_cmd = np.arcsin(np.clip(-KP_LATERAL * lateral / speed, -1.0, 1.0))
@@ -189,7 +192,7 @@ def continuous_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertPar
     yaw_rate = KP_HEADING * (heading_ref - float(ego[E["heading"]]))
     slip = np.arcsin(np.clip(HALF_LENGTH_M / speed * yaw_rate, -1.0, 1.0))
     steering = np.arctan(2 * np.tan(slip))
-    low, high = ACCELERATION_RANGE
+    low, high = ACCELERATION_RANGE_MS2
     return np.array(
         [
             np.clip(2.0 * (acc - low) / (high - low) - 1.0, -1.0, 1.0),

@@ -216,11 +216,22 @@ class _RouteTraffic:
         self._new_car(ego_lane, leader_x, rng.uniform(*cfg["leader_speed"]))
 
 
+TARGET_SPEEDS_MS = tuple(float(v) for v in range(0, 31, 5))
+"""The discrete action space: highway-env's meta-actions move between these target speeds."""
+ACCELERATION_RANGE_MS2 = (-5.0, 5.0)
+"""The continuous action space's acceleration, m/s^2 (highway-env's default is +-5)."""
+STEERING_RANGE_RAD = float(np.deg2rad(8.0))
+"""The continuous action space's steering bound (either side), rad."""
+SPEED_RANGE_MS = (0.0, 32.0)
+"""The continuous action space's speed limits, m/s."""
+
+
 def routes_digest() -> str:
     """A hash of what a route seed drives: every scenario's definition, every domain's world
     and the eval / validation route lists. It joins the keys of the stages that drive routes
     (datasets, downstream runs; the rest read their outputs), so tightening a route makes the
-    cached datasets and everything built on them stale. The spawning code is not hashed."""
+    cached datasets and everything built on them stale. Code is not hashed: the spawning code,
+    nor the action spaces (``TARGET_SPEEDS_MS``, ``ACCELERATION_RANGE_MS2``, ...)."""
     from .domains import DOMAINS
 
     payload = {
@@ -250,14 +261,14 @@ def vary_scenario(scenario: str | Scenario, overrides: dict) -> Scenario:
 
 def _route_config(scenario: Scenario, world: World, action: str) -> dict:
     if action == "discrete":
-        action_cfg = {"type": "DiscreteMetaAction", "target_speeds": list(range(0, 31, 5))}
+        action_cfg = {"type": "DiscreteMetaAction", "target_speeds": list(TARGET_SPEEDS_MS)}
         policy_frequency = 1
     else:
         action_cfg = {
             "type": "ContinuousAction",
-            "acceleration_range": [-5.0, 3.0],
-            "steering_range": [-np.deg2rad(8.0), np.deg2rad(8.0)],
-            "speed_range": [0.0, 32.0],
+            "acceleration_range": list(ACCELERATION_RANGE_MS2),
+            "steering_range": [-STEERING_RANGE_RAD, STEERING_RANGE_RAD],
+            "speed_range": list(SPEED_RANGE_MS),
         }
         policy_frequency = 5
     return {

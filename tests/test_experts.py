@@ -13,11 +13,13 @@ from torchrl_stitch.envs.experts import (
     SLOWER,
     ExpertParams,
     ExpertPolicy,
+    continuous_expert_action,
     discrete_expert_action,
     expert_decision,
     idm_acceleration,
 )
 from torchrl_stitch.envs.privileged import EGO_FEATURES, NEIGHBOURS, VEHICLE_FEATURES
+from torchrl_stitch.envs.scenarios import ACCELERATION_RANGE_MS2
 from torchrl_stitch.evaluation import evaluate_routes
 from torchrl_stitch.metrics import driving_score
 
@@ -81,13 +83,30 @@ def test_speed_actions_follow_idm():
     )
 
 
-# the continuous expert on highway: on the tightened merge it runs out of time (3 m/s^2 of
-# acceleration back from a 4-7 m/s leader) or, slow, steers off the road; see the README
-@pytest.mark.parametrize(("action", "scenario"), [("discrete", "merge"), ("continuous", "highway")])
-def test_the_expert_drives_routes_through_the_env_actions(action, scenario):
-    env = make_env(
-        scenario=scenario, action=action, labels=False, modality="lidar", privileged=True
-    )
+def test_an_overshoot_past_the_last_lane_steers_back_not_on():
+    # in the right lane, 1.5 m right of its centre and heading further right: no lane there
+    overshot = ego(lane=1, lateral=1.5, heading=0.1), cars()
+    assert expert_decision(*overshot, P)[0] == 0
+    assert continuous_expert_action(*overshot, P)[1] < 0  # steers left, back to the centre
+    # the same drift with a lane to the right is a change under way: it goes on
+    changing = ego(lane=0, lateral=1.5, heading=0.1), cars()
+    assert expert_decision(*changing, P)[0] == 1
+
+
+def test_the_continuous_expert_commands_the_discrete_experts_speed():
+    # near its desired speed on a free road IDM accelerates gently; both experts aim at
+    # speed + acc * horizon, the continuous one through highway-env's speed gain (1 / 0.6 s)
+    free = ego(speed=31.0, target=30.0), cars()
+    acc = expert_decision(*free, P)[1]
+    low, high = ACCELERATION_RANGE_MS2
+    command = low + (continuous_expert_action(*free, P)[0] + 1.0) / 2.0 * (high - low)
+    assert 0.0 < command < high
+    assert command == pytest.approx(acc * P.speed_horizon_s / 0.6, rel=1e-5)
+
+
+@pytest.mark.parametrize("action", ["discrete", "continuous"])
+def test_the_expert_drives_routes_through_the_env_actions(action):
+    env = make_env(scenario="merge", action=action, labels=False, modality="lidar", privileged=True)
     score = driving_score(evaluate_routes(env, ExpertPolicy(action), EVAL_ROUTES[:3]))
     assert score["rc"]["mean"] > 95.0 and sum(r["collisions"] for r in score["routes"]) == 0
 
