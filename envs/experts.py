@@ -163,9 +163,9 @@ def discrete_expert_action(ego: np.ndarray, vehicles: np.ndarray, p: ExpertParam
     if lane != 0 and ego[E["target_lane"]] == ego[E["lane"]]:
         return LANE_LEFT if lane < 0 else LANE_RIGHT
     speed, target = float(ego[E["speed"]]), float(ego[E["target_speed"]])
-    speeds = TARGET_SPEEDS_MS
+    speeds, step = TARGET_SPEEDS_MS, TARGET_SPEEDS_MS[1] - TARGET_SPEEDS_MS[0]
     wanted = float(np.clip(speed + acc * p.speed_horizon_s, speeds[0], speeds[-1]))
-    index = int(np.clip(np.round((speed - speeds[0]) / 5.0), 0, len(speeds) - 1))
+    index = int(np.clip(np.round((speed - speeds[0]) / step), 0, len(speeds) - 1))
     options = {
         IDLE: target,
         FASTER: speeds[min(index + 1, len(speeds) - 1)],
