@@ -31,7 +31,7 @@ sac:                 # downstream (world model + SAC)
   lr: 3.0e-4
   alpha_init: 0.1    # initial SAC entropy temperature (1.0 let entropy swamp the progress reward)
   wm_lr: 3.0e-4      # Adam learning rate of the world model
-  gamma: 0.95        # discount of the SAC value targets
+  gamma: 0.9         # discount of the SAC value targets (0.9 since 2026-12-18: timeouts 41 -> 13 of 300 on the tightened routes, DS +3.0 paired; docs/results/native_recipe_probes.md)
   collision_penalty: 5.0  # reward a collision costs in training (a route's progress is worth 10; the metrics ignore it)
   ttc_penalty: 2.0  # reward lost per second closing in on a car at time-to-collision 0, none from 2 s (0: no charge; 2: DS +4.1, RC +2.6 paired, docs/results/native_recipe_probes.md)
   target_eps: 0.995  # Polyak factor of the target critics (SoftUpdate's eps)
