@@ -251,6 +251,38 @@ def test_expert_demonstrations_fill_their_own_buffer_once(encoder_checkpoints, t
     assert older["demo_frames"] == 15 and older["demo_s"] == 0.0  # its seconds unknown
 
 
+def test_n_step_targets_reach_sac_from_both_buffers_and_the_world_model_stays_one_step(
+    encoder_checkpoints, tmp_path, monkeypatch
+):
+    enc = encoder_checkpoints["m1"]
+    eval_env = make(enc, "eval")
+    seen = []
+    update = Downstream.update
+
+    def spy(self, batch, world_model=True, sac_batch=None):
+        seen.append((batch, sac_batch))
+        return update(self, batch, world_model, sac_batch)
+
+    monkeypatch.setattr(Downstream, "update", spy)
+    settings = TrainSettings(**{**SETTINGS, "total_frames": 20, "demo_frames": 15, "n_steps": 3})
+    record = train_downstream(
+        downstream(eval_env), lambda **kw: make(enc, **kw), eval_env, tmp_path, settings, {}
+    )
+    assert record["frames"] == 20 and record["updates"] == len(seen) > 0
+    steps = torch.cat([view["steps_to_next_obs"] for _, view in seen]).flatten()
+    n_demo = settings.batch_size // 2
+    assert steps.max() == 3 and set(steps.tolist()) <= {1.0, 2.0, 3.0}
+    for batch, view in seen:  # the same transitions, demonstrations first
+        assert torch.equal(view["context"], batch["context"])
+        assert torch.equal(view["action"], batch["action"])
+        assert "steps_to_next_obs" not in batch.keys()  # the world model's: one step
+        one = view["steps_to_next_obs"] == 1
+        assert torch.equal(view["next", "z"][one.squeeze(-1)], batch["next", "z"][one.squeeze(-1)])
+    assert any((view["steps_to_next_obs"][:n_demo] > 1).any() for _, view in seen)
+    with pytest.raises(ValueError, match="n_steps must be an integer >= 1"):
+        TrainSettings(total_frames=10, n_steps=0)
+
+
 def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):
     enc = encoder_checkpoints["m1"]
     eval_env = make(enc, "eval")

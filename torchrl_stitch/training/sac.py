@@ -62,6 +62,7 @@ from torchrl_stitch.models.downstream import (
 )
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.stitching import load_stitcher
+from torchrl_stitch.training.nstep import n_step_view
 from torchrl_stitch.training.perception import encode, side_data
 from torchrl_stitch.transforms import (
     ORACLES,
@@ -220,6 +221,7 @@ class Downstream:
                 deactivate_vmap=not compile,
             )
         self.sac_loss.to(self.device)
+        self.gamma = gamma
         self.sac_loss.make_value_estimator(gamma=gamma)
         self.updater = SoftUpdate(self.sac_loss, eps=target_eps)
         self.wm_loss = WorldModelLoss(self.world_model, losses=["reward", "done", "latent"])
@@ -254,10 +256,14 @@ class Downstream:
         batch.set(("next", "wm_state"), summary[1])
         return batch
 
-    def update(self, batch: TensorDict, world_model: bool = True) -> dict[str, torch.Tensor]:
-        """One world-model step (unless ``world_model`` is false) and one SAC step on
-        ``batch``; returns the losses of the steps taken (detached scalar tensors: reading
-        them synchronises, so the trainer reads them only to log)."""
+    def update(
+        self, batch: TensorDict, world_model: bool = True, sac_batch: TensorDict | None = None
+    ) -> dict[str, torch.Tensor]:
+        """One world-model step (unless ``world_model`` is false) on ``batch`` and one SAC
+        step on ``sac_batch``, SAC's view of the same transitions where it differs (n-step
+        targets: :func:`~torchrl_stitch.training.nstep.n_step_view`; ``None``: ``batch``);
+        returns the losses of the steps taken (detached scalar tensors: reading them
+        synchronises, so the trainer reads them only to log)."""
         losses = {}
         if world_model:
             wm = self._wm_loss(batch)
@@ -266,7 +272,7 @@ class Downstream:
             loss_wm.backward()
             self.optim_wm.step()
             losses = {"loss_wm": loss_wm.detach(), **{k: v.detach() for k, v in wm.items()}}
-        out = self._sac_loss(self.summarize(batch))
+        out = self._sac_loss(self.summarize(batch if sac_batch is None else sac_batch))
         loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         self.optim_sac.zero_grad(set_to_none=True)
         loss.backward()
@@ -608,6 +614,10 @@ class TrainSettings:
     """Transitions per update."""
     updates_per_frame: float = 1.0
     """SAC updates per collected step."""
+    n_steps: int = 1
+    """Steps of reward in SAC's value targets (n-step returns, bootstrapped with discount
+    ``gamma ** n``; a window stops at an episode's end; :mod:`~torchrl_stitch.training.nstep`).
+    1: one-step targets. The world model always learns one-step transitions."""
     wm_update_every: int = 1
     """One world-model update every this many SAC updates (the first update's, then every
     ``wm_update_every``-th; 2 takes ~20 % off the update loop's time, see
@@ -655,6 +665,10 @@ class TrainSettings:
             raise ValueError(
                 f"wm_update_every must be an integer >= 1 (1: a world-model update with every "
                 f"SAC update), got {self.wm_update_every!r}"
+            )
+        if not isinstance(self.n_steps, int) or self.n_steps < 1:
+            raise ValueError(
+                f"n_steps must be an integer >= 1 (1: one-step value targets), got {self.n_steps!r}"
             )
         if self.ema_decay is not None and self.keep_best:
             raise ValueError(
@@ -907,10 +921,19 @@ def train_downstream(
             return None
         return kept_before_s + time.perf_counter() - entered - demos_here_s
 
-    def sample() -> TensorDict:
+    def draw(buffer: ReplayBuffer, size: int) -> tuple[TensorDict, TensorDict | None]:
+        """``size`` transitions, and SAC's n-step view of them (``None`` at one step)."""
+        if settings.n_steps == 1:
+            return buffer.sample(size), None
+        batch, info = buffer.sample(size, return_info=True)
+        return batch, n_step_view(buffer, batch, info["index"], settings.n_steps, downstream.gamma)
+
+    def sample() -> tuple[TensorDict, TensorDict | None]:
+        """A batch for the world model and SAC's view of it (``Downstream.update``)."""
         if n_demo == 0:
-            return rb.sample()
-        return torch.cat([demo_rb.sample(n_demo), rb.sample(settings.batch_size - n_demo)])
+            return draw(rb, settings.batch_size)
+        parts = draw(demo_rb, n_demo), draw(rb, settings.batch_size - n_demo)
+        return tuple(None if a is None else torch.cat([a, b]) for a, b in zip(*parts, strict=True))
 
     # -- the loop: collect, update, evaluate, checkpoint ---------------------------------
     if latest is None:  # a resumed run goes on with the checkpoint's random state
@@ -949,7 +972,8 @@ def train_downstream(
             losses = {}  # the round's last losses of each kind
             for _ in range(max(1, int(round(settings.updates_per_frame * frames)))):
                 world_model = record["updates"] % settings.wm_update_every == 0
-                losses.update(downstream.update(sample(), world_model))
+                batch, sac_batch = sample()
+                losses.update(downstream.update(batch, world_model, sac_batch))
                 record["updates"] += 1
                 if average is not None:
                     average.update()
