@@ -315,6 +315,7 @@ def main() -> None:
             batch_size=args.batch,
             updates_per_frame=1.0,
             wm_update_every=every,
+            n_steps=FULL.n_steps,  # the preset's value targets (their sampling is part of the loop)
             eval_every_frames=10**9,
             eval_routes=1,
             checkpoint_every_frames=10**9,
