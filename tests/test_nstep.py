@@ -45,8 +45,8 @@ def test_n_step_return_refuses_mismatched_shapes():
 
 
 def stream(length, done_at=(), terminated_at=()):
-    """``length`` steps of one env: step t's context holds t, its next context t + 1 (or a
-    reset's 100 + t after a done), its reward 2 ** t."""
+    """``length`` steps of one env: step t's context holds t, its next context and latent
+    t + 1, its reward 2 ** t."""
     t = torch.arange(length)
     done = torch.zeros(length, 1, dtype=torch.bool)
     done[list(done_at)] = True

@@ -281,6 +281,8 @@ def test_n_step_targets_reach_sac_from_both_buffers_and_the_world_model_stays_on
     assert any((view["steps_to_next_obs"][:n_demo] > 1).any() for _, view in seen)
     with pytest.raises(ValueError, match="n_steps must be an integer >= 1"):
         TrainSettings(total_frames=10, n_steps=0)
+    with pytest.raises(ValueError, match="2 collector workers interleave"):
+        TrainSettings(total_frames=10, n_steps=3, num_workers=2)
 
 
 def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):

@@ -26,7 +26,7 @@ KEYS = ("ds", "rc")
 def route_results(paths: Sequence[str], seeds: Sequence[int]) -> dict[int, list[dict]]:
     """The per-route results (``metrics.json``'s ``driving.routes``) of the run of each seed:
     ``paths`` one path with ``{seed}`` in it, or one path per seed, in the seeds' order."""
-    if len(paths) == 1 and len(seeds) > 1 or len(paths) == 1 and "{seed}" in paths[0]:
+    if len(paths) == 1 and ("{seed}" in paths[0] or len(seeds) > 1):
         if "{seed}" not in paths[0]:
             raise ValueError(
                 f"one path for {len(seeds)} seeds must hold {{seed}}, got {paths[0]!r}"

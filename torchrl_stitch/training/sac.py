@@ -670,6 +670,12 @@ class TrainSettings:
             raise ValueError(
                 f"n_steps must be an integer >= 1 (1: one-step value targets), got {self.n_steps!r}"
             )
+        if self.n_steps > 1 and self.num_workers > 1:
+            raise ValueError(
+                f"n_steps={self.n_steps} reads each window off one time-ordered stream, but "
+                f"{self.num_workers} collector workers interleave theirs in the buffer: use "
+                "num_workers=1 or n_steps=1"
+            )
         if self.ema_decay is not None and self.keep_best:
             raise ValueError(
                 "keep_best and ema_decay both choose the weights a run deploys: set one of them"
