@@ -25,6 +25,7 @@ from torchrl_stitch.training.sac import (
     Downstream,
     TrainSettings,
     WeightAverage,
+    _check_resumable,
     action_discrepancy,
     check_latent_shape,
     curve_target_ds,
@@ -283,6 +284,10 @@ def test_n_step_targets_reach_sac_from_both_buffers_and_the_world_model_stays_on
         TrainSettings(total_frames=10, n_steps=0)
     with pytest.raises(ValueError, match="2 collector workers interleave"):
         TrainSettings(total_frames=10, n_steps=3, num_workers=2)
+    # a checkpoint from before the setting trained with one-step targets: it resumes at 1 only
+    _check_resumable({}, {"n_steps": 1}, tmp_path)
+    with pytest.raises(ValueError, match="n_steps: 1 in the checkpoint, 3 now"):
+        _check_resumable({}, {"n_steps": 3}, tmp_path)
 
 
 def test_a_finished_run_extends_with_its_replay_buffer(encoder_checkpoints, tmp_path):

@@ -801,8 +801,10 @@ def _check_resumable(saved: dict, now: dict, where: Path) -> None:
         # a checkpoint written before the weights were kept: their paths stand for them
         now = {k: v for k, v in now.items() if k != "perception_weights"}
         resumable.discard("perception")
-    # a checkpoint written before a reward term was a setting paid its default
-    saved = {**{k: v for k, v in REWARD_SETTINGS.items() if k in now}, **saved}
+    # a checkpoint written before a reward term was a setting paid its default, one written
+    # before n-step targets learned from one-step ones
+    before = {**REWARD_SETTINGS, "n_steps": 1}
+    saved = {**{k: v for k, v in before.items() if k in now}, **saved}
     differ = sorted(
         k for k in now.keys() | saved.keys() if k not in resumable and now.get(k) != saved.get(k)
     )
