@@ -66,9 +66,14 @@ def main() -> None:
     for seed in args.seeds:
         run = Path(args.runs) / f"m1_{args.preset}_train_native_s{seed}"
         metrics = json.loads((run / "metrics.json").read_text())
-        context = metrics["config"]["preset"]["sac"]["context"]
+        sac = metrics["config"]["preset"]["sac"]
         env = make_driving_env(
-            metrics["perception"]["encoder"], None, context, routes="eval", seed=seed
+            metrics["perception"]["encoder"],
+            None,
+            sac["context"],
+            routes="eval",
+            seed=seed,
+            clock=sac.get("clock", False),
         )
         downstream, _ = load_downstream(run / "downstream", env.action_spec)
         policy = downstream.policy(deterministic=True)

@@ -657,6 +657,23 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
         assert Path(metrics["video"]).name == "drive.gif" and Path(metrics["video"]).exists()
 
 
+def test_a_clocked_stack_trains_and_drives_blind_through_the_trainer(tmp_path):
+    """``preset.sac.clock=true``: the stack reads the time left (19 decisions on merge), its
+    d_A contexts are rebuilt with it, and an eval through the same pipeline (the blind
+    control) loads it; a stack without the clock is refused by the clocked env."""
+    run_sac(tmp_path, "mode=train", "env.transform=native", "preset.sac.clock=true")
+    run = next((tmp_path / "sac").glob("*train_native*"))
+    train = json.loads((run / "metrics.json").read_text())
+    assert train["d_A"]["total_variation"] == 0.0
+    stack, _ = load_downstream(run / "downstream")
+    assert stack.config.clock_steps == 19
+    out = run_sac(tmp_path, "env.transform=blind", "preset.sac.clock=true")
+    assert "eval env.transform=blind" in out.stdout
+    with pytest.raises(subprocess.CalledProcessError) as err:
+        run_sac(tmp_path, "mode=eval", "env.transform=native", f"downstream={run / 'downstream'}")
+    assert "(a clock of 19 decisions) but the env's pipeline writes" in err.value.stderr
+
+
 def test_trainer_refuses_runs_that_do_not_exist(tmp_path):
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "mode=train", "env.transform=stitched")

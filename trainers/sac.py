@@ -78,8 +78,9 @@ RUNS = {
 """The valid runs: each ``env.transform`` and its modes, the first one its default."""
 BUDGETS = {"train": "total_frames", "retrain": "retrain_frames", "finetune": "finetune_frames"}
 """The preset's interaction budget of each training mode."""
-OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", *REWARD_SETTINGS}
-"""The preset's ``sac`` keys this script reads itself: budgets, the final evaluation and the
+OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", "clock", *REWARD_SETTINGS}
+"""The preset's ``sac`` keys this script reads itself: budgets, the final evaluation, the
+clock (the env's time left in every context step, ``DownstreamConfig.clock_steps``) and the
 training env's reward."""
 
 
@@ -210,6 +211,7 @@ def make_env_factory(cfg: DictConfig, routes: str):
         seed=cfg.env.seed,
         device=cfg.env.device,
         reward=training_reward(cfg),
+        clock=cfg.preset.sac.clock,
     ), {
         "encoder": str(encoder),
         "stitcher": None if stitcher is None or isinstance(stitcher, list) else str(stitcher),
@@ -239,6 +241,7 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
         config = DownstreamConfig(
             latent_shape=tuple(env.observation_spec["z"].shape),
             action=cfg.env.action,
+            clock_steps=env.base_env.max_route_steps - 1 if cfg.preset.sac.clock else 0,
             **architecture,
         )
         return Downstream(config, env.action_spec, device=device, **learning), {}

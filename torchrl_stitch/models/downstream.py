@@ -1,8 +1,8 @@
 """The downstream stack that stays frozen when perception changes: V -> M -> C.
 
-- The env's transforms turn sensors into the latent ``z`` (V), append the last action and keep a
-  ``context`` of the last ``K`` ``[z, last_action]`` steps (``CatFrames``), so the collector,
-  the replay buffer and both losses see the same thing.
+- The env's transforms turn sensors into the latent ``z`` (V), append the last action (and,
+  with a clock, the route's time left) and keep a ``context`` of the last ``K`` such steps
+  (``CatFrames``), so the collector, the replay buffer and both losses see the same thing.
 - M, the world model: a causal Transformer over the context whose last output is the summary
   ``wm_state``; heads predict the next latent, the reward and done from ``(wm_state, action)``.
   It is a ``torchrl.modules.WorldModel`` trained with ``torchrl.objectives.WorldModelLoss``.
@@ -42,12 +42,20 @@ class DownstreamConfig:
     layer_norm: bool = True
     """LayerNorm after every hidden layer of the critics: it keeps them from extrapolating
     wildly off the demonstrations' actions (as in RLPD)."""
+    clock_steps: int = 0
+    """Decisions a route's time limit allows. When > 0 every step of the context also carries
+    the share of them left (``time_left``, 1 at a route's start, 0 at its limit: the clock)
+    and a timeout ends SAC's value targets: with the time left in the state the limit is part
+    of the task, not a truncation to bootstrap through (Pardo et al., 2018, "Time Limits in
+    Reinforcement Learning"). 0: no clock, a timeout is bootstrapped through."""
 
     def __post_init__(self):
         if self.action not in ACTION_SIZES:
             raise ValueError(f"unknown action {self.action!r}; valid: {list(ACTION_SIZES)}")
         if self.context < 1:
             raise ValueError(f"context must be >= 1, got {self.context}")
+        if self.clock_steps < 0:
+            raise ValueError(f"clock_steps must be >= 0 (0: no clock), got {self.clock_steps}")
 
     @property
     def latent_size(self) -> int:
@@ -60,6 +68,12 @@ class DownstreamConfig:
     def action_size(self) -> int:
         return ACTION_SIZES[self.action]
 
+    @property
+    def step_size(self) -> int:
+        """Width of one step of the context: the flat latent, the last action and, with a
+        clock, the time left."""
+        return self.latent_size + self.action_size + (1 if self.clock_steps else 0)
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["latent_shape"] = list(self.latent_shape)
@@ -67,12 +81,12 @@ class DownstreamConfig:
 
 
 class ContextTransformer(nn.Module):
-    """Causal Transformer over ``context`` (..., K, latent + action) -> summary (..., d_model)."""
+    """Causal Transformer over ``context`` (..., K, step_size) -> summary (..., d_model)."""
 
     def __init__(self, config: DownstreamConfig):
         super().__init__()
         d = config.d_model
-        self.embed = nn.Linear(config.latent_size + config.action_size, d)
+        self.embed = nn.Linear(config.step_size, d)
         self.position = nn.Parameter(torch.zeros(config.context, d))
         layer = nn.TransformerEncoderLayer(
             d, config.heads, 2 * d, dropout=0.0, batch_first=True, norm_first=True

@@ -34,6 +34,7 @@ from torchrl.envs import (
     FlattenObservation,
     InitTracker,
     LastAction,
+    ObservationNorm,
     Transform,
     TransformedEnv,
     UnsqueezeTransform,
@@ -82,10 +83,13 @@ def make_pipeline(
     context: int,
     action: str,
     latent_dims: int = 3,
+    time_limit_s: float | None = None,
 ) -> Compose:
-    """V and the context: sensors -> ``z`` -> (``z``, last action) x ``context`` steps.
+    """V and the context: sensors -> ``z`` -> (last action, ``z``) x ``context`` steps.
     ``perception`` writes ``z`` (an :class:`EncoderTransform` or an oracle of the ladder), a
-    latent of ``latent_dims`` dimensions after the stitcher, if any."""
+    latent of ``latent_dims`` dimensions after the stitcher, if any. With ``time_limit_s``
+    each step also carries the clock, ``time_left = 1 - info/time_s / time_limit_s``
+    (:attr:`DownstreamConfig.clock_steps`)."""
     transforms = [perception]
     if stitcher is not None:
         transforms.append(stitcher)
@@ -95,11 +99,26 @@ def make_pipeline(
     transforms.append(LastAction())
     if action == "discrete":  # one-hot actions are booleans
         transforms.append(DTypeCastTransform(torch.bool, torch.float32, in_keys=["last_action"]))
+    step = ["last_action", flat]  # the layout of a step: see step_context
+    if time_limit_s is not None:
+        if time_limit_s <= 0:
+            raise ValueError(f"time_limit_s must be > 0, got {time_limit_s}")
+        transforms += [
+            ObservationNorm(
+                loc=torch.tensor(1.0),
+                scale=torch.tensor(-1.0 / time_limit_s),
+                in_keys=[("info", "time_s")],
+                out_keys=["time_left"],
+                standard_normal=False,
+            ),
+            UnsqueezeTransform(-1, in_keys=["time_left"]),
+        ]
+        step.insert(1, "time_left")
     transforms += [
-        CatTensors(in_keys=[flat, "last_action"], out_key="step", del_keys=False),
+        CatTensors(in_keys=step, out_key="step", del_keys=False, sort=False),
         UnsqueezeTransform(-2, in_keys=["step"], out_keys=["context"]),
         CatFrames(N=context, dim=-2, in_keys=["context"]),
-        ExcludeTransform("step", "last_action", *([flat] if flat != "z" else [])),
+        ExcludeTransform("step", *step[:-1], *([flat] if flat != "z" else [])),
         InitTracker(),
     ]
     return Compose(*transforms)
@@ -117,6 +136,7 @@ def make_driving_env(
     privileged: bool = False,
     render: bool = False,
     reward: Mapping[str, float] | None = None,
+    clock: bool = False,
 ) -> TransformedEnv:
     """The sensor world the encoder was trained on, seen through encoder (+ stitcher).
 
@@ -125,7 +145,8 @@ def make_driving_env(
     sequence of stitcher checkpoints is applied in order. ``privileged`` adds the true state
     (for the expert's demonstrations); ``render`` makes the base env render highway-env's top
     view (for videos); ``reward`` sets the training reward's terms
-    (:data:`~torchrl_stitch.envs.driving_env.REWARD_SETTINGS`, their defaults where absent)."""
+    (:data:`~torchrl_stitch.envs.driving_env.REWARD_SETTINGS`, their defaults where absent);
+    ``clock`` adds the route's time left to every step of the context (:func:`make_pipeline`)."""
     stitcher = (
         StitchTransform.from_checkpoint(stitcher_checkpoint, in_keys=["z"])
         if stitcher_checkpoint is not None
@@ -154,7 +175,10 @@ def make_driving_env(
     latent = stitcher.stitcher.target_shape if stitcher is not None else perception.latent_shape
     if encoder in ORACLES:  # nothing reads the sensors
         perception = Compose(ExcludeTransform(("sensors", "lidar")), perception)
-    return TransformedEnv(env, make_pipeline(perception, stitcher, context, action, len(latent)))
+    time_limit_s = env.scenario.time_limit_s if clock else None
+    return TransformedEnv(
+        env, make_pipeline(perception, stitcher, context, action, len(latent), time_limit_s)
+    )
 
 
 # ---------------------------------------------------------------------------- the stack
@@ -272,7 +296,11 @@ class Downstream:
             loss_wm.backward()
             self.optim_wm.step()
             losses = {"loss_wm": loss_wm.detach(), **{k: v.detach() for k, v in wm.items()}}
-        out = self._sac_loss(self.summarize(batch if sac_batch is None else sac_batch))
+        view = batch if sac_batch is None else sac_batch
+        if self.config.clock_steps:  # the time left is in the state: a timeout ends the task
+            done = view["next", "done"]  # (a new structure: the sampled batch keeps its flags)
+            view = view.exclude(("next", "terminated")).set(("next", "terminated"), done)
+        out = self._sac_loss(self.summarize(view))
         loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         self.optim_sac.zero_grad(set_to_none=True)
         loss.backward()
@@ -353,12 +381,22 @@ def load_downstream(path, action_spec=None, **kwargs) -> tuple[Downstream, dict]
 
 def check_latent_shape(downstream: Downstream, env, source: str = "the downstream") -> None:
     """Refuse an env whose perception writes latents of another shape than the downstream
-    reads, naming both."""
-    written = tuple(env.observation_spec["z"].shape[-len(downstream.config.latent_shape) :])
-    if written != tuple(downstream.config.latent_shape):
+    reads, or whose context steps are of another width (a clock where the stack has none, or
+    none where it has one), naming both."""
+    cfg = downstream.config
+    written = tuple(env.observation_spec["z"].shape[-len(cfg.latent_shape) :])
+    if written != tuple(cfg.latent_shape):
         raise ValueError(
-            f"{source} reads {tuple(downstream.config.latent_shape)} latents but "
+            f"{source} reads {tuple(cfg.latent_shape)} latents but "
             f"the env's perception writes {tuple(env.observation_spec['z'].shape)}"
+        )
+    step = env.observation_spec["context"].shape[-1]
+    if step != cfg.step_size:
+        clock = f"a clock of {cfg.clock_steps} decisions" if cfg.clock_steps else "no clock"
+        raise ValueError(
+            f"{source} reads context steps of {cfg.step_size} values ({clock}) but the env's "
+            f"pipeline writes {step}: build the env with clock={bool(cfg.clock_steps)} "
+            "(preset.sac.clock)"
         )
 
 
@@ -373,14 +411,18 @@ def evaluate_downstream(
 
 @torch.no_grad()
 def context_rows(
-    actions: torch.Tensor, episode_starts: Sequence[int], context: int
+    actions: torch.Tensor, episode_starts: Sequence[int], context: int, clock_steps: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """How ``CatFrames`` builds the contexts of a recorded sequence: ``(index, last)``, where
+    """How ``CatFrames`` builds the contexts of a recorded sequence: ``(index, extra)``, where
     ``index[t]`` (T, ``context``) are the rows whose steps make up step t's context (the
-    episode's first row repeated at its start) and ``last[t]`` the action taken before step t
-    (zeros at an episode start). ``actions`` (T, action) are the actions taken."""
+    episode's first row repeated at its start) and ``extra[t]`` the rest of step t besides
+    its latent: the action taken before it (zeros at an episode start) and, with
+    ``clock_steps`` (:attr:`DownstreamConfig.clock_steps`), the share of the route's decisions
+    left (``1 - k / clock_steps`` at its k-th decision). ``actions`` (T, action) are the
+    actions taken."""
     t = actions.shape[0]
     last = torch.zeros(t, actions.shape[-1])
+    decision = torch.zeros(t)
     starts = set(int(s) for s in episode_starts)
     first = torch.zeros(t, dtype=torch.long)
     for i in range(t):
@@ -389,19 +431,31 @@ def context_rows(
         else:
             first[i] = first[i - 1]
             last[i] = actions[i - 1].float()
+            decision[i] = decision[i - 1] + 1
     offsets = torch.arange(-context + 1, 1)
     index = torch.maximum(torch.arange(t)[:, None] + offsets, first[:, None])
+    if clock_steps:
+        last = torch.cat([last, (1.0 - decision / clock_steps).clamp(min=0.0)[:, None]], -1)
     return index, last
 
 
-def policy_heads(downstream: Downstream, z_context: torch.Tensor, last: torch.Tensor) -> TensorDict:
+def step_context(z_context: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+    """The context the env's pipeline writes (:func:`make_pipeline`), from latents
+    ``z_context`` (B, context, *latent) and the rest of each step ``extra`` (B, context, n):
+    each step is ``[last action, (time left), flat latent]``."""
+    b, c = z_context.shape[:2]
+    return torch.cat([extra.to(z_context.dtype), z_context.reshape(b, c, -1)], -1)
+
+
+def policy_heads(
+    downstream: Downstream, z_context: torch.Tensor, extra: torch.Tensor
+) -> TensorDict:
     """The policy's distribution parameters (``logits``, or ``loc`` and ``scale``) and the world
     model's summary ``wm_state`` on contexts of latents ``z_context`` (B, context, *latent)
-    and last actions ``last`` (B, context, action); differentiable in the latents."""
-    b, c = z_context.shape[:2]
+    and the rest of their steps ``extra`` (B, context, n: :func:`context_rows`);
+    differentiable in the latents."""
     td = TensorDict(
-        {"context": torch.cat([z_context.reshape(b, c, -1), last], -1), "z": z_context[:, -1]},
-        [b],
+        {"context": step_context(z_context, extra), "z": z_context[:, -1]}, [z_context.shape[0]]
     )
     return downstream.acting_policy.get_dist_params(td.to(downstream.device))
 
@@ -413,8 +467,9 @@ def policy_outputs(
     sequence: ``z`` (T, *latent), ``actions`` (T, action) taken, ``episode_starts`` the first
     row of each episode (contexts as :func:`context_rows` rebuilds them)."""
     check_recorded_actions(downstream, actions)
-    index, last = context_rows(actions, episode_starts, downstream.config.context)
-    out = policy_heads(downstream, z[index], last[index])
+    cfg = downstream.config
+    index, extra = context_rows(actions, episode_starts, cfg.context, cfg.clock_steps)
+    out = policy_heads(downstream, z[index], extra[index])
     if downstream.config.action == "discrete":
         return out["logits"].softmax(-1).cpu()
     return torch.tanh(out["loc"]).cpu()
@@ -805,6 +860,8 @@ def _check_resumable(saved: dict, now: dict, where: Path) -> None:
     # before n-step targets learned from one-step ones
     before = {**REWARD_SETTINGS, "n_steps": 1}
     saved = {**{k: v for k, v in before.items() if k in now}, **saved}
+    if "config" in saved:  # and a stack saved before the clock had none
+        saved["config"] = {"clock_steps": 0, **saved["config"]}
     differ = sorted(
         k for k in now.keys() | saved.keys() if k not in resumable and now.get(k) != saved.get(k)
     )

@@ -76,8 +76,9 @@ class PolicyObjective:
             raise ValueError(f"summary_weight must be >= 0, got {summary_weight}")
         self.downstream, self.device = downstream, downstream.device
         self.summary_weight = float(summary_weight)
-        self.contexts, last = context_rows(actions, episode_starts, downstream.config.context)
-        self.last = last.to(self.device)
+        cfg = downstream.config
+        self.contexts, extra = context_rows(actions, episode_starts, cfg.context, cfg.clock_steps)
+        self.extra = extra.to(self.device)
         for module in (downstream.world_model, downstream.acting_policy, downstream.sac_loss):
             module.requires_grad_(False)
         with torch.no_grad():
@@ -86,7 +87,7 @@ class PolicyObjective:
 
     def heads(self, z_context: torch.Tensor, rows: torch.Tensor):
         """The policy's parameters and the summary on contexts of the recorded ``rows``."""
-        return policy_heads(self.downstream, z_context, self.last[self.contexts[rows]])
+        return policy_heads(self.downstream, z_context, self.extra[self.contexts[rows]])
 
     def terms(self, mapped: torch.Tensor, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per-row action divergence and summary MSE of stitched contexts ``mapped``."""

@@ -17,6 +17,7 @@ sac:                 # downstream (world model + SAC)
   demo_ratio: 0.5    # share of every batch drawn from the demonstrations
   updates_per_frame: 0.5
   n_steps: 1         # steps of reward in the SAC value targets (n-step returns; 1: one-step targets)
+  clock: false       # the route's time left in every context step, a timeout terminal in the SAC targets (false: a timeout is bootstrapped through)
   wm_update_every: 1  # one world-model update every this many SAC updates
   compile: false  # torch.compile the update's losses (pays off over long runs only: ~15 s to compile)
   eval_every_frames: 30
