@@ -24,6 +24,7 @@ FROM_THE_RUN = {
     "seed",  # env.seed
     "latent_shape",  # what the env's perception writes
     "action",  # env.action
+    "clock_steps",  # the env's time limit in decisions, where preset.sac.clock is true
 }
 """Settings a run takes from its mode, its env and its collector, not from the preset."""
 
