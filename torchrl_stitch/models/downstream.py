@@ -30,7 +30,7 @@ class DownstreamConfig:
     action: str
     """``discrete`` (5 meta-actions) or ``continuous`` (acceleration, steering)."""
     context: int = 4
-    """Steps of ``[z, last_action]`` the world model attends over."""
+    """Steps of ``[last_action, (time_left), z]`` the world model attends over."""
     d_model: int = 128
     """Width of the world model's Transformer (and of its summary ``wm_state``)."""
     layers: int = 2
