@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.training.sac import (
@@ -103,5 +102,5 @@ def test_offline_time_left_is_clamped_and_none_without_a_clock():
     _, extra = context_rows(actions, [0, 3], context=2, clock_steps=2)
     torch.testing.assert_close(extra[:, -1], torch.tensor([1.0, 0.5, 0.0, 1.0, 0.5, 0.0]))
     assert context_rows(actions, [0, 3], context=2)[1].shape == (6, 5)
-    td = TensorDict({"z": torch.zeros(1, 2, 4)}, [1])
-    assert step_context(td["z"], torch.ones(1, 2, 3)).shape == (1, 2, 7)
+    step = step_context(torch.zeros(1, 2, 4), torch.ones(1, 2, 3))
+    assert step.shape == (1, 2, 7) and (step[..., :3] == 1).all() and (step[..., 3:] == 0).all()

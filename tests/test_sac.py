@@ -660,7 +660,7 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
 def test_a_clocked_stack_trains_and_drives_blind_through_the_trainer(tmp_path):
     """``preset.sac.clock=true``: the stack reads the time left (19 decisions on merge), its
     d_A contexts are rebuilt with it, and an eval through the same pipeline (the blind
-    control) loads it; a stack without the clock is refused by the clocked env."""
+    control) loads it; an env without the clock refuses the clocked stack."""
     run_sac(tmp_path, "mode=train", "env.transform=native", "preset.sac.clock=true")
     run = next((tmp_path / "sac").glob("*train_native*"))
     train = json.loads((run / "metrics.json").read_text())

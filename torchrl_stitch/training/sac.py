@@ -421,7 +421,7 @@ def context_rows(
     left (``1 - k / clock_steps`` at its k-th decision). ``actions`` (T, action) are the
     actions taken."""
     t = actions.shape[0]
-    last = torch.zeros(t, actions.shape[-1])
+    extra = torch.zeros(t, actions.shape[-1])
     decision = torch.zeros(t)
     starts = set(int(s) for s in episode_starts)
     first = torch.zeros(t, dtype=torch.long)
@@ -430,13 +430,13 @@ def context_rows(
             first[i] = i
         else:
             first[i] = first[i - 1]
-            last[i] = actions[i - 1].float()
+            extra[i] = actions[i - 1].float()
             decision[i] = decision[i - 1] + 1
     offsets = torch.arange(-context + 1, 1)
     index = torch.maximum(torch.arange(t)[:, None] + offsets, first[:, None])
     if clock_steps:
-        last = torch.cat([last, (1.0 - decision / clock_steps).clamp(min=0.0)[:, None]], -1)
-    return index, last
+        extra = torch.cat([extra, (1.0 - decision / clock_steps).clamp(min=0.0)[:, None]], -1)
+    return index, extra
 
 
 def step_context(z_context: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
