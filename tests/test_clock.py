@@ -74,6 +74,13 @@ def test_a_stack_refuses_an_env_with_another_clock():
     ):
         check_latent_shape(Downstream(config(0), env.action_spec), clocked)
     check_latent_shape(Downstream(config(19), env.action_spec), clocked)
+    highway = make_driving_env(
+        "privileged", None, context=3, scenario="highway", routes="eval", clock=True
+    )  # the same widths, a 20 s limit
+    with pytest.raises(
+        ValueError, match=r"a clock of 19 decisions but the env's route \(highway\) lasts 20"
+    ):
+        check_latent_shape(Downstream(config(19), env.action_spec), highway)
     with pytest.raises(ValueError, match="clock_steps must be >= 0"):
         config(-1)
 

@@ -51,6 +51,7 @@ from torchrl_stitch.training.sac import (
     TrainSettings,
     check_latent_shape,
     curve_target_ds,
+    env_clock_steps,
     evaluate_downstream,
     load_averaged,
     load_downstream,
@@ -241,7 +242,7 @@ def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
         config = DownstreamConfig(
             latent_shape=tuple(env.observation_spec["z"].shape),
             action=cfg.env.action,
-            clock_steps=env.base_env.max_route_steps - 1 if cfg.preset.sac.clock else 0,
+            clock_steps=env_clock_steps(env) if cfg.preset.sac.clock else 0,
             **architecture,
         )
         return Downstream(config, env.action_spec, device=device, **learning), {}

@@ -379,10 +379,16 @@ def load_downstream(path, action_spec=None, **kwargs) -> tuple[Downstream, dict]
     return downstream, meta
 
 
+def env_clock_steps(env: TransformedEnv) -> int:
+    """The decisions of the env's route time limit: what a clock on it counts down
+    (:attr:`DownstreamConfig.clock_steps`)."""
+    return env.base_env.max_route_steps - 1
+
+
 def check_latent_shape(downstream: Downstream, env, source: str = "the downstream") -> None:
     """Refuse an env whose perception writes latents of another shape than the downstream
-    reads, or whose context steps are of another width (a clock where the stack has none, or
-    none where it has one), naming both."""
+    reads, whose context steps are of another width (a clock where the stack has none, or
+    none where it has one), or whose clock counts down another time limit, naming both."""
     cfg = downstream.config
     written = tuple(env.observation_spec["z"].shape[-len(cfg.latent_shape) :])
     if written != tuple(cfg.latent_shape):
@@ -397,6 +403,13 @@ def check_latent_shape(downstream: Downstream, env, source: str = "the downstrea
             f"{source} reads context steps of {cfg.step_size} values ({clock}) but the env's "
             f"pipeline writes {step}: build the env with clock={bool(cfg.clock_steps)} "
             "(preset.sac.clock)"
+        )
+    if cfg.clock_steps and cfg.clock_steps != env_clock_steps(env):
+        raise ValueError(
+            f"{source} reads a clock of {cfg.clock_steps} decisions but the env's route "
+            f"({env.base_env.scenario.name}) lasts {env_clock_steps(env)}: its time left would "
+            "be read at another pace; drive the scenario the stack was trained on, or train "
+            "one on this scenario"
         )
 
 
