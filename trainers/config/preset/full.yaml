@@ -7,9 +7,9 @@ perception:
   batch_size: 64
   lr: 2.0e-3         # peak of the one-cycle learning-rate schedule
 sac:                 # downstream (world model + SAC)
-  total_frames: 24000  # environment steps of the native train run (about 21 min on 2 cores)
-  retrain_frames: 24000  # environment steps of a retrain run (from scratch, updated encoder)
-  finetune_frames: 24000  # environment steps of a finetune run (from the native stack)
+  total_frames: 36000  # environment steps of the native train run (20-25 min on a fast 2-core host; 36,000 since 2026-12-19: RC 93.7 -> 95.2, docs/results/native_recipe_probes.md)
+  retrain_frames: 36000  # environment steps of a retrain run (from scratch, updated encoder; the native budget)
+  finetune_frames: 36000  # environment steps of a finetune run (from the native stack; the native budget)
   init_random_frames: 1000
   frames_per_batch: 50
   batch_size: 128
