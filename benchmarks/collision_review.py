@@ -70,10 +70,10 @@ def main() -> None:
         env = make_driving_env(
             metrics["perception"]["encoder"],
             None,
-            sac["context"],
+            sac["model"]["context"],
             routes="eval",
             seed=seed,
-            clock=sac.get("clock", False),
+            clock=sac["env"]["clock"],
         )
         downstream, _ = load_downstream(run / "downstream", env.action_spec)
         policy = downstream.policy(deterministic=True)

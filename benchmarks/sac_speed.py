@@ -48,9 +48,10 @@ from torchrl_stitch.downstream import (
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.reporting import markdown_table
 
-FULL = OmegaConf.load(
-    os.path.join(os.path.dirname(__file__), "..", "trainers", "config", "preset", "full.yaml")
+RECIPE = OmegaConf.load(
+    os.path.join(os.path.dirname(__file__), "..", "trainers", "config", "preset", "base.yaml")
 ).sac
+"""The recipe's downstream settings (the base preset's, which the full preset runs)."""
 
 
 class PlainUpdate:
@@ -202,14 +203,14 @@ def timings(fns: dict, n: int, rounds: int = 5) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--encoder", required=True, help="a perception checkpoint")
-    parser.add_argument("--batch", type=int, default=FULL.batch_size)
-    parser.add_argument("--d-model", type=int, default=FULL.d_model)
-    parser.add_argument("--layers", type=int, default=FULL.layers)
-    parser.add_argument("--hidden", type=int, default=FULL.hidden)
+    parser.add_argument("--batch", type=int, default=RECIPE.train.batch_size)
+    parser.add_argument("--d-model", type=int, default=RECIPE.model.d_model)
+    parser.add_argument("--layers", type=int, default=RECIPE.model.layers)
+    parser.add_argument("--hidden", type=int, default=RECIPE.model.hidden)
     parser.add_argument(
         "--wm-update-every",
         type=int,
-        default=FULL.wm_update_every,
+        default=RECIPE.train.wm_update_every,
         help="one world-model update every this many SAC updates (the preset's by default)",
     )
     parser.add_argument(
@@ -229,25 +230,33 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
-    factory = partial(make_driving_env, args.encoder, None, FULL.context)
+    factory = partial(make_driving_env, args.encoder, None, RECIPE.model.context)
     env = factory()
     config = DownstreamConfig(
         latent_shape=tuple(env.observation_spec["z"].shape),
         action="discrete",
-        context=FULL.context,
+        context=RECIPE.model.context,
         d_model=args.d_model,
         layers=args.layers,
         hidden=args.hidden,
-        heads=FULL.heads,
-        layer_norm=FULL.layer_norm,
+        heads=RECIPE.model.heads,
+        layer_norm=RECIPE.model.layer_norm,
     )
-    learning = {k: FULL[k] for k in ("gamma", "target_eps", "alpha_init", "target_entropy_weight")}
-    compiled = FULL.compile if args.compile is None else args.compile
+    learning = {
+        k: RECIPE.learning[k]
+        for k in ("gamma", "target_eps", "alpha_init", "target_entropy_weight")
+    }
+    compiled = RECIPE.learning.compile if args.compile is None else args.compile
 
     def build(compile: bool) -> Downstream:
         torch.manual_seed(0)  # every path starts from the same weights
         return Downstream(
-            config, env.action_spec, lr=FULL.lr, wm_lr=FULL.wm_lr, compile=compile, **learning
+            config,
+            env.action_spec,
+            lr=RECIPE.learning.lr,
+            wm_lr=RECIPE.learning.wm_lr,
+            compile=compile,
+            **learning,
         )
 
     downstream = build(compiled)
@@ -256,10 +265,10 @@ def main() -> None:
     # gather from 128 step TensorDicts and time TensorDict bookkeeping, not the update)
     batch = batch.select(*TRANSITION_KEYS).contiguous()
     plain_kwargs = {
-        "lr": FULL.lr,
-        "gamma": FULL.gamma,
-        "tau": 1.0 - FULL.target_eps,
-        "target_entropy_weight": FULL.target_entropy_weight,
+        "lr": RECIPE.learning.lr,
+        "gamma": RECIPE.learning.gamma,
+        "tau": 1.0 - RECIPE.learning.target_eps,
+        "target_entropy_weight": RECIPE.learning.target_entropy_weight,
     }
     every = args.wm_update_every
 
@@ -310,12 +319,12 @@ def main() -> None:
     if args.train_frames > 0:
         settings = TrainSettings(
             total_frames=args.train_frames,
-            frames_per_batch=FULL.frames_per_batch,
-            init_random_frames=FULL.frames_per_batch,
+            frames_per_batch=RECIPE.train.frames_per_batch,
+            init_random_frames=RECIPE.train.frames_per_batch,
             batch_size=args.batch,
             updates_per_frame=1.0,
             wm_update_every=every,
-            n_steps=FULL.n_steps,  # the preset's value targets (their sampling is part of the loop)
+            n_steps=RECIPE.train.n_steps,  # the recipe's value targets (sampled in the loop)
             eval_every_frames=10**9,
             eval_routes=1,
             checkpoint_every_frames=10**9,

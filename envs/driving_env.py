@@ -64,7 +64,7 @@ OFFROAD_PENALTY = 5.0
 TTC_HORIZON_S = 2.0
 """Time to collision below which ``DrivingEnv(ttc_penalty=...)`` charges for closing in."""
 REWARD_SETTINGS = {"collision_penalty": 5.0, "ttc_penalty": 0.0}
-"""The training reward's settings (``DrivingEnv`` arguments, ``preset.sac`` keys) and their
+"""The training reward's settings (``DrivingEnv`` arguments, ``preset.sac.env`` keys) and their
 defaults: reward lost on a collision, and per second closing in on a car (see
 ``DrivingEnv``)."""
 EXPERT_IDM = {

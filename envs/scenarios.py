@@ -33,7 +33,7 @@ EVAL_ROUTES: tuple[int, ...] = tuple(range(1_000_000, 1_000_100))
 are drawn below ``TRAIN_ROUTE_LIMIT``."""
 VALIDATION_ROUTES: tuple[int, ...] = tuple(range(1_000_100, 1_000_200))
 """The fixed validation routes (100 seeds, disjoint from the training and the evaluation
-routes): learning curves drive their first ones (``preset.sac.eval_routes``), and model
+routes): learning curves drive their first ones (``preset.sac.train.eval_routes``), and model
 selection picks a curve point by them, so it never sees a route the final DS is measured on."""
 TRAIN_ROUTE_LIMIT = 1_000_000
 ROUTES = ("train", "eval")

@@ -75,13 +75,13 @@ def test_averaged_weights_are_paired_with_the_last_ones(runs):
         m |= {
             "selected": None,
             "driving_last": last[seed]["driving"],
-            "config": {"preset": {"sac": {"ema_decay": 0.9995}}},
+            "config": {"preset": {"sac": {"train": {"ema_decay": 0.9995}}}},
         }
     runs["native_last"] = ladder.last_weights(native)
     _, figures = ladder.ladder_table(runs)
     # seed 0's first route 20 lower, seed 1's second 10 lower with the last weights
     assert figures["native_last"]["paired_to_native"]["mean"] == pytest.approx(-30 / 6)
     assert "running average of its weights (Polyak factor 0.9995" in ladder.deployed(native)
-    native[0]["config"]["preset"]["sac"]["ema_decay"] = None  # model selection's sentence
+    native[0]["config"]["preset"]["sac"]["train"]["ema_decay"] = None  # model selection's sentence
     native[0]["selected"] = native[1]["selected"] = {"frames": 2000, "ds": 95.0}
     assert "seed 0: 2,000 steps (validation DS 95.0)" in ladder.deployed(native)

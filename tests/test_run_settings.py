@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import sac as script  # trainers/sac.py (pytest's pythonpath)
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_stitch.checkpoints import load_state
@@ -88,7 +89,8 @@ def sac_keys() -> list[str]:
     keys = set()
     with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
         for preset in PRESETS:
-            keys |= set(compose("sac", overrides=[f"preset={preset}"]).preset.sac)
+            sac = compose("sac", overrides=[f"preset={preset}"]).preset.sac
+            keys |= {f"{group}.{key}" for group in sac for key in sac[group]}
     return sorted(keys)
 
 
@@ -109,7 +111,8 @@ def another(value):
 def test_a_finished_run_with_any_preset_key_changed_is_refused_or_resumes(finished_run, key):
     with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
         base = compose("sac", overrides=[*ORACLE, f"sac_root={finished_run}"])
-        value, changed = base.preset.sac[key], another(base.preset.sac[key])
+        value = OmegaConf.select(base.preset.sac, key)
+        changed = another(value)
         cfg = compose(
             "sac",
             overrides=[*ORACLE, f"sac_root={finished_run}", f"preset.sac.{key}={changed}"],
@@ -118,7 +121,7 @@ def test_a_finished_run_with_any_preset_key_changed_is_refused_or_resumes(finish
         assert script.claim(cfg) == "same"
         saved = json.loads((Path(cfg.run_dir) / SETTINGS).read_text())
         assert saved[f"preset.sac.{key}"] == changed
-        cfg.preset.sac[key] = value  # the next case finds the folder as it was
+        OmegaConf.update(cfg.preset.sac, key, value)  # the next case finds the folder as it was
         script.claim(cfg)
     else:
         with pytest.raises(ValueError) as err:
@@ -129,17 +132,17 @@ def test_a_finished_run_with_any_preset_key_changed_is_refused_or_resumes(finish
 def test_the_allow_list_is_the_bookkeeping_and_the_budget():
     resumable = {k for k in sac_keys() if may_change(f"preset.sac.{k}", script.RESUMABLE_SETTINGS)}
     assert resumable == {
-        "total_frames",
-        "retrain_frames",
-        "finetune_frames",
-        "eval_every_frames",
-        "checkpoint_every_frames",
-        "keep_best",
-        "final_eval_routes",
+        "run.total_frames",
+        "run.retrain_frames",
+        "run.finetune_frames",
+        "run.final_eval_routes",
+        "train.eval_every_frames",
+        "train.checkpoint_every_frames",
+        "train.keep_best",
     }
 
 
-KILLED = ["collector.backend=direct", "preset.sac.checkpoint_every_frames=10"]
+KILLED = ["collector.backend=direct", "preset.sac.train.checkpoint_every_frames=10"]
 
 
 def test_a_run_killed_at_random_moments_ends_as_one_uninterrupted_run(tmp_path):

@@ -624,13 +624,15 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
     run = next((tmp_path / "sac").glob("m1_tiny_train_native_s0"))
     before = (run / "metrics.json").read_text()
     with pytest.raises(subprocess.CalledProcessError) as err:
-        run_sac(tmp_path, "env.transform=native", "mode=train", "preset.sac.alpha_init=0.5")
-    assert "preset.sac.alpha_init: 0.1 in the folder, 0.5 now" in err.value.stderr
+        run_sac(
+            tmp_path, "env.transform=native", "mode=train", "preset.sac.learning.alpha_init=0.5"
+        )
+    assert "preset.sac.learning.alpha_init: 0.1 in the folder, 0.5 now" in err.value.stderr
     assert (run / "metrics.json").read_text() == before
-    longer = run_sac(tmp_path, "env.transform=native", "preset.sac.total_frames=70")
+    longer = run_sac(tmp_path, "env.transform=native", "preset.sac.run.total_frames=70")
     assert "70 env steps" in longer.stdout  # a longer budget resumes the same run
     with pytest.raises(subprocess.CalledProcessError) as err:
-        run_sac(tmp_path, "env.transform=native", "preset.sac.total_frames=60")
+        run_sac(tmp_path, "env.transform=native", "preset.sac.run.total_frames=60")
     assert "holds 70 environment steps, more than total_frames=60" in err.value.stderr
     roots = [f"data_root={tmp_path}/data", "logger.backend=none", "preset=tiny"]
     trainer = [sys.executable, str(ROOT / "trainers" / "perception.py"), *roots, "model=m1"]
@@ -682,16 +684,16 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
 
 @pytest.mark.usefixtures("tiny_root")  # copies of the session's tiny dataset and models
 def test_a_clocked_stack_trains_and_drives_blind_through_the_trainer(tmp_path):
-    """``preset.sac.clock=true``: the stack reads the time left (19 decisions on merge), its
+    """``preset.sac.env.clock=true``: the stack reads the time left (19 decisions on merge), its
     d_A contexts are rebuilt with it, and an eval through the same pipeline (the blind
     control) loads it; an env without the clock refuses the clocked stack."""
-    run_sac(tmp_path, "mode=train", "env.transform=native", "preset.sac.clock=true")
+    run_sac(tmp_path, "mode=train", "env.transform=native", "preset.sac.env.clock=true")
     run = next((tmp_path / "sac").glob("*train_native*"))
     train = json.loads((run / "metrics.json").read_text())
     assert train["d_A"]["total_variation"] == 0.0
     stack, _ = load_downstream(run / "downstream")
     assert stack.config.clock_steps == 19
-    out = run_sac(tmp_path, "env.transform=blind", "preset.sac.clock=true")
+    out = run_sac(tmp_path, "env.transform=blind", "preset.sac.env.clock=true")
     assert "eval env.transform=blind" in out.stdout
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "mode=eval", "env.transform=native", f"downstream={run / 'downstream'}")

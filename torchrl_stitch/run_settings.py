@@ -40,8 +40,8 @@ HYDRA_OUTPUT = "hydra"
 
 
 def run_settings(cfg) -> dict[str, object]:
-    """A Hydra config resolved and flattened to dotted keys (``preset.sac.gamma``); lists and
-    scalars are the values."""
+    """A Hydra config resolved and flattened to dotted keys (``preset.sac.learning.gamma``);
+    lists and scalars are the values."""
     from omegaconf import OmegaConf
 
     return dict(_flatten(OmegaConf.to_container(cfg, resolve=True)))

@@ -64,15 +64,21 @@ class Stage:
 
 
 def preset_overrides(cfg, *sections: str) -> dict:
-    """A runner's preset values for ``sections`` as overrides (``cfg`` a Hydra config with a
-    ``preset``): every stage runs with exactly the runner's preset and hashes only the
-    sections it uses."""
+    """A runner's preset values for ``sections`` as overrides, one per setting
+    (``preset.sac.learning.gamma``; ``cfg`` a Hydra config with a ``preset``): every stage runs
+    with exactly the runner's preset and hashes only the sections it uses."""
     from omegaconf import OmegaConf
+
+    def flat(prefix: str, values) -> dict:
+        if not isinstance(values, dict):
+            return {prefix: values}
+        return {
+            k: v for key, sub in values.items() for k, v in flat(f"{prefix}.{key}", sub).items()
+        }
 
     out = {"preset": cfg.preset.name}
     for section in sections:
-        for key, value in OmegaConf.to_container(cfg.preset[section]).items():
-            out[f"preset.{section}.{key}"] = value
+        out |= flat(f"preset.{section}", OmegaConf.to_container(cfg.preset[section]))
     return out
 
 

@@ -176,7 +176,7 @@ def main(cfg: DictConfig) -> None:
         f"Chained updates {' -> '.join(reversed(list(cfg.chain)))} (newest last), "
         f"{cfg.stitcher} stitchers, preset `{cfg.preset.name}`, env seed {cfg.seed}: the "
         f"composed links against one direct stitcher; native DS {native_ds:.1f} on "
-        f"{cfg.preset.sac.final_eval_routes} eval routes."
+        f"{cfg.preset.sac.run.final_eval_routes} eval routes."
     )
     (out / "chain.md").write_text(f"{header}\n\n{table}\n\nMade by `{command}`.\n")
     prerequisites.write_results(

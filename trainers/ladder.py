@@ -139,11 +139,11 @@ def last_weights(by_seed: dict[int, dict]) -> dict[int, dict] | None:
 
 def deployed(by_seed: dict[int, dict]) -> str:
     """The report's sentence on what runs that do not deploy their last weights deploy."""
-    decays = {m["config"]["preset"]["sac"].get("ema_decay") for m in by_seed.values()}
+    decays = {m["config"]["preset"]["sac"]["train"]["ema_decay"] for m in by_seed.values()}
     if None not in decays:
         return (
             " Each run's result is the running average of its weights (Polyak factor "
-            f"{', '.join(map(str, sorted(decays)))}, `preset.sac.ema_decay`), driven beside "
+            f"{', '.join(map(str, sorted(decays)))}, `preset.sac.train.ema_decay`), driven beside "
             "its last weights."
         )
     chosen = ", ".join(

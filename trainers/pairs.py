@@ -209,7 +209,7 @@ def main(cfg: DictConfig) -> None:
     command = f"python trainers/pairs.py preset={cfg.preset.name}"
     (out / "pairs.md").write_text(
         f"Stitchers against the pairs they are fitted on, preset `{cfg.preset.name}`, env seed "
-        f"{cfg.seed}; DS on {cfg.preset.sac.final_eval_routes} eval routes, `d_A` on the "
+        f"{cfg.seed}; DS on {cfg.preset.sac.run.final_eval_routes} eval routes, `d_A` on the "
         f"paired test states.\n\n{text}\n![pairs](pairs.png)\n\nMade by `{command}`.\n"
     )
     figure(out / "pairs.png", cfg, rows)

@@ -26,7 +26,7 @@ import inspect
 import json
 import os
 import time
-from dataclasses import fields
+from dataclasses import fields, is_dataclass
 from functools import partial
 from pathlib import Path
 
@@ -72,44 +72,40 @@ from torchrl_stitch.training.perception import encode, side_data
 from torchrl_stitch.updates import is_checkpoint_ref, perception_ref, resolve_update
 
 BUDGETS = {"train": "total_frames", "retrain": "retrain_frames", "finetune": "finetune_frames"}
-"""The preset's interaction budget of each training mode."""
-OWN_KEYS = {*BUDGETS.values(), "final_eval_routes", "clock", *REWARD_SETTINGS}
-"""The preset's ``sac`` keys this script reads itself: budgets, the final evaluation, the
-clock (the env's time left in every context step, ``DownstreamConfig.clock_steps``) and the
-training env's reward."""
+"""The preset's interaction budget of each training mode (``preset.sac.run``)."""
 RESUMABLE_SETTINGS = (
     "collector.*",
     "record",
     "record_routes",
-    *(f"preset.sac.{k}" for k in (*RESUMABLE, *BUDGETS.values(), "final_eval_routes")),
+    "preset.sac.run.*",
+    *(f"preset.sac.train.{k}" for k in RESUMABLE),
 )
 """The settings of the resolved config a run folder may be resumed (or its finished result
 reused) with other values of: the collector, a recording of the run's weights, the budgets
-(a longer run), the final evaluation's routes (measured anew by every invocation) and the
-training's bookkeeping (:data:`~torchrl_stitch.downstream.RESUMABLE`). Any other setting
-that differs from the folder's is refused (:func:`claim`)."""
+(a longer run) and the final evaluation's routes (``preset.sac.run``: measured anew by every
+invocation), and the training's bookkeeping (:data:`~torchrl_stitch.downstream.RESUMABLE`).
+Any other setting that differs from the folder's is refused (:func:`claim`)."""
 
 
 register_resolvers()
 
 
-def split_preset(sac: DictConfig) -> tuple[dict, dict, dict]:
-    """The preset's ``sac`` section as the keyword arguments of :class:`TrainSettings`,
-    :class:`DownstreamConfig` and :class:`Downstream` (learning rates, discount, Polyak
-    factor, temperature): every key goes to exactly one of them or is the trainer's own
-    (:data:`OWN_KEYS`), so the YAML and the dataclasses cannot drift apart."""
-    values = OmegaConf.to_container(sac)
-    groups = (
-        {f.name for f in fields(TrainSettings)},
-        {f.name for f in fields(DownstreamConfig)},
-        set(inspect.signature(Downstream).parameters) - {"config", "action_spec", "device"},
+def preset_section(cfg: DictConfig, group: str, reader) -> dict:
+    """The preset's ``sac.<group>`` section as keyword arguments of ``reader`` (a dataclass or
+    a class), refusing a key it does not take, with the keys it does."""
+    values = OmegaConf.to_container(cfg.preset.sac[group])
+    accepted = (
+        {f.name for f in fields(reader)}
+        if is_dataclass(reader)
+        else set(inspect.signature(reader).parameters)
     )
-    unknown = sorted(set(values) - OWN_KEYS - set().union(*groups))
+    unknown = sorted(set(values) - accepted)
     if unknown:
-        raise ValueError(f"preset.sac has keys no setting reads: {unknown}")
-    return tuple(
-        {k: v for k, v in values.items() if k in group and k not in OWN_KEYS} for group in groups
-    )
+        raise ValueError(
+            f"preset.sac.{group} has keys {reader.__name__} does not read: {unknown} "
+            f"(it reads {sorted(accepted)})"
+        )
+    return values
 
 
 def pipeline_of(cfg: DictConfig) -> Pipeline:
@@ -203,14 +199,14 @@ def make_env_factory(cfg: DictConfig, routes: str):
         make_driving_env,
         encoder,
         stitcher,
-        cfg.preset.sac.context,
+        cfg.preset.sac.model.context,
         scenario=cfg.env.scenario,
         action=cfg.env.action,
         routes=routes,
         seed=cfg.env.seed,
         device=cfg.env.device,
         reward=training_reward(cfg),
-        clock=cfg.preset.sac.clock,
+        clock=cfg.preset.sac.env.clock,
     ), {
         "encoder": str(encoder),
         "stitcher": None if stitcher is None or isinstance(stitcher, list) else str(stitcher),
@@ -220,7 +216,7 @@ def make_env_factory(cfg: DictConfig, routes: str):
 
 def training_reward(cfg: DictConfig) -> dict[str, float]:
     """The preset's reward terms, for the env (the metrics ignore them)."""
-    return {k: float(cfg.preset.sac[k]) for k in REWARD_SETTINGS}
+    return {k: float(cfg.preset.sac.env[k]) for k in REWARD_SETTINGS}
 
 
 def native_path(cfg: DictConfig) -> Path:
@@ -234,13 +230,14 @@ def native_path(cfg: DictConfig) -> Path:
 def make_downstream(cfg: DictConfig, env) -> tuple[Downstream, dict]:
     """A fresh stack (train, retrain) or the native checkpoint (finetune, eval), whose latent
     shape must be the one the env's perception writes."""
-    _, architecture, learning = split_preset(cfg.preset.sac)
+    architecture = preset_section(cfg, "model", DownstreamConfig)
+    learning = preset_section(cfg, "learning", Downstream)
     device = resolve_device(cfg.device)
     if cfg.mode in ("train", "retrain"):
         config = DownstreamConfig(
             latent_shape=tuple(env.observation_spec["z"].shape),
             action=cfg.env.action,
-            clock_steps=env_clock_steps(env) if cfg.preset.sac.clock else 0,
+            clock_steps=env_clock_steps(env) if cfg.preset.sac.env.clock else 0,
             **architecture,
         )
         return Downstream(config, env.action_spec, device=device, **learning), {}
@@ -334,15 +331,14 @@ def main(cfg: DictConfig) -> None:
     setup_s = time.perf_counter() - started
 
     # -- training (not for a frozen evaluation)
-    final_routes = EVAL_ROUTES[: cfg.preset.sac.final_eval_routes]
+    final_routes = EVAL_ROUTES[: cfg.preset.sac.run.final_eval_routes]
     record = {"frames": 0, "curve": [], "frames_to_target": None}
     last_score = None  # the last weights' score, where averaging or selection deploys others
     training_here_s = 0.0  # this process's time in train_downstream
     if cfg.mode != "eval":
-        schedule, _, _ = split_preset(cfg.preset.sac)
         settings = TrainSettings(
-            **schedule,
-            total_frames=cfg.preset.sac[BUDGETS[cfg.mode]],
+            **preset_section(cfg, "train", TrainSettings),
+            total_frames=cfg.preset.sac.run[BUDGETS[cfg.mode]],
             collector_backend=cfg.collector.backend,
             num_workers=cfg.collector.workers,
             collector_sync=cfg.collector.sync,

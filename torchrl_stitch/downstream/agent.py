@@ -251,7 +251,7 @@ def check_latent_shape(downstream: Downstream, env, source: str = "the downstrea
         raise ValueError(
             f"{source} reads context steps of {cfg.step_size} values ({clock}) but the env's "
             f"pipeline writes {step}: build the env with clock={bool(cfg.clock_steps)} "
-            "(preset.sac.clock)"
+            "(preset.sac.env.clock)"
         )
     if cfg.clock_steps and cfg.clock_steps != env_clock_steps(env):
         raise ValueError(

@@ -10,20 +10,25 @@ perception:
   epochs: 4
   batch_size: 32
 sac:
-  total_frames: 4000
-  retrain_frames: 1000  # shorter than native here, to keep the demo to minutes
-  finetune_frames: 500
-  init_random_frames: 200
-  batch_size: 64
-  demo_frames: 1000
-  compile: false     # compiling (~15 s) pays off over long runs only
-  eval_every_frames: 500
-  eval_routes: 5
-  final_eval_routes: 10
-  checkpoint_every_frames: 500
-  layers: 1
-  gamma: 0.95        # quick and tiny are not tuned for their short budgets: discount 0.95,
-  ttc_penalty: 0.0   # no time-to-collision charge
+  run:
+    total_frames: 4000
+    retrain_frames: 1000  # shorter than native here, to keep the demo to minutes
+    finetune_frames: 500
+    final_eval_routes: 10
+  env:
+    ttc_penalty: 0.0  # quick and tiny are not tuned for their short budgets: no time-to-collision
+  train:             # charge, discount 0.95
+    init_random_frames: 200
+    batch_size: 64
+    demo_frames: 1000
+    eval_every_frames: 500
+    eval_routes: 5
+    checkpoint_every_frames: 500
+  model:
+    layers: 1
+  learning:
+    gamma: 0.95
+    compile: false   # compiling (~15 s) pays off over long runs only
 experiment:          # what `python trainers/experiment.py preset=quick` runs (make demo)
   cases: [case1, case5]
   baseline_cases: [case1, case5]
