@@ -15,6 +15,7 @@ from torchrl_stitch.stages import (
     order,
     plan,
     run_stages,
+    select,
     stage_key,
 )
 
@@ -157,6 +158,17 @@ def test_order_rejects_cycles_and_unknown_stages(trainer, tmp_path):
         order([a])
     with pytest.raises(ValueError, match="unique"):
         order([b, b])
+
+
+def test_select_runs_the_matching_stages_and_what_they_need(tmp_path, trainer):
+    stages = make_stages(tmp_path, trainer)
+    assert [s.name for s in select(stages, ["ev*"])] == ["fit", "data", "eval"]
+    assert [s.name for s in select(stages, ["other", "data"])] == ["data", "other"]
+    outcomes = run_stages(select(stages, ["other"]), tmp_path / "logs")
+    assert [o.name for o in outcomes] == ["data", "other"]
+    assert runs(tmp_path) == ["data", "other"]
+    with pytest.raises(ValueError, match=r"no stage matches \['native/\*'\]; the stages are "):
+        select(stages, ["fit", "native/*"])
 
 
 def test_command_quotes_hydra_values(tmp_path):

@@ -11,9 +11,11 @@ from torchrl_stitch.layout import perception_dir
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASES, MODELS
 from torchrl_stitch.stitching import stitcher_class
+from torchrl_stitch.training.encoded import encode_update, load_pairs
 from torchrl_stitch.training.perception import train_perception
 from torchrl_stitch.training.stitch import stitch_case
 from torchrl_stitch.transforms import StitchTransform
+from torchrl_stitch.updates import case_update
 
 TINY = {"steps": 90, "epochs": 1, "batch_size": 16, "lr": 2e-3}
 
@@ -94,13 +96,44 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
         assert all(0.0 <= p[metrics["decoder_metric"]] <= 1.0 for p in metrics["fit_curve"])
     else:
         assert metrics["task_loss_class_weights"] is None and metrics["fit_curve"] == []
-    for figure in ("comparison.png", "cka.png", "tsne.png"):
-        assert (run_dir / figure).stat().st_size > 0
-    cka = metrics["layerwise_cka"]
-    assert len(cka["matrix"]) == len(cka["source_layers"]) and cka["source_layers"][-1] == "head"
+    assert (run_dir / "comparison.png").stat().st_size > 0
     transform = StitchTransform.from_checkpoint(run_dir / "stitcher")
     z = torch.randn(2, *MODELS[spec.source].config.latent_shape)
     assert transform._apply_transform(z).shape == (2, *MODELS[spec.target].config.latent_shape)
+
+
+@pytest.mark.parametrize("case, kind", [("case1", "conv"), ("case7", "linear")])
+@pytest.mark.filterwarnings("ignore:underdetermined affine fit")
+def test_a_stitcher_fitted_on_the_encode_stages_pairs_is_the_one_fitted_on_its_own(
+    root, case, kind
+):
+    """The pairs an update's encode stage writes are the latents a stitcher encodes itself:
+    the same fit, scores and curve, to the bit."""
+    spec = CASES[case]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    dataset = collect_dataset(spec.dataset, root / "data", "tiny", TINY["steps"])
+    encoded = encode_update(case_update(case), src, tgt, dataset, root / f"{case}_encoded")
+    assert encoded["pairs"]["train"] + encoded["pairs"]["test"] == TINY["steps"]
+    for figure in ("cka.png", "tsne.png"):
+        assert (root / f"{case}_encoded" / figure).stat().st_size > 0
+    cka = encoded["layerwise_cka"]
+    assert len(cka["matrix"]) == len(cka["source_layers"]) and cka["source_layers"][-1] == "head"
+    options = {"epochs": 1, "batch_size": 6} if kind == "conv" else {"ridge": 1.0}
+
+    def fit(out, **kwargs):  # the metrics.json it writes
+        stitch_case(spec, kind, options, src, tgt, dataset, root / out, **kwargs)
+        metrics = json.loads((root / out / "metrics.json").read_text())
+        varying = ("fit_time_s", "encode_s", "fit_peak_host_memory_gb", "peak_host_memory_gb")
+        return {k: v for k, v in metrics.items() if k not in varying}
+
+    shared = fit(f"{case}_{kind}_shared", pairs=root / f"{case}_encoded" / "pairs")
+    assert shared == fit(f"{case}_{kind}_alone")
+    native = json.loads((root / f"{case}_encoded" / "pairs.json").read_text())["decoder_scores"]
+    assert shared["decoder_scores"]["target_native"] == native["target_native"]
+    if kind == "linear":  # pairs encoded from another dataset are refused
+        other = collect_dataset(spec.dataset, root / "other", "tiny", 30)
+        with pytest.raises(ValueError, match="encoded from another dataset"):
+            load_pairs(root / f"{case}_encoded" / "pairs", other)
 
 
 def test_wrong_checkpoint_for_the_case_is_refused(root):

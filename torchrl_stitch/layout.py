@@ -27,6 +27,11 @@ def stitch_dir(root: str | Path, case: str, kind: str, preset: str, seed: int = 
     return Path(root) / f"{case}_{kind}_{preset}_s{seed}"
 
 
+def encoded_dir(root: str | Path, update: str, preset: str) -> Path:
+    """An update's encoded pairs (both encoders on both splits), which its stitchers share."""
+    return Path(root) / f"{update}_{preset}_encoded"
+
+
 def stitcher_label(kind: str, checkpoint=None) -> str:
     """What names the stitcher in a downstream run's folder: its kind, or, for a given
     checkpoint (or chain of them), ``file_<hash of their paths>``, so that driving a stitcher of

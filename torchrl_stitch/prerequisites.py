@@ -23,15 +23,23 @@ from torchrl_stitch.envs import routes_digest
 from torchrl_stitch.layout import (
     HEADLINE_SCENARIO,
     dataset_dir,
+    encoded_dir,
     native_downstream_dir,
     perception_dir,
     sac_dir,
     stitch_dir,
 )
+from torchrl_stitch.ledger import default_stores
 from torchrl_stitch.pipelines import get_pipeline
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stage_names import dataset_name, native_name, perception_name, stitch_name
+from torchrl_stitch.stage_names import (
+    dataset_name,
+    encode_name,
+    native_name,
+    perception_name,
+    stitch_name,
+)
 from torchrl_stitch.stages import Stage, plan, preset_overrides, run_stages
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.updates import case_update, resolve_update
@@ -120,6 +128,51 @@ def stitcher_options(cfg: DictConfig, kind: str) -> dict:
     return {}
 
 
+def _update_of(case: str | None, source: str | None, target: str | None):
+    """The update ``case`` names, or ``source`` -> ``target`` (each defaulting to the case's),
+    and the overrides that name it to a trainer."""
+    if source is None and target is None:
+        return case_update(case), {"case": case}
+    spec = get_case(case) if case is not None else None
+    source, target = source or spec.source, target or spec.target
+    return resolve_update(source, target), {"source": source, "target": target}
+
+
+def _perception_inputs(update) -> tuple[list[str], list[Path]]:
+    """The perception stages an update reads (registry models) and the files (checkpoints of
+    a user's own) whose contents join a stage's key."""
+    refs = (update.source_ref, update.target_ref)
+    needs = [perception_name(r.model) for r in dict.fromkeys(refs) if r.model is not None]
+    files = [r.path.with_name(r.path.name + ".safetensors") for r in refs if r.model is None]
+    return needs, files
+
+
+def encode_stage(
+    cfg: DictConfig, case: str | None, source: str | None = None, target: str | None = None
+) -> Stage:
+    """Both encoders of an update on both splits of its paired dataset, the native decoders
+    scored and the representation figures drawn, once for all its stitchers."""
+    roots = roots_of(cfg)
+    update, config = _update_of(case, source, target)
+    needs, files = _perception_inputs(update)
+    out = encoded_dir(roots["stitch_root"], update.name, cfg.preset.name)
+    return Stage(
+        encode_name(update.name),
+        TRAINERS / "encode.py",
+        {**config, **preset_overrides(cfg, "data", "perception")},
+        out,
+        paths={
+            "data_root": roots["data_root"],
+            "perception_root": roots["perception_root"],
+            "run_dir": out,
+            **_logger(cfg),
+        },
+        needs=[*needs, dataset_name(CASE_DOMAIN)],
+        files=files,
+        gpus=_gpus(cfg),
+    )
+
+
 def stitch_stage(
     cfg: DictConfig,
     case: str | None,
@@ -135,28 +188,23 @@ def stitch_stage(
     """A ``kind`` stitcher fitted on the pairs of ``case``, or of ``source`` -> ``target``
     (registry ids or perception checkpoints: :func:`~torchrl_stitch.updates.resolve_update`),
     on ``n_pairs`` pairs (``None``: the trainer's default) with ``overrides`` of its options;
-    ``name`` and ``output`` replace its stage name and folder (a sweep's points).
-    A policy stitcher also reads the target's native stack of ``seed``."""
+    ``name`` and ``output`` replace its stage name and folder (a sweep's points). It reads the
+    update's encode stage (:func:`encode_stage`); a policy stitcher also the target's native
+    stack of ``seed``."""
     roots = roots_of(cfg)
-    if source is None and target is None:
-        update = case_update(case)
-        config = {"case": case}
-    else:
-        spec = get_case(case) if case is not None else None
-        update = resolve_update(source or spec.source, target or spec.target)
-        config = {"source": source or spec.source, "target": target or spec.target}
-    refs = (update.source_ref, update.target_ref)
+    update, config = _update_of(case, source, target)
     out = output or stitch_dir(roots["stitch_root"], update.name, kind, cfg.preset.name, seed)
     config.update({"stitcher": kind, "seed": seed, **stitcher_options(cfg, kind)})
     if n_pairs is not None:
         config["n_pairs"] = n_pairs
     config.update(overrides or {})
     config.update(preset_overrides(cfg, "data", "perception"))
-    needs = [perception_name(r.model) for r in refs if r.model is not None]
-    files = [r.path.with_name(r.path.name + ".safetensors") for r in refs if r.model is None]
+    needs, files = _perception_inputs(update)
+    needs.append(encode_name(update.name))
     paths = {
         "data_root": roots["data_root"],
         "perception_root": roots["perception_root"],
+        "stitch_root": roots["stitch_root"],
         "run_dir": out,
         **_logger(cfg),
     }
@@ -289,11 +337,18 @@ def with_prerequisites(
     models |= {s.config["model"] for s in stages if s.name.startswith("perception/")}
     models |= {get_case(s.config["case"]).source for s in stages if "case" in s.config}
     models |= {get_case(s.config["case"]).target for s in stages if "case" in s.config}
+    encodes = {}  # the encode stage each stitch stage reads, by name
+    for s in stages:
+        for need in s.needs:
+            if need.startswith("encode/") and need not in encodes:
+                names = ("case", "source", "target")
+                encodes[need] = encode_stage(cfg, *(s.config.get(k) for k in names))
     datasets = {MODELS[m].dataset.name for m in models} | {CASE_DOMAIN}
     base = [dataset_stage(cfg, d) for d in sorted(datasets)]
     if action != "discrete":
         base.append(dataset_stage(cfg, CASE_DOMAIN, action))
     base += [perception_stage(cfg, m) for m in sorted(models)]
+    base += encodes.values()
     have = {s.name for s in stages}
     return [*(s for s in base if s.name not in have), *stages]
 
@@ -313,10 +368,15 @@ def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
         bar.close()
 
 
-def describe_plan(stages: Sequence[Stage]) -> str:
+PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
+"""What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
+
+
+def describe_plan(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) -> str:
     """What running ``stages`` would do (:func:`torchrl_stitch.stages.plan`), as text: each
-    stage and its status, then the counts and the recorded time of the cached ones."""
-    planned = plan(stages)
+    stage and its status, then the counts and the recorded time of the cached and restored
+    ones."""
+    planned = plan(stages, stores)
     lines = [
         f"{status:7s} {stage.name}" + (f"  ({seconds / 60:.1f} min)" if seconds else "")
         for stage, status, seconds in planned
@@ -325,8 +385,8 @@ def describe_plan(stages: Sequence[Stage]) -> str:
     cached_s = sum(seconds or 0.0 for _, _, seconds in planned)
     lines.append(
         f"{len(planned)} stages: "
-        + ", ".join(f"{counts[s]} {s}" for s in ("cached", "resume", "stale", "new") if counts[s])
-        + f"; the cached ones took {cached_s / 60:.1f} min"
+        + ", ".join(f"{counts[s]} {s}" for s in PLAN_STATUSES if counts[s])
+        + f"; the cached and restored ones took {cached_s / 60:.1f} min"
     )
     return "\n".join(lines)
 
@@ -345,9 +405,13 @@ def write_results(path: str | Path, body: dict, start: float, outcomes, cfg: Dic
     )
 
 
-def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[str, Path]:
-    """Build what is missing or stale among ``stages`` (skipping what is current), each by its
-    trainer with its log in ``log_dir``; return every stage's output folder by name."""
+def build(
+    stages: Sequence[Stage], log_dir: str | Path, printer=print, stores: Sequence | None = None
+) -> dict[str, Path]:
+    """Build what is missing or stale among ``stages`` (skipping what is current, restoring
+    what ``stores`` hold: by default the shipped weights and the results ledger of the
+    stages' preset, :func:`torchrl_stitch.ledger.default_stores`), each by its trainer with its
+    log in ``log_dir``; return every stage's output folder by name."""
     started: dict[str, float] = {}
 
     def progress(stage: Stage, status: str) -> None:
@@ -360,5 +424,8 @@ def build(stages: Sequence[Stage], log_dir: str | Path, printer=print) -> dict[s
         elif status == "ran":
             printer(f"built {stage.name} in {time.perf_counter() - started[stage.name]:.0f} s")
 
-    outcomes = run_stages(stages, log_dir, progress)
+    if stores is None:
+        presets = {s.config.get("preset") for s in stages} - {None}
+        stores = [store for p in sorted(presets) for store in default_stores(p)]
+    outcomes = run_stages(stages, log_dir, progress, stores=stores)
     return {o.name: Path(o.output) for o in outcomes}

@@ -2,7 +2,7 @@
 (:mod:`torchrl_stitch.prerequisites`) names its stages with them and the report
 (:mod:`torchrl_stitch.report`) finds each stage's ``metrics.json`` by them.
 
-A name says what the stage is: ``collect/sim``, ``perception/m1``, ``native/m1``,
+A name says what the stage is: ``collect/sim``, ``perception/m1``, ``native/m1``, ``encode/case5``,
 ``stitch/case5/conv``, ``eval/case5/conv``, ``retrain/case5``, ``blind/m1``; a seed other than
 0 appends ``/s<seed>``.
 """
@@ -22,6 +22,11 @@ def dataset_name(dataset: str, action: str = "discrete") -> str:
 def perception_name(model: str) -> str:
     """The stage that trains a registry perception model."""
     return f"perception/{model}"
+
+
+def encode_name(update: str) -> str:
+    """The stage that encodes an update's pairs with both encoders (its stitchers share it)."""
+    return f"encode/{update}"
 
 
 NO_ACTION = "no action"

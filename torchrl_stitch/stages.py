@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -169,6 +170,31 @@ def order(stages: Sequence[Stage]) -> list[Stage]:
     return ordered
 
 
+def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
+    """The stages whose name matches one of ``patterns`` (``fnmatch``: ``native/*``,
+    ``retrain/case1*``) and every stage they need, in ``stages``' order. A pattern that
+    matches no stage is refused, naming the kinds of stage there are."""
+    from fnmatch import fnmatchcase
+
+    by_name = {s.name: s for s in stages}
+    unmatched = [p for p in patterns if not any(fnmatchcase(n, p) for n in by_name)]
+    if unmatched:
+        kinds = sorted({n.split("/")[0] + "/*" for n in by_name})
+        raise ValueError(f"no stage matches {unmatched}; the stages are {kinds}")
+    wanted: set[str] = set()
+
+    def visit(name: str) -> None:
+        if name not in wanted:
+            wanted.add(name)
+            for need in by_name[name].needs:
+                visit(need)
+
+    for name in by_name:
+        if any(fnmatchcase(name, p) for p in patterns):
+            visit(name)
+    return [s for s in stages if s.name in wanted]
+
+
 class StageFailed(RuntimeError):
     """A stage's command exited with an error; the message names the stage and its log."""
 
@@ -178,7 +204,8 @@ class Outcome:
     name: str
     key: str
     status: str
-    """``ran`` (its trainer ran now) or ``cached`` (its record holds the same key)."""
+    """``ran`` (its trainer ran now), ``cached`` (its record holds the same key) or
+    ``restored`` (copied from a store whose entry holds the same key)."""
     seconds: float
     output: str
     log: str | None
@@ -203,20 +230,75 @@ def commits(outcomes: Sequence[Outcome]) -> dict[str | None, list[str]]:
     return by_commit
 
 
-def plan(stages: Sequence[Stage]) -> list[tuple[Stage, str, float | None]]:
-    """What :func:`run_stages` would do with each stage, in its order, without running any:
-    ``(stage, status, seconds)``, the status ``cached`` (its record holds its key; seconds:
-    what it took), ``resume`` (a folder without a record: the trainer resumes from its own
-    checkpoints), ``stale`` (made by another config or inputs: reruns) or ``new``."""
-    planned = []
+def entry_folder(store: str | Path, name: str) -> Path:
+    """Where a store keeps the stage ``name`` (``native/m1/s1`` -> ``native__m1__s1``)."""
+    return Path(store) / name.replace("/", "__")
+
+
+def store_entries(stores: Sequence[str | Path], name: str, key: str) -> list[Path]:
+    """The entries of ``stores`` that hold the stage ``name`` made with ``key``."""
+    found = []
+    for store in stores:
+        folder = entry_folder(store, name)
+        record = folder / RECORD
+        if record.exists() and json.loads(record.read_text())["key"] == key:
+            found.append(folder)
+    return found
+
+
+def is_complete(record: dict) -> bool:
+    """Whether a stage's folder holds every output it made (a folder restored from a store
+    that ships only its record and figures does not)."""
+    return record.get("complete", True)
+
+
+def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
+    """What a run does with each stage, in dependency order: ``(stage, key, record, action,
+    entries)``, the action ``cached`` (its folder's record holds its key), ``partial`` (the
+    same, but the folder lacks outputs: a restored record), ``restore`` (a store's entries
+    hold its key: copied from them), ``resume`` (a folder without a record: handed to its
+    trainer), ``stale`` (made by another config or inputs: moved aside and rerun), ``new``, or
+    ``rebuild``: a stage that holds only its record where a stage that runs reads its outputs
+    (a dataset, a fitted stitcher), run again. Only what a running stage reads is rebuilt."""
+    rows = []
     for stage, key, record in _keyed(stages):
-        if record is not None:
-            cached = record["key"] == key
-            planned.append(
-                (stage, "cached" if cached else "stale", record["seconds"] if cached else None)
-            )
+        entries = []
+        if record is not None and record["key"] == key:
+            action = "cached" if is_complete(record) else "partial"
+        elif entries := store_entries(stores, stage.name, key):
+            action = "restore"
+        elif record is not None:
+            action = "stale"
         else:
-            planned.append((stage, "resume" if Path(stage.output).exists() else "new", None))
+            action = "resume" if Path(stage.output).exists() else "new"
+        rows.append([stage, key, record, action, entries])
+    by_name = {row[0].name: row for row in rows}
+    for stage, _, _, action, _ in reversed(rows):  # a stage before the stages it needs
+        if action in ("resume", "stale", "new", "rebuild"):
+            for need in stage.needs:
+                row = by_name[need]
+                if row[3] == "partial" or (row[3] == "restore" and not _ships_all(row[4])):
+                    row[3] = "rebuild"
+    return [tuple(row) for row in rows]
+
+
+def _ships_all(entries: Sequence[Path]) -> bool:
+    return any(is_complete(json.loads((e / RECORD).read_text())) for e in entries)
+
+
+def plan(
+    stages: Sequence[Stage], stores: Sequence[str | Path] = ()
+) -> list[tuple[Stage, str, float | None]]:
+    """What :func:`run_stages` would do with each stage, in its order, without running any:
+    ``(stage, action, seconds)`` with :func:`decide`'s actions (``partial`` counted as
+    ``cached``) and, for a stage cached or restored, the seconds its record says it took."""
+    planned = []
+    for stage, _, record, action, entries in decide(stages, stores):
+        if action == "restore":
+            seconds = json.loads((entries[0] / RECORD).read_text())["seconds"]
+        else:
+            seconds = record["seconds"] if action in ("cached", "partial") else None
+        planned.append((stage, "cached" if action == "partial" else action, seconds))
     return planned
 
 
@@ -227,6 +309,23 @@ def _move_aside(stage: Stage, record: dict) -> None:
     while stale.exists():
         stale = stale.with_name(stale.name + "+")
     output.rename(stale)
+
+
+def restore(stage: Stage, entries: Sequence[Path]) -> Outcome:
+    """Copy a stage's store entries into its folder (the record last, marked ``complete``
+    where one of them ships every output the stage's readers need)."""
+    output = Path(stage.output)
+    output.mkdir(parents=True, exist_ok=True)
+    for entry in entries:
+        for file in entry.iterdir():
+            if file.is_file() and file.name != RECORD:
+                shutil.copyfile(file, output / file.name)
+    record = json.loads((entries[0] / RECORD).read_text())
+    record |= {"complete": _ships_all(entries), "restored_from": [str(e) for e in entries]}
+    write_json(output / RECORD, record)
+    return Outcome(
+        stage.name, record["key"], "restored", 0.0, str(output), None, record.get("commit")
+    )
 
 
 def run_stage(stage: Stage, key: str, log_dir: str | Path, env: dict | None = None) -> Outcome:
@@ -261,44 +360,61 @@ def _cached(stage: Stage, key: str, record: dict) -> Outcome:
     return Outcome(stage.name, key, "cached", 0.0, str(stage.output), None, record.get("commit"))
 
 
+def _settle(stage, key, record, action, entries, progress) -> Outcome | None:
+    """A stage's outcome without running it (cached, or restored from a store), or ``None``
+    once its folder is ready for its trainer (a stale or partial one moved aside)."""
+    if action in ("cached", "partial"):
+        outcome = _cached(stage, key, record)
+    elif action == "restore":
+        outcome = restore(stage, entries)
+    else:
+        if record is not None:
+            _move_aside(stage, record)
+        return None
+    if progress:
+        progress(stage, outcome.status)
+    return outcome
+
+
 def run_stages(
     stages: Sequence[Stage],
     log_dir: str | Path,
     progress=None,
     executor: str = "serial",
     address: str | None = None,
+    stores: Sequence[str | Path] = (),
 ) -> list[Outcome]:
-    """Run ``stages`` in dependency order, skipping those whose record holds their key; each
-    command's output goes to ``log_dir/<stage>.log``.
+    """Run ``stages`` in dependency order, skipping those whose record holds their key and
+    restoring those a store holds (:func:`decide`); each command's output goes to
+    ``log_dir/<stage>.log``.
 
-    ``executor="serial"`` runs them one after the other; ``"ray"`` runs each as a Ray task
-    (``ray.init(address)``: this machine by default, a cluster's address otherwise) that needs
-    the CPUs and GPUs its stage asks for and starts once the stages it needs are done; every
-    task shares the stages' folders (one file system). ``progress(stage, status)`` is called
-    before (``running``) and after (``ran``, ``cached``) each stage. Raises
-    :class:`StageFailed` on a failing stage (Ray: once the tasks already started end)."""
+    ``stores`` are folders of stage entries (:func:`entry_folder`: the shipped weights, the
+    results ledger), searched in order. ``executor="serial"`` runs the stages one after the
+    other; ``"ray"`` runs each as a Ray task (``ray.init(address)``: this machine by default,
+    a cluster's address otherwise) that needs the CPUs and GPUs its stage asks for and starts
+    once the stages it needs are done; every task shares the stages' folders (one file
+    system). ``progress(stage, status)`` is called before (``running``) and after (``ran``,
+    ``cached``, ``restored``) each stage. Raises :class:`StageFailed` on a failing stage (Ray:
+    once the tasks already started end)."""
     if executor not in ("serial", "ray"):
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
+    decided = decide(stages, stores)
     if executor == "ray":
-        return _run_on_ray(stages, log_dir, progress, address)
+        return _run_on_ray(decided, log_dir, progress, address)
     outcomes = []
-    for stage, key, record in _keyed(stages):
-        if record is not None and record["key"] == key:
-            outcomes.append(_cached(stage, key, record))
+    for stage, key, record, action, entries in decided:
+        outcome = _settle(stage, key, record, action, entries, progress)
+        if outcome is None:
             if progress:
-                progress(stage, "cached")
-            continue
-        if record is not None:
-            _move_aside(stage, record)
-        if progress:
-            progress(stage, "running")
-        outcomes.append(run_stage(stage, key, log_dir))
-        if progress:
-            progress(stage, "ran")
+                progress(stage, "running")
+            outcome = run_stage(stage, key, log_dir)
+            if progress:
+                progress(stage, "ran")
+        outcomes.append(outcome)
     return outcomes
 
 
-def _run_on_ray(stages, log_dir, progress, address) -> list[Outcome]:
+def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
     import ray  # the optional extra: pip install torchrl-stitch[ray]
 
     if not ray.is_initialized():
@@ -313,21 +429,18 @@ def _run_on_ray(stages, log_dir, progress, address) -> list[Outcome]:
         return run_stage(stage, key, log_dir, env)  # ``needed``: started once they are done
 
     outcomes, refs = {}, {}
-    for stage, key, record in _keyed(stages):
-        if record is not None and record["key"] == key:
-            outcomes[stage.name] = _cached(stage, key, record)
-            if progress:
-                progress(stage, "cached")
+    for stage, key, record, action, entries in decided:
+        outcome = _settle(stage, key, record, action, entries, progress)
+        if outcome is not None:
+            outcomes[stage.name] = outcome
             continue
-        if record is not None:
-            _move_aside(stage, record)
         needed = [refs[n] for n in stage.needs if n in refs]
         resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
         refs[stage.name] = task.options(**resources).remote(stage, key, str(log_dir), *needed)
         if progress:
             progress(stage, "running")
     by_ref = {ref: name for name, ref in refs.items()}
-    by_name = {s.name: s for s in stages}
+    by_name = {row[0].name: row[0] for row in decided}
     pending = list(refs.values())
     while pending:
         (done,), pending = ray.wait(pending, num_returns=1)
@@ -338,4 +451,4 @@ def _run_on_ray(stages, log_dir, progress, address) -> list[Outcome]:
             raise StageFailed(str(error.cause)) from None
         if progress:
             progress(by_name[by_ref[done]], "ran")
-    return [outcomes[s.name] for s in order(stages)]
+    return [outcomes[row[0].name] for row in decided]

@@ -129,12 +129,17 @@ def resolve_update(source: str, target: str, dataset: str = CASE_DOMAIN) -> Upda
     return update
 
 
-def update_name(case: str, source: str | None = None, target: str | None = None) -> str:
-    """The name of the update ``source`` -> ``target``, each defaulting to ``case``'s."""
+def update_of(case: str, source: str | None = None, target: str | None = None) -> Update:
+    """The update ``source`` -> ``target``, each defaulting to ``case``'s."""
     spec = CASES.get(case)
     if spec is None:
         raise ValueError(f"unknown case {case!r}; valid cases: {list(CASES)}")
-    return resolve_update(source or spec.source, target or spec.target).name
+    return resolve_update(source or spec.source, target or spec.target)
+
+
+def update_name(case: str, source: str | None = None, target: str | None = None) -> str:
+    """The name of the update ``source`` -> ``target``, each defaulting to ``case``'s."""
+    return update_of(case, source, target).name
 
 
 def case_update(case: str) -> Update:

@@ -32,6 +32,7 @@ from torchrl_stitch.downstream import curve_target_ds, load_downstream, pipeline
 from torchrl_stitch.evaluation import read_gif, write_gif
 from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import native_downstream_dir
+from torchrl_stitch.ledger import default_stores
 from torchrl_stitch.registry import MODELS, get_case
 from torchrl_stitch.report import build_results, driving_table, efficiency_table, render_report
 from torchrl_stitch.reporting import write_json
@@ -40,12 +41,13 @@ from torchrl_stitch.schedule import describe_schedule
 from torchrl_stitch.stage_names import (
     NO_ACTION,
     blind_name,
+    encode_name,
     method_stages,
     native_name,
     record_name,
     stitch_name,
 )
-from torchrl_stitch.stages import Stage, StageFailed, commits, run_stages
+from torchrl_stitch.stages import Stage, StageFailed, commits, run_stages, select
 from torchrl_stitch.stitching import not_applicable, stitcher_class
 from torchrl_stitch.updates import case_update
 
@@ -253,9 +255,9 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
     seed = cfg.seeds[0]  # the figures show the first seed's runs
     for case, entry in results["cases"].items():
         kinds = case_stitchers(cfg, case)[0]
-        fitted = stages[stitch_name(case, kinds[0], seed)].output
-        take(f"{case}: layer-wise CKA", fitted / "cka.png", f"{case}_cka.png")
-        take(f"{case}: t-SNE of both latents", fitted / "tsne.png", f"{case}_tsne.png")
+        encoded = stages[encode_name(case)].output
+        take(f"{case}: layer-wise CKA", encoded / "cka.png", f"{case}_cka.png")
+        take(f"{case}: t-SNE of both latents", encoded / "tsne.png", f"{case}_tsne.png")
         for kind in kinds:
             take(
                 f"{case}: decoded BEV / detections, {kind}",
@@ -318,8 +320,11 @@ def main(cfg: DictConfig) -> None:
     aligned = list(cfg.alignment_cases or driven)
     out = Path(cfg.out_dir)
     stages = make_stages(cfg, driven, aligned)
+    if cfg.only is not None:
+        stages = select(stages, list(cfg.only))
+    stores = default_stores(cfg.preset.name) if cfg.restore else []
     if cfg.plan:
-        print(prerequisites.describe_plan(stages))
+        print(prerequisites.describe_plan(stages, stores))
         if cfg.workers is not None:
             workers = [cfg.workers] if isinstance(cfg.workers, int) else list(cfg.workers)
             print(describe_schedule(stages, workers))
@@ -335,12 +340,16 @@ def main(cfg: DictConfig) -> None:
 
     try:
         outcomes = run_stages(
-            stages, out / "logs", progress, cfg.executor.name, cfg.executor.address
+            stages, out / "logs", progress, cfg.executor.name, cfg.executor.address, stores
         )
     except StageFailed as error:
         bar.close()
         raise SystemExit(str(error)) from None
     bar.close()
+    if cfg.only is not None:
+        ran = sum(o.status == "ran" for o in outcomes)
+        print(f"{ran} of the {len(outcomes)} stages matching only={list(cfg.only)} ran; no report")
+        return
     by_commit = commits(outcomes)
     if len(by_commit) > 1 and not cfg.allow_mixed:
         detail = "; ".join(f"{c or 'unrecorded'}: {', '.join(n[:3])}" for c, n in by_commit.items())
@@ -383,6 +392,7 @@ def main(cfg: DictConfig) -> None:
         "versions": {p: version(p) for p in VERSIONS},
         "stages_ran": sum(o.status == "ran" for o in outcomes),
         "stages_cached": sum(o.status == "cached" for o in outcomes),
+        "stages_restored": sum(o.status == "restored" for o in outcomes),
         "stages": [vars(o) for o in outcomes],
         "commits": {c: len(n) for c, n in by_commit.items()},
         "action": cfg.action,
@@ -401,7 +411,8 @@ def main(cfg: DictConfig) -> None:
     print("\nTable 1: driving\n\n" + driving_table(results))
     print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
     print(
-        f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached; "
+        f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached, "
+        f"{meta['stages_restored']} restored; "
         f"{meta['wall_time_s'] / 60:.1f} min -> {out / 'REPORT.md'}"
     )
 

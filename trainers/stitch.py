@@ -6,9 +6,10 @@
     python trainers/stitch.py case=case5 stitcher=policy                # through the downstream
 
 ``source`` / ``target`` are registry ids or perception checkpoints (default: the case's); the
-pairs come from the paired dataset whose sides show both suites. Builds the dataset, the
-registry perception models and (for a policy stitcher) the target's native stack first, when
-missing or stale, through the stage graph of :mod:`prerequisites`. Writes
+pairs come from the paired dataset whose sides show both suites, encoded once per update by
+``trainers/encode.py``. Builds the dataset, the registry perception models, the encoded pairs
+and (for a policy stitcher) the target's native stack first, when missing or stale, through
+the stage graph of :mod:`prerequisites`. Writes
 ``stitcher.safetensors`` + ``stitcher.json``, ``metrics.json`` and the figures; a folder that
 holds a fit with other settings is moved aside first.
 """
@@ -20,13 +21,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_stitch import prerequisites
 from torchrl_stitch.devices import resolve_device
-from torchrl_stitch.registry import get_case
+from torchrl_stitch.layout import encoded_dir
 from torchrl_stitch.reporting import make_logger, markdown_table
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.run_settings import claim_run_dir, run_settings
 from torchrl_stitch.stitching import stitcher_class
 from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
-from torchrl_stitch.updates import resolve_update
+from torchrl_stitch.updates import update_of
 
 
 def make_options(cfg: DictConfig) -> dict:
@@ -43,8 +44,7 @@ def make_options(cfg: DictConfig) -> dict:
 
 def make_update(cfg: DictConfig):
     """The update to repair: ``source`` -> ``target``, each defaulting to the case's."""
-    case = get_case(cfg.case)
-    return resolve_update(cfg.source or case.source, cfg.target or case.target)
+    return update_of(cfg.case, cfg.source, cfg.target)
 
 
 register_resolvers()
@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> None:
     p = cfg.preset
     policy = stitcher_class(cfg.stitcher).through_policy
     downstream = cfg.downstream
-    stages = [prerequisites.perception_stage(cfg, r.model) for r in _registry_refs(update)]
+    stages = [prerequisites.encode_stage(cfg, cfg.case, cfg.source, cfg.target)]
     if policy and downstream is None:  # the target's native stack, this seed's
         if update.target_ref.model is None:
             raise ValueError(
@@ -92,6 +92,7 @@ def main(cfg: DictConfig) -> None:
         device=device,
         downstream_checkpoint=downstream,
         figures=cfg.figures,
+        pairs=encoded_dir(cfg.stitch_root, update.name, p.name) / "pairs",
     )
     logger = make_logger(
         cfg.logger.backend, cfg.run_dir, f"stitch_{update.name}", cfg.logger.project
@@ -134,11 +135,6 @@ def main(cfg: DictConfig) -> None:
             ],
         )
     )
-
-
-def _registry_refs(update) -> list:
-    refs = (update.source_ref, update.target_ref)
-    return [r for r in dict.fromkeys(refs) if r.model is not None]
 
 
 if __name__ == "__main__":

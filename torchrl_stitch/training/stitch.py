@@ -14,14 +14,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_stitch.analysis import (
-    cka_heatmap,
-    feature_maps,
-    layerwise_cka,
-    linear_cka,
-    tsne_figure,
-    tsne_pair,
-)
+from torchrl_stitch.analysis import linear_cka
 from torchrl_stitch.data import load_dataset, load_manifest
 from torchrl_stitch.devices import HostMemoryPeak, peak_host_memory_gb
 from torchrl_stitch.downstream import (
@@ -38,12 +31,16 @@ from torchrl_stitch.registry import CaseSpec
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stitching import functional as F
 from torchrl_stitch.stitching import make_stitcher, save_stitcher
+from torchrl_stitch.training.encoded import (
+    check_models,
+    encode_splits,
+    load_pairs,
+    native_scores,
+)
 from torchrl_stitch.training.perception import (
-    encode,
     evaluate_latents,
     ground_truth_boxes,
     manifest_hash,
-    side_data,
     task_loss,
 )
 from torchrl_stitch.updates import Update, case_update
@@ -164,12 +161,15 @@ def stitch_case(
     device: str | torch.device = "cpu",
     downstream_checkpoint: str | Path | None = None,
     figures: bool = True,
+    pairs: str | Path | None = None,
 ) -> dict:
     """Fit a ``kind`` stitcher for ``case`` (a registry case or any :class:`Update`) on
     ``n_pairs`` training pairs (``None``: all); write ``stitcher.*``, ``metrics.json`` and,
-    with ``figures``, ``comparison.png``, ``cka.png`` and ``tsne.png`` to ``run_dir``; return
-    the metrics. A stitcher fitted through the policy (``policy``, ``policy_conv``) reads the
-    frozen downstream at ``downstream_checkpoint`` and the pairs' recorded actions."""
+    with ``figures``, ``comparison.png`` to ``run_dir``; return the metrics. ``pairs`` is the
+    update's encode stage (:func:`~torchrl_stitch.training.encoded.encode_update`: both
+    splits encoded, the native decoders scored); without it both are computed here. A
+    stitcher fitted through the policy (``policy``, ``policy_conv``) reads the frozen
+    downstream at ``downstream_checkpoint`` and the pairs' recorded actions."""
     if n_pairs is not None and n_pairs <= 0:
         raise ValueError(f"n_pairs must be positive, got {n_pairs}")
     if isinstance(case, CaseSpec):
@@ -179,23 +179,13 @@ def stitch_case(
     target, tgt_meta = load_perception(target_checkpoint)
     source.to(device)  # encoding on the device; the closed forms fit in float64 on the CPU
     target.to(device)
-    for meta, ref in ((src_meta, case.source_ref), (tgt_meta, case.target_ref)):
-        if ref.model is not None and meta["name"] != ref.model:
-            raise ValueError(
-                f"{case.name} needs {ref.model}, but the checkpoint holds {meta['name']}"
-            )
-    src_keys, tgt_keys = source.config.sensor_keys, target.config.sensor_keys
-    splits, encode_s = {}, {}
-    for split in ("train", "test"):
-        tic = time.perf_counter()
-        src = side_data(dataset_path, case.source_side, split, src_keys)
-        tgt = side_data(dataset_path, case.target_side, split, tgt_keys)
-        splits[split] = {
-            "z_src": encode(source.encoder, src["sensors"], src_keys),
-            "z_tgt": encode(target.encoder, tgt["sensors"], tgt_keys),
-            "labels": tgt["labels"],
-        }
-        encode_s[split] = time.perf_counter() - tic
+    check_models(case, src_meta, tgt_meta)
+    if pairs is None:
+        splits, encode_s = encode_splits(case, source, target, dataset_path)
+        natives = native_scores(source, target, splits["test"])
+    else:  # the update's encode stage, shared by its stitchers
+        splits, pairs_meta = load_pairs(pairs, dataset_path)
+        encode_s, natives = pairs_meta["encode_s"], pairs_meta["decoder_scores"]
     train, test = splits["train"], splits["test"]
     available = train["z_src"].shape[0]
     stitcher = make_stitcher(
@@ -287,14 +277,9 @@ def stitch_case(
     with torch.no_grad():
         stitched = stitcher(test["z_src"])
 
-    def score(decoder, latents, sup):
-        return evaluate_latents(decoder, latents, test["labels"], sup, extent)
-
     table = {
-        "source_native": score(source.decoder, test["z_src"], source.config.supervision),
-        "target_native": score(target.decoder, test["z_tgt"], supervision),
-        "direct": score(target.decoder, test["z_src"], supervision) if same_shape else None,
-        "stitched": score(target.decoder, stitched, supervision),
+        **natives,
+        "stitched": evaluate_latents(target.decoder, stitched, test["labels"], supervision, extent),
     }
     alignment = {
         "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
@@ -366,54 +351,9 @@ def stitch_case(
         downstream=None if downstream_checkpoint is None else str(downstream_checkpoint),
     )
     if figures:
-        metrics["layerwise_cka"] = representation_figures(
-            run_dir, case, source, target, dataset_path, seed
-        )
         comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     write_json(run_dir / "metrics.json", metrics)
     return metrics
-
-
-ENCODER_LAYERS = ("camera_to_bev", "lidar_net", "fuse.0", "fuse.1", "fuse.2", "head")
-"""Encoder stages compared by the layer-wise CKA (those a modality lacks are skipped)."""
-
-
-def representation_figures(
-    run_dir: Path, case: Update, source, target, dataset_path, seed: int, n: int = 256
-) -> dict:
-    """The paper's CKA heat-map (layer by layer, source against target encoder on the same
-    test states) and t-SNE of both latents with shared clusters: ``cka.png``, ``tsne.png``."""
-    feats = {}
-    for role, model, side in (
-        ("source", source, case.source_side),
-        ("target", target, case.target_side),
-    ):
-        keys = model.config.sensor_keys
-        data = side_data(dataset_path, side, "test", keys)[:n]
-        modules = dict(model.encoder.named_modules())
-        layers = [name for name in ENCODER_LAYERS if name in modules]
-        feats[role] = feature_maps(
-            model.encoder.eval(), layers, *[data["sensors", k] for k in keys]
-        )
-    names_a, names_b, matrix = layerwise_cka(feats["source"], feats["target"])
-    cka_heatmap(
-        run_dir / "cka.png",
-        names_a,
-        names_b,
-        matrix,
-        title=f"{case.name}: layer-wise CKA ({case.factor})",
-        label_a=f"source {case.source}",
-        label_b=f"target {case.target}",
-    )
-    z_src, z_tgt = feats["source"]["head"], feats["target"]["head"]
-    tsne_figure(
-        run_dir / "tsne.png",
-        tsne_pair(z_src, z_tgt, seed=seed),
-        title_a=f"source {case.source}",
-        title_b=f"target {case.target}",
-        title=f"{case.name} latents",
-    )
-    return {"source_layers": names_a, "target_layers": names_b, "matrix": matrix.tolist()}
 
 
 def comparison_figure(

@@ -35,6 +35,11 @@ plan: false          # true: list every stage and what a run would do with it (c
                      # stale, new), then stop without running any
 workers: null        # with plan=true: also the critical path and the makespan on this many
                      # workers (or a list, e.g. [1,2,8,32]), from the stages' recorded times
+restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
+                     # the results ledger (docs/results/<preset>/) hold instead of running it
+                     # (false: run every stage here)
+only: null           # stage-name patterns (e.g. [native/*,retrain/*]): run only the stages they
+                     # match and the stages those need, then stop without a report (null: all)
 allow_mixed: false   # true: report stages that ran at different commits of the code together
                      # (REPORT.md lists them); false: refuse, naming the commits
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers

@@ -24,7 +24,8 @@ data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
 stitch_root: runs/stitch  # stitchers: <case or source_to_target>_<stitcher>_<preset>_s<seed>
 sac_root: runs/sac   # downstream runs (a policy stitcher's native stack)
-figures: true        # also write comparison.png, cka.png and tsne.png (layer-wise CKA, t-SNE)
+figures: true        # also write comparison.png (decoded BEV / detections; cka.png and tsne.png:
+                     # the update's encode stage)
 build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)
 run_dir: ${stitch_dir:${stitch_root},${update_name:${case},${source},${target}},${stitcher},${preset.name},${seed}}  # stitcher checkpoint and metrics.json
 logger:

@@ -1,0 +1,152 @@
+"""The results ledger and the shipped weights: exported from a run, restored instead of run,
+rebuilt only where a stage that runs reads what they do not ship (stand-in trainers)."""
+
+import json
+import subprocess
+
+import pytest
+
+from torchrl_stitch.ledger import MANIFEST, default_stores, export, ledger_dir, pretrained_dir
+from torchrl_stitch.stages import RECORD, Stage, plan, run_stages
+
+# a stand-in trainer: writes its arguments, a checkpoint, and with weights=<name> the weights
+# a hub stage ships; counts its runs
+TRAINER = """
+import json, sys
+from pathlib import Path
+args = dict(a.split("=", 1) for a in sys.argv[1:])
+out = Path(args["out"])
+out.mkdir(parents=True, exist_ok=True)
+(out / "metrics.json").write_text(json.dumps(args))
+(out / "figure.png").write_bytes(b"png")
+(out / "step.pt").write_bytes(b"checkpoint")
+if "weights" in args:
+    (out / (args["weights"] + ".safetensors")).write_bytes(b"weights of " + args["name"].encode())
+    (out / (args["weights"] + ".json")).write_text("{}")
+with open(args["counter"], "a") as f:
+    f.write(args["name"] + "\\n")
+"""
+
+
+@pytest.fixture
+def trainer(tmp_path):
+    """The stand-in trainer, committed in a git checkout of its own (a clean commit)."""
+    code = tmp_path / "code"
+    code.mkdir()
+    (code / "trainer.py").write_text(TRAINER)
+    for args in (["init", "-q"], ["add", "."], ["commit", "-qm", "trainer"]):
+        subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=code, check=True
+        )
+    return code / "trainer.py"
+
+
+def make_stages(root, trainer, routes=2):
+    counter = root.parent / f"{root.name}_runs.txt"
+
+    def stage(name, config, needs=()):
+        out = root / name.replace("/", "_")
+        config = {"name": name, "preset": "p", **config}
+        return Stage(
+            name, trainer, config, out, paths={"out": out, "counter": counter}, needs=needs
+        )
+
+    return [
+        stage("collect/sim", {"steps": 10}),
+        stage("native/m1", {"weights": "downstream"}, needs=["collect/sim"]),
+        stage("stitch/case1/linear", {"ridge": 0.0}, needs=["collect/sim"]),
+        stage("eval/case1/linear", {"routes": routes}, needs=["native/m1", "stitch/case1/linear"]),
+        stage("blind/m1", {"routes": 3}, needs=["native/m1"]),
+    ]
+
+
+def runs(root):
+    path = root.parent / f"{root.name}_runs.txt"
+    return path.read_text().split() if path.exists() else []
+
+
+@pytest.fixture
+def exported(tmp_path, trainer):
+    """A run of the stand-in graph, exported into a checkout ``repo``."""
+    run_stages(make_stages(tmp_path / "first", trainer), tmp_path / "logs")
+    repo = tmp_path / "repo"
+    assert set(export(tmp_path / "first", "p", repo).values()) == {"added"}
+    return repo
+
+
+def test_the_ledger_keeps_records_and_figures_and_pretrained_the_hub_weights(exported):
+    ledger, pretrained = ledger_dir("p", exported), pretrained_dir("p", exported)
+    assert sorted(p.name for p in ledger.iterdir()) == [
+        "blind__m1",
+        "collect__sim",
+        "eval__case1__linear",
+        "native__m1",
+        "stitch__case1__linear",
+    ]
+    assert sorted(p.name for p in (ledger / "native__m1").iterdir()) == [
+        "figure.png",
+        "metrics.json",
+        RECORD,
+    ]  # no checkpoint, no weights
+    assert sorted(p.name for p in (pretrained / "native__m1").iterdir()) == [
+        "downstream.json",
+        "downstream.safetensors",
+        RECORD,
+    ]
+    manifest = json.loads((pretrained / MANIFEST).read_text())
+    assert list(manifest) == ["native/m1"]
+    record = json.loads((ledger / "native__m1" / RECORD).read_text())
+    assert manifest["native/m1"]["key"] == record["key"]
+    assert len(manifest["native/m1"]["commit"]) == 40
+    assert manifest["native/m1"]["files"]["downstream.safetensors"]["bytes"] == len(
+        b"weights of native/m1"
+    )
+
+
+def test_a_fresh_root_restores_every_stage_and_runs_none(tmp_path, trainer, exported):
+    fresh = tmp_path / "fresh"
+    stores = default_stores("p", exported)
+    stages = make_stages(fresh, trainer)
+    assert {s.name: status for s, status, _ in plan(stages, stores)} == dict.fromkeys(
+        [s.name for s in stages], "restore"
+    )
+    outcomes = run_stages(stages, tmp_path / "logs", stores=stores)
+    assert {o.status for o in outcomes} == {"restored"}
+    assert runs(fresh) == []
+    assert (fresh / "native_m1" / "downstream.safetensors").read_bytes() == b"weights of native/m1"
+    assert not (fresh / "stitch_case1_linear" / "step.pt").exists()
+    again = run_stages(make_stages(fresh, trainer), tmp_path / "logs", stores=stores)
+    assert {o.status for o in again} == {"cached"}
+
+
+def test_a_changed_stage_rebuilds_only_the_unshipped_outputs_it_reads(tmp_path, trainer, exported):
+    fresh = tmp_path / "fresh"
+    stores = default_stores("p", exported)
+    run_stages(make_stages(fresh, trainer), tmp_path / "logs", stores=stores)
+    changed = make_stages(fresh, trainer, routes=5)
+    assert {s.name: status for s, status, _ in plan(changed, stores)} == {
+        "collect/sim": "rebuild",  # the stitcher's rebuild reads the dataset
+        "native/m1": "cached",  # its weights are shipped
+        "stitch/case1/linear": "rebuild",  # the changed evaluation reads the fitted stitcher
+        "eval/case1/linear": "stale",
+        "blind/m1": "cached",
+    }
+    outcomes = {o.name: o.status for o in run_stages(changed, tmp_path / "logs", stores=stores)}
+    assert runs(fresh) == ["collect/sim", "stitch/case1/linear", "eval/case1/linear"]
+    assert outcomes["native/m1"] == "cached"
+    assert (fresh / "stitch_case1_linear" / "step.pt").exists()
+
+
+def test_the_export_says_what_changed_and_refuses_a_dirty_commit(tmp_path, trainer, exported):
+    assert set(export(tmp_path / "first", "p", exported).values()) == {"same"}
+    (trainer.parent / "trainer.py").write_text(TRAINER + "\n")  # a working tree with changes
+    run_stages(make_stages(tmp_path / "first", trainer, routes=5), tmp_path / "logs")
+    with pytest.raises(ValueError, match=r"working tree with changes: \['eval/case1/linear'\]"):
+        export(tmp_path / "first", "p", exported)
+
+
+def test_shipped_weights_that_differ_from_the_manifest_are_refused(exported):
+    weights = pretrained_dir("p", exported) / "native__m1" / "downstream.safetensors"
+    weights.write_bytes(b"version https://git-lfs.github.com/spec/v1")
+    with pytest.raises(ValueError, match=r"native__m1/downstream.safetensors is not the file"):
+        default_stores("p", exported)
