@@ -62,13 +62,17 @@ def test_a_checkpoint_stage_is_keyed_by_the_file_contents(tmp_path):
     cfg = stitch_config(f"source={path}")
     stage = prerequisites.stitch_stage(cfg, None, "linear", source=str(path), target="m1")
     assert stage.name == "stitch/mine_model_to_m1/linear"
-    assert stage.needs == ["perception/m1", "collect/sim"]  # the user's model is no stage
+    # the user's model is no stage; its pairs are encoded by a stage of the update's
+    assert stage.needs == ["perception/m1", "encode/mine_model_to_m1", "collect/sim"]
     assert stage.output.name == "mine_model_to_m1_linear_quick_s0"
     assert cfg.run_dir.endswith(stage.output.name)  # the trainer writes where the stage says
+    encode = prerequisites.encode_stage(cfg, None, source=str(path), target="m1")
+    assert encode.name == "encode/mine_model_to_m1" and encode.output.name.endswith("_encoded")
     upstream = {n: "k" for n in stage.needs}
-    before = stage_key(stage, upstream)
+    before = stage_key(stage, upstream), stage_key(encode, upstream)
     path.with_name("model.safetensors").write_bytes(b"weights v2")
-    assert stage_key(stage, upstream) != before  # retrained: the stitcher is stale
+    after = stage_key(stage, upstream), stage_key(encode, upstream)
+    assert after[0] != before[0] and after[1] != before[1]  # retrained: both are stale
 
 
 def test_a_stage_without_files_keeps_its_key():

@@ -41,7 +41,7 @@ from torchrl_stitch.stage_names import (
     stitch_name,
 )
 from torchrl_stitch.stages import Stage, plan, preset_overrides, run_stages
-from torchrl_stitch.stitching import stitcher_class
+from torchrl_stitch.stitching import accepted_options, stitcher_class
 from torchrl_stitch.updates import case_update, resolve_update
 
 TRAINERS = Path(__file__).resolve().parents[1] / "trainers"
@@ -119,8 +119,9 @@ def stitcher_options(cfg: DictConfig, kind: str) -> dict:
     """The overrides that define a ``kind`` stitcher: the conv or policy group's options (one
     place each: ``trainers/config/conv/``, ``trainers/config/policy/``) or the closed forms'
     ridge."""
-    if stitcher_class(kind).through_decoder:  # conv, conv_ls, conv_long
-        return {f"conv.{k}": v for k, v in OmegaConf.to_container(cfg.conv).items()}
+    if stitcher_class(kind).through_decoder:  # conv, conv_ls, conv_long, decoder_*
+        options = accepted_options(kind, OmegaConf.to_container(cfg.conv))
+        return {f"conv.{k}": v for k, v in options.items()}
     if stitcher_class(kind).through_policy:  # policy, policy_conv
         return {f"policy.{k}": v for k, v in OmegaConf.to_container(cfg.policy).items()}
     if kind in ("linear", "spatial_linear"):

@@ -99,6 +99,21 @@ def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]
     return paired
 
 
+def _fit_curve(metrics: dict, case: str, kind: str, seed: int, driven: bool) -> list[dict]:
+    """A trained stitcher's fit curve (its stitch stage's), each point with the ``d_A`` its
+    driven evaluation measured through the native stack at that step's snapshot."""
+    curve = [dict(p) for p in metrics[stitch_name(case, kind, seed)]["fit_curve"]]
+    evaluated = metrics.get(method_stages(case, [kind], [], seed)[kind]) if driven else None
+    d_a = {
+        p["step"]: p["total_variation"]
+        for p in ((evaluated or {}).get("d_A") or {}).get("fit_curve", [])
+    }
+    for point in curve:
+        if point["step"] in d_a:
+            point["d_A"] = d_a[point["step"]]
+    return curve
+
+
 def build_results(
     metrics: Mapping[str, Mapping],
     driven: Sequence[str],
@@ -125,7 +140,7 @@ def build_results(
             "target": case.target,
             "alignment": _mean_over_seeds([_alignment(metrics, name, kinds, s) for s in seeds]),
             "fit_curves": {  # trained stitchers: the target metric against optimiser steps
-                k: {str(s): metrics[stitch_name(name, k, s)]["fit_curve"] for s in seeds}
+                k: {str(s): _fit_curve(metrics, name, k, s, name in driven) for s in seeds}
                 for k in kinds
                 if metrics[stitch_name(name, k, seeds[0])].get("fit_curve")
             },

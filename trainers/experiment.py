@@ -27,8 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from torchrl_stitch import prerequisites
-from torchrl_stitch.checkpoints import checkpoint_exists
-from torchrl_stitch.downstream import curve_target_ds, load_downstream, pipeline_discrepancies
+from torchrl_stitch.downstream import curve_target_ds
 from torchrl_stitch.evaluation import read_gif, write_gif
 from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import native_downstream_dir
@@ -49,10 +48,14 @@ from torchrl_stitch.stage_names import (
 )
 from torchrl_stitch.stages import Stage, StageFailed, commits, run_stages, select
 from torchrl_stitch.stitching import not_applicable, stitcher_class
-from torchrl_stitch.updates import case_update
 
 register_resolvers()
 VERSIONS = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "torchrl-stitch")
+
+
+def configured_kinds(cfg: DictConfig) -> list[str]:
+    """Every stitcher kind the run is configured with: the paper's, then those beyond it."""
+    return [*cfg.stitchers, *cfg.extra_stitchers, *cfg.unpaired_stitchers]
 
 
 def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str]]:
@@ -62,8 +65,9 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
     shapes = [MODELS[m].config.latent_shape for m in (spec.source, spec.target)]
     stacks = {get_case(c).target for c in cfg.cases}
     kinds, skipped = [], {}
-    for kind in [*cfg.stitchers, *cfg.extra_stitchers]:
-        reason = not_applicable(kind, *shapes)
+    supervision = MODELS[spec.target].config.supervision
+    for kind in configured_kinds(cfg):
+        reason = not_applicable(kind, *shapes, supervision)
         if reason is None and stitcher_class(kind).through_policy and spec.target not in stacks:
             reason = f"{kind} is fitted through a native stack, and none is driven on {spec.target}"
         if reason is None:
@@ -201,46 +205,6 @@ def check_cfg(cfg: DictConfig) -> None:
         )
 
 
-def add_curve_discrepancy(cfg: DictConfig, results: dict, stages: dict, driven: list) -> None:
-    """``d_A`` of every trained stitcher's map at each point of its fit curve (the snapshot the
-    stitch stage kept) through that seed's native stack, on the paired test states (encoded
-    once per case and seed): whether more optimiser steps help what the policy reads, beside
-    what the decoder reads."""
-    roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
-    for name in driven:
-        update, entry = case_update(name), results["cases"][name]
-        data = update.dataset.path(roots["data_root"], preset, cfg.action)
-        source, target = (
-            ref.checkpoint(roots["perception_root"], preset)
-            for ref in (update.source_ref, update.target_ref)
-        )
-        for seed in {s for by_seed in entry["fit_curves"].values() for s in by_seed}:
-            points = {}  # (kind, index) -> the curve point, with its snapshot
-            for kind, by_seed in entry["fit_curves"].items():
-                fitted = stages[stitch_name(name, kind, int(seed))].output
-                for i, point in enumerate(by_seed.get(seed, [])):
-                    snapshot = fitted / point.get("checkpoint", "missing")
-                    if checkpoint_exists(snapshot):  # (a stage fitted before snapshots: none)
-                        points[kind, i] = (point, snapshot)
-            if not points:
-                continue
-            native = load_downstream(
-                stages[native_name(update.target, int(seed))].output / "downstream"
-            )[0]
-            d_a = pipeline_discrepancies(
-                data,
-                target,
-                update.target_side,
-                source,
-                update.source_side,
-                {key: snapshot for key, (_, snapshot) in points.items()},
-                native,
-                native,
-            )
-            for key, (point, _) in points.items():
-                point["d_A"] = d_a[key]["total_variation"]
-
-
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
     """The run's figures, copied into ``out/figures`` (label -> relative path)."""
     figures_dir = out / "figures"
@@ -365,7 +329,7 @@ def main(cfg: DictConfig) -> None:
         for s in stages
         if (s.output / "metrics.json").exists()
     }
-    kinds = [*cfg.stitchers, *cfg.extra_stitchers]
+    kinds = configured_kinds(cfg)
     applicable = {c: case_stitchers(cfg, c) for c in dict.fromkeys([*driven, *aligned])}
     results = build_results(
         metrics,
@@ -378,7 +342,6 @@ def main(cfg: DictConfig) -> None:
         list(cfg.seeds),
         baseline_seeds(cfg),
     )
-    add_curve_discrepancy(cfg, results, by_name, driven)
     roots = prerequisites.roots_of(cfg)
     meta = {
         "preset": cfg.preset.name,

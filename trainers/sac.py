@@ -51,7 +51,7 @@ from torchrl_stitch.downstream import (
     make_driving_env,
     parameter_hash,
     perception_weights,
-    pipeline_discrepancy,
+    pipeline_discrepancies,
     save_downstream,
     train_downstream,
 )
@@ -251,23 +251,46 @@ def d_a(
     cfg: DictConfig, downstream: Downstream, pipeline: dict, native_downstream: Downstream | None
 ) -> dict | None:
     """The action discrepancy of this pipeline against the native one on paired test states
-    of the downstream's world (:func:`pipeline_discrepancy`); ``None`` without a native
-    stack to compare with."""
+    of the downstream's world (:func:`pipeline_discrepancies`), and for a trained stitcher the
+    same at each point of its fit curve (``fit_curve``: its snapshot at that optimiser step,
+    beside the decoder metric its stitch stage measured); ``None`` without a native stack to
+    compare with."""
     perceives = pipeline_of(cfg)
     if native_downstream is None or perceives.oracle:
         return None
     tested = perceives.encoder(cfg.native, cfg.updated)
     spec = DATASETS[CASE_DOMAIN]  # the downstream's world, every suite on a side
-    return pipeline_discrepancy(
+    stitcher = pipeline.get("stitchers", pipeline["stitcher"])  # one stitcher, or a chain
+    curve = fit_curve_snapshots(stitcher)
+    out = pipeline_discrepancies(
         spec.path(cfg.data_root, cfg.preset.name, cfg.env.action),
         perception_checkpoint(cfg, cfg.native),
         spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
         perception_checkpoint(cfg, tested),
         spec.side(perception_ref(tested).suite, CASE_DOMAIN),
-        pipeline.get("stitchers", pipeline["stitcher"]),  # one stitcher, or a chain
+        {"": stitcher, **{step: snapshot for step, snapshot in curve.items()}},
         native_downstream,
         downstream,
     )
+    if curve:
+        out[""]["fit_curve"] = [{"step": step, **out[step]} for step in curve]
+    return out[""]
+
+
+def fit_curve_snapshots(stitcher) -> dict[int, Path]:
+    """A fitted stitcher's snapshots along its fit (optimiser step -> checkpoint), as its
+    stitch run's ``metrics.json`` lists them; none for a closed form, a chain or no stitcher."""
+    if not isinstance(stitcher, str):
+        return {}
+    metrics = Path(stitcher).parent / "metrics.json"
+    if not metrics.exists():
+        return {}
+    curve = json.loads(metrics.read_text()).get("fit_curve") or []
+    return {
+        p["step"]: Path(stitcher).parent / p["checkpoint"]
+        for p in curve
+        if checkpoint_exists(Path(stitcher).parent / p["checkpoint"])
+    }
 
 
 def native_target_ds(cfg: DictConfig, routes) -> float | None:

@@ -25,7 +25,7 @@ from torchrl_stitch.layout import encoded_dir
 from torchrl_stitch.reporting import make_logger, markdown_table
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.run_settings import claim_run_dir, run_settings
-from torchrl_stitch.stitching import stitcher_class
+from torchrl_stitch.stitching import accepted_options, stitcher_class
 from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
 from torchrl_stitch.updates import update_of
 
@@ -34,8 +34,11 @@ def make_options(cfg: DictConfig) -> dict:
     """The chosen stitcher's constructor options."""
     if cfg.stitcher in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}
-    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls, conv_long
-        return {**OmegaConf.to_container(cfg.conv), "seed": cfg.seed}
+    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls, conv_long, decoder_*
+        return {
+            **accepted_options(cfg.stitcher, OmegaConf.to_container(cfg.conv)),
+            "seed": cfg.seed,
+        }
     if stitcher_class(cfg.stitcher).through_policy:  # policy, policy_conv (null: its default)
         options = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if v is not None}
         return {**options, "seed": cfg.seed}

@@ -1,7 +1,15 @@
 """Stitchers ``T: z_src -> z_tgt``: a functional core under thin estimator modules."""
 
-from .stitchers import (
+from .kinds import (
     STITCHERS,
+    accepted_options,
+    load_stitcher,
+    make_stitcher,
+    not_applicable,
+    save_stitcher,
+    stitcher_class,
+)
+from .stitchers import (
     ChainStitcher,
     ConstantStitcher,
     ConvLongStitcher,
@@ -14,22 +22,30 @@ from .stitchers import (
     ProcrustesStitcher,
     SpatialLinearStitcher,
     Stitcher,
-    load_stitcher,
-    make_stitcher,
-    not_applicable,
-    save_stitcher,
-    stitcher_class,
+)
+from .unpaired import (
+    DecoderLabelStitcher,
+    DecoderPseudoDenseStitcher,
+    DecoderPseudoStitcher,
+    MomentsPseudoStitcher,
+    MomentsStitcher,
 )
 
 __all__ = [
     "STITCHERS",
+    "accepted_options",
     "ChainStitcher",
     "ConstantStitcher",
     "ConvLongStitcher",
     "ConvLSStitcher",
     "ConvStitcher",
+    "DecoderLabelStitcher",
+    "DecoderPseudoDenseStitcher",
+    "DecoderPseudoStitcher",
     "DirectStitcher",
     "LinearStitcher",
+    "MomentsPseudoStitcher",
+    "MomentsStitcher",
     "PolicyConvStitcher",
     "PolicyStitcher",
     "ProcrustesStitcher",

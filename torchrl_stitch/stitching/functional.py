@@ -25,6 +25,54 @@ def check_pairs(z_src: torch.Tensor, z_tgt: torch.Tensor, min_pairs: int = 2) ->
             raise ValueError(f"{name} latents contain NaN or Inf")
 
 
+def check_samples(z: torch.Tensor, name: str, min_samples: int = 2) -> None:
+    """Refuse too few samples and NaN/Inf values of one unpaired set, naming it."""
+    if z.shape[0] < min_samples:
+        raise ValueError(f"too few {name} latents: {z.shape[0]} (at least {min_samples} needed)")
+    if not torch.isfinite(z).all():
+        raise ValueError(f"{name} latents contain NaN or Inf")
+
+
+def _sqrtm(c: torch.Tensor) -> torch.Tensor:
+    """The symmetric square root of a symmetric positive semi-definite matrix."""
+    w, u = torch.linalg.eigh(c)
+    return (u * w.clamp(min=0).sqrt()) @ u.T
+
+
+def fit_moments(
+    z_src: torch.Tensor, z_tgt: torch.Tensor, eps: float = 1e-6
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unpaired: the affine map ``T(z) = A (z - mu_s) + mu_t`` carrying a Gaussian with the
+    source latents' mean ``mu_s`` and covariance ``C_s`` onto one with the target latents'
+    (``mu_t``, ``C_t``) at the least squared displacement, the optimal transport map between
+    them: ``A = C_s^-1/2 (C_s^1/2 C_t C_s^1/2)^1/2 C_s^-1/2``, symmetric positive
+    semi-definite. The two sets need not be the same states, nor as many; ``C_s`` gets
+    ``eps`` times its mean eigenvalue on the diagonal. It matches the first two moments only:
+    it cannot undo a rotation of the latent that keeps them (another seed's axes), which no
+    unpaired map of moments can tell. Returns ``A`` (n, n) and ``b`` (n,) as
+    :func:`fit_affine` does (``T(z) = z A^T + b``)."""
+    if eps < 0:
+        raise ValueError(f"eps must be >= 0, got {eps}")
+    x = z_src.reshape(z_src.shape[0], -1).double()
+    y = z_tgt.reshape(z_tgt.shape[0], -1).double()
+    check_samples(x, "source")
+    check_samples(y, "target")
+    if x.shape[1] != y.shape[1]:
+        raise ValueError(
+            f"moments needs latents of equal size, got {x.shape[1]} and {y.shape[1]} values"
+        )
+    mu_s, mu_t = x.mean(0), y.mean(0)
+    c_s = torch.cov((x - mu_s).T)
+    c_t = torch.cov((y - mu_t).T)
+    c_s = c_s + eps * c_s.diagonal().mean() * torch.eye(c_s.shape[0], dtype=c_s.dtype)
+    root = _sqrtm(c_s)
+    w, u = torch.linalg.eigh(c_s)
+    inv_root = (u * w.clamp(min=torch.finfo(w.dtype).tiny).rsqrt()) @ u.T
+    a = inv_root @ _sqrtm(root @ c_t @ root) @ inv_root
+    a = (a + a.T) / 2  # symmetric up to rounding
+    return a, mu_t - a @ mu_s
+
+
 def fit_affine(
     z_src: torch.Tensor, z_tgt: torch.Tensor, ridge: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:

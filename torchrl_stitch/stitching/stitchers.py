@@ -7,19 +7,14 @@ The closed forms live in :mod:`torchrl_stitch.stitching.functional`.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
-
 from . import functional as F
 
-KIND = "stitcher"
 DENSE_MAX_VALUES = 4096
 """Largest latent (values per sample) a dense map (``linear``, ``procrustes``) is fitted on: the
 paper's linear stitcher does not apply to the 32x16x16 detection maps (a 67M-entry matrix
@@ -38,6 +33,15 @@ class Stitcher(nn.Module):
     through_policy: bool = False
     """Fitted through the frozen downstream (``fit`` takes ``objective``), on recorded
     sequences of pairs."""
+    unpaired: bool = False
+    """Fitted without pairs: ``z_src`` from the new sensors only and, where it reads any,
+    ``z_tgt`` of other states (old data from other routes), so their counts may differ."""
+    reads_target_latents: bool = True
+    """Its fit reads target latents (paired ones, or for an unpaired kind old ones of other
+    states); ``False``: the source latents and labels alone."""
+    pseudo_labels: bool = False
+    """Trained through the target decoder against what the *source* model's own decoder reads
+    from ``z_src`` (no ground truth, no pairs), rather than against labels."""
 
     def __init__(self, source_shape, target_shape):
         super().__init__()
@@ -66,10 +70,16 @@ class Stitcher(nn.Module):
                 f"{self.source_shape} and {self.target_shape}"
             )
 
-    def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> None:
+    def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor | None) -> None:
         self._check_latents(z_src, self.source_shape, "source")
-        self._check_latents(z_tgt, self.target_shape, "target")
-        F.check_pairs(z_src, z_tgt)
+        if z_tgt is not None:
+            self._check_latents(z_tgt, self.target_shape, "target")
+        if not self.unpaired:
+            F.check_pairs(z_src, z_tgt)
+            return
+        for name, z in (("source", z_src), ("target", z_tgt)):
+            if z is not None:
+                F.check_samples(z, name)
 
     def fit(self, z_src: torch.Tensor, z_tgt: torch.Tensor, **kwargs) -> Stitcher:
         raise NotImplementedError
@@ -258,7 +268,6 @@ class ConvStitcher(Stitcher):
         steps: int | None = None,
     ):
         super().__init__(source_shape, target_shape)
-        self._check_one_grid()
         if depth not in (1, 2):
             raise ValueError(f"depth must be 1 or 2, got {depth}")
         steps = self.default_steps if steps is None else steps
@@ -275,19 +284,29 @@ class ConvStitcher(Stitcher):
         self.depth, self.epochs, self.batch_size = int(depth), int(epochs), int(batch_size)
         self.lr, self.align_weight, self.seed = float(lr), float(align_weight), int(seed)
         self.steps = None if steps is None else int(steps)
+        self.net = self._make_net()
+        self.loss_curve: list[float] = []
+
+    def _make_net(self) -> nn.Module:
+        """``depth`` blocks of 1x1 conv + BN (ReLU between them), starting at the identity
+        where the channels match."""
+        self._check_one_grid()
         c_in, c_out = self.source_shape[0], self.target_shape[0]
         layers = []
-        for i in range(depth):
+        for i in range(self.depth):
             conv = nn.Conv2d(c_in if i == 0 else c_out, c_out, 1)
             if conv.in_channels == c_out:  # start at the identity map
                 nn.init.zeros_(conv.bias)
                 with torch.no_grad():
                     conv.weight.copy_(torch.eye(c_out)[:, :, None, None])
             layers += [conv, nn.BatchNorm2d(c_out)]
-            if i < depth - 1:
+            if i < self.depth - 1:
                 layers.append(nn.ReLU())
-        self.net = nn.Sequential(*layers)
-        self.loss_curve: list[float] = []
+        return nn.Sequential(*layers)
+
+    def _warm_start(self, z_src: torch.Tensor, z_tgt: torch.Tensor | None) -> None:
+        """Set the map to its closed-form start before training (``warm_start`` kinds)."""
+        _conv_bn_from_least_squares(self.net[0], self.net[1], z_src, z_tgt)
 
     @property
     def options(self) -> dict:
@@ -322,8 +341,13 @@ class ConvStitcher(Stitcher):
             raise ValueError("give decoder, labels and task_loss together, or none of them")
         if decoder is not None:
             decoder.eval().requires_grad_(False)
+        if self.align_weight and z_tgt is None:
+            raise ValueError(
+                f"{self.kind}: align_weight={self.align_weight} needs the target latents of the "
+                "same states (z_tgt); pass them, or align_weight=0 to train on the decoder alone"
+            )
         if self.warm_start:
-            _conv_bn_from_least_squares(self.net[0], self.net[1], z_src, z_tgt)
+            self._warm_start(z_src, z_tgt)
         # trained where the decoder is (a GPU, say); the fitted map comes back to the pairs'
         device = next(decoder.parameters()).device if decoder is not None else z_src.device
         self.to(device)
@@ -345,7 +369,9 @@ class ConvStitcher(Stitcher):
                 if step == steps:
                     break
                 out = self.net(z_src[idx].to(device))
-                loss = self.align_weight * (out - z_tgt[idx].to(device)).pow(2).mean()
+                loss = out.new_zeros(())
+                if self.align_weight:
+                    loss = self.align_weight * (out - z_tgt[idx].to(device)).pow(2).mean()
                 if decoder is not None:
                     loss = loss + task_loss(decoder, out, labels[idx].to(device))
                 optimizer.zero_grad(set_to_none=True)
@@ -595,89 +621,6 @@ class ChainStitcher(Stitcher):
         return " -> ".join(str(link.source_shape) for link in self.links) + (
             f" -> {self.target_shape}"
         )
-
-
-STITCHERS: dict[str, type[Stitcher]] = {
-    cls.kind: cls
-    for cls in (
-        DirectStitcher,
-        ConstantStitcher,
-        LinearStitcher,
-        ProcrustesStitcher,
-        SpatialLinearStitcher,
-        ConvStitcher,
-        ConvLSStitcher,
-        ConvLongStitcher,
-        PolicyStitcher,
-        PolicyConvStitcher,
-    )
-}
-"""Stitcher classes by kind."""
-
-
-def stitcher_class(kind: str) -> type[Stitcher]:
-    """The stitcher class of ``kind``; an unknown kind is refused, naming the valid ones."""
-    if kind not in STITCHERS:
-        raise ValueError(f"unknown stitcher {kind!r}; valid stitchers: {list(STITCHERS)}")
-    return STITCHERS[kind]
-
-
-def not_applicable(kind: str, source_shape, target_shape) -> str | None:
-    """Why a ``kind`` stitcher does not apply between these latent shapes (``None`` if it
-    does)."""
-    stitcher_class(kind)
-    n, k = _numel(source_shape), _numel(target_shape)
-    if kind in ("linear", "procrustes", "policy") and max(n, k) > DENSE_MAX_VALUES:
-        return (
-            f"{kind} is a dense map: {n} -> {k} latent values exceed the "
-            f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)"
-        )
-    if kind == "procrustes" and n != k:
-        return f"procrustes needs latents of equal size, got {n} and {k} values"
-    return None
-
-
-def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
-    """A stitcher by name: ``direct``, ``constant`` (blind control), ``linear``, ``procrustes``,
-    ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started), ``conv_long``
-    (trained to convergence), ``policy`` and
-    ``policy_conv`` (fitted through the frozen downstream)."""
-    return stitcher_class(kind)(source_shape, target_shape, **options)
-
-
-def save_stitcher(path: str | Path, stitcher: Stitcher, **provenance) -> Path:
-    """safetensors + JSON (kind, options, shapes, ``provenance`` such as the source and target
-    checkpoints)."""
-    if not stitcher.fitted:
-        raise RuntimeError("refusing to save an unfitted stitcher")
-    if isinstance(stitcher, ChainStitcher):
-        raise ValueError("save each link of a chain; load_stitcher([...]) composes them again")
-    meta = {
-        "kind": KIND,
-        "stitcher": stitcher.kind,
-        "options": stitcher.options,
-        "source_shape": list(stitcher.source_shape),
-        "target_shape": list(stitcher.target_shape),
-        **provenance,
-    }
-    json.dumps(meta)  # fail before writing anything if provenance is not JSON
-    return save_checkpoint(path, stitcher.state_dict(), meta)
-
-
-def load_stitcher(path: str | Path | Sequence[str | Path]) -> tuple[Stitcher, dict]:
-    """A fitted stitcher (eval mode) and its checkpoint description; a sequence of checkpoints
-    loads as their :class:`ChainStitcher` (applied in order), described by ``links``."""
-    if not isinstance(path, (str, Path)):
-        loaded = [load_stitcher(p) for p in path]
-        chain = ChainStitcher([stitcher for stitcher, _ in loaded])
-        return chain.eval(), {"stitcher": "chain", "links": [meta for _, meta in loaded]}
-    state, meta = load_checkpoint(path, kind=KIND)
-    stitcher = make_stitcher(
-        meta["stitcher"], meta["source_shape"], meta["target_shape"], **meta["options"]
-    )
-    stitcher.load_state_dict(state)
-    stitcher.fitted = True
-    return stitcher.eval(), meta
 
 
 def _check_options(positive: dict, non_negative: dict) -> None:

@@ -13,6 +13,7 @@ from functools import partial
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_stitch.analysis import linear_cka
 from torchrl_stitch.data import load_dataset, load_manifest
@@ -142,6 +143,54 @@ def episode_pick(
     return torch.cat(rows), starts
 
 
+def unpaired_rows(
+    dataset_path: str | Path, new_frames: int | None, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Train rows for a stitcher fitted without pairs: the train split's episodes, shuffled by
+    ``seed``, split in two halves of disjoint route seeds, the first seen through the new
+    sensors only (``new_frames`` of its rows drawn by ``seed``; ``None``: all), the second
+    through the old ones only. Returns the new-side rows, the old-side rows and the route
+    seeds of each side."""
+    episodes = [e for e in load_manifest(dataset_path)["episodes"] if e["split"] == "train"]
+    if len(episodes) < 2:
+        raise ValueError(
+            f"an unpaired fit needs two train episodes or more (new and old sides on other "
+            f"routes); {dataset_path} holds {len(episodes)}"
+        )
+    offsets = torch.tensor([0, *(e["length"] for e in episodes)]).cumsum(0)
+    generator = torch.Generator().manual_seed(seed)
+    order = torch.randperm(len(episodes), generator=generator).tolist()
+    halves = order[: len(order) // 2], order[len(order) // 2 :]
+    new, old = (torch.cat([torch.arange(offsets[e], offsets[e + 1]) for e in h]) for h in halves)
+    new = new[torch.randperm(len(new), generator=generator)]
+    new = new[:new_frames] if new_frames is not None else new
+    routes = {
+        side: sorted(episodes[e]["route_seed"] for e in half)
+        for side, half in zip(("new", "old"), halves, strict=True)
+    }
+    return new, old, routes
+
+
+def pseudo_labels(source, z_src: torch.Tensor, batch_size: int = 256) -> TensorDict:
+    """The BEV the source model's own decoder reads from ``z_src``: the labels an unpaired
+    stitcher is trained on when no ground truth is kept."""
+    if source.config.supervision != "bev":
+        raise ValueError(
+            f"pseudo-labels are decoded BEV maps; the source model decodes "
+            f"{source.config.supervision}"
+        )
+    device = next(source.decoder.parameters()).device
+    source.decoder.eval()
+    with torch.no_grad():
+        bev = torch.cat(
+            [
+                source.decoder(z_src[i : i + batch_size].to(device)).argmax(1).cpu()
+                for i in range(0, z_src.shape[0], batch_size)
+            ]
+        )
+    return TensorDict({"bev": bev}, batch_size=[z_src.shape[0]])
+
+
 def split_episodes(dataset_path: str | Path, split: str) -> list[int]:
     """The lengths of ``split``'s episodes, in the order their rows are stored."""
     return [e["length"] for e in load_manifest(dataset_path)["episodes"] if e["split"] == split]
@@ -191,12 +240,22 @@ def stitch_case(
     stitcher = make_stitcher(
         kind, source.config.latent_shape, target.config.latent_shape, **options
     )
+    unpaired = None
     if stitcher.through_policy:  # fitted on sequences: whole episodes
         pick, starts = episode_pick(split_episodes(dataset_path, "train"), n_pairs, seed)
+    elif stitcher.unpaired:  # the new side and the old side on disjoint routes
+        pick, old_rows, routes = unpaired_rows(dataset_path, n_pairs, seed)
+        unpaired = {**routes, "new_frames": len(pick), "old_frames": len(old_rows)}
     else:
         pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
         pick = pick[:n_pairs] if n_pairs is not None else pick
-    z_src, z_tgt, labels = train["z_src"][pick], train["z_tgt"][pick], train["labels"][pick]
+    z_src, labels = train["z_src"][pick], train["labels"][pick]
+    if unpaired is None:
+        z_tgt = train["z_tgt"][pick]
+    else:  # old latents of other states, for the kinds that read any
+        z_tgt = train["z_tgt"][old_rows] if stitcher.reads_target_latents else None
+        if stitcher.pseudo_labels:
+            labels = pseudo_labels(source, z_src)
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
     decoder_metric = "miou" if supervision == "bev" else "map50"
@@ -312,6 +371,8 @@ def stitch_case(
         "options": stitcher.options,
         "n_pairs": int(len(pick)),
         "n_pairs_requested": n_pairs,
+        # unpaired stitchers: the routes of each side (disjoint) and the frames of each
+        "unpaired": unpaired,
         "test_pairs": int(test["z_src"].shape[0]),
         "fit_time_s": fit_time,
         "fit_peak_host_memory_gb": fit_memory.peak_gb,

@@ -20,6 +20,8 @@ extra_stitchers: [conv_ls, conv_long, spatial_linear, procrustes, policy, policy
                      # least squares; conv_long: conv trained to convergence, 1024 steps;
                      # procrustes: a scaled rotation; policy*: fitted through the frozen
                      # downstream)
+unpaired_stitchers: ${preset.experiment.unpaired_stitchers}  # beyond the paper, fitted with
+                     # no pairs (new sensors' data only; old latents of other routes for moments*)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control

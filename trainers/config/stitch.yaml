@@ -13,7 +13,9 @@ source: null         # the updated encoder, a registry id (m1 ... m9) or a perce
 target: null         # the model whose decoder and downstream stay frozen, an id or a checkpoint
                      # (null: the case's target)
 stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | conv_ls | conv_long | policy |
-                     # policy_conv (policy*: fitted through the frozen downstream)
+                     # policy_conv | moments | decoder_label | decoder_pseudo | decoder_pseudo_dense |
+                     # moments_pseudo (policy*: fitted through the frozen downstream; the last
+                     # five without pairs: docs/beyond_the_paper.md)
 downstream: null     # the native stack a policy stitcher is fitted through (null: the target's
                      # native run at this preset and seed, trained when missing)
 n_pairs: null        # training pairs to fit on; null: 2048 for closed forms, all for conv (the paper)

@@ -34,3 +34,4 @@ experiment:          # what `python trainers/experiment.py preset=quick` runs (m
   baseline_cases: [case1, case5]
   alignment_cases: null
   seeds: [0]
+  unpaired_stitchers: []

@@ -39,3 +39,4 @@ experiment:          # what `python trainers/experiment.py preset=tiny` runs (th
   baseline_cases: [case1]
   alignment_cases: null
   seeds: [0]
+  unpaired_stitchers: []

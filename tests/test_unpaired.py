@@ -1,0 +1,131 @@
+"""Stitchers fitted without pairs: the moments map, the decoder-only maps on labels or
+pseudo-labels, and the new and old sides on disjoint routes."""
+
+import json
+
+import pytest
+import torch
+from test_stitch_training import TINY, checkpoint
+
+from torchrl_stitch.data import collect_dataset, load_manifest
+from torchrl_stitch.models.perception import load_perception
+from torchrl_stitch.registry import CASES, MODELS
+from torchrl_stitch.stitching import accepted_options, make_stitcher, not_applicable
+from torchrl_stitch.stitching import functional as F
+from torchrl_stitch.training.stitch import pseudo_labels, stitch_case, unpaired_rows
+
+UNPAIRED_KINDS = [
+    "moments",
+    "decoder_label",
+    "decoder_pseudo",
+    "decoder_pseudo_dense",
+    "moments_pseudo",
+]
+
+
+def gaussian(n, dim, generator, mean=0.0):
+    return torch.randn(n, dim, generator=generator, dtype=torch.float64) + mean
+
+
+def test_the_moments_map_carries_one_gaussian_onto_another_from_other_samples():
+    g = torch.Generator().manual_seed(0)
+    dim = 6
+    q = torch.linalg.qr(torch.randn(dim, dim, generator=g, dtype=torch.float64))[0]
+    spd = q @ torch.diag(torch.linspace(0.5, 2.0, dim, dtype=torch.float64)) @ q.T  # an OT map
+    z_src = gaussian(20_000, dim, g, mean=1.0)
+    z_tgt = gaussian(30_000, dim, g, mean=1.0) @ spd.T + 3.0  # other draws, another count
+    a, b = F.fit_moments(z_src, z_tgt)
+    assert torch.allclose(a, a.T) and torch.linalg.eigvalsh(a).min() > 0
+    assert torch.allclose(a, spd, atol=0.05)  # the symmetric map between them is found
+    mapped = z_src @ a.T + b
+    assert torch.allclose(mapped.mean(0), z_tgt.mean(0), atol=0.05)
+    assert torch.allclose(torch.cov(mapped.T), torch.cov(z_tgt.T), atol=0.1)
+
+
+def test_the_moments_map_refuses_what_it_cannot_fit():
+    g = torch.Generator().manual_seed(1)
+    with pytest.raises(ValueError, match="equal size, got 4 and 5"):
+        F.fit_moments(gaussian(10, 4, g), gaussian(10, 5, g))
+    with pytest.raises(ValueError, match="eps must be >= 0"):
+        F.fit_moments(gaussian(10, 4, g), gaussian(10, 4, g), eps=-1.0)
+    bad = gaussian(10, 4, g)
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="target latents contain NaN"):
+        F.fit_moments(gaussian(10, 4, g), bad)
+    with pytest.raises(ValueError, match="too few source latents: 1"):
+        F.fit_moments(gaussian(1, 4, g), gaussian(10, 4, g))
+
+
+def test_an_unpaired_stitcher_takes_sets_of_other_counts_and_a_paired_one_refuses():
+    g = torch.Generator().manual_seed(2)
+    z_src, z_tgt = torch.randn(40, 2, 2, 2, generator=g), torch.randn(70, 2, 2, 2, generator=g)
+    moments = make_stitcher("moments", (2, 2, 2), (2, 2, 2)).fit(z_src, z_tgt)
+    assert moments(z_src).shape == (40, 2, 2, 2)
+    with pytest.raises(ValueError, match="paired latents differ in count: 40 source vs 70"):
+        make_stitcher("linear", (2, 2, 2), (2, 2, 2)).fit(z_src, z_tgt)
+
+
+def test_the_decoder_only_kinds_take_no_alignment_weight_and_need_a_decoder():
+    conv = {"epochs": 1, "batch_size": 4, "lr": 1e-3, "align_weight": 1.0, "depth": 1}
+    assert "align_weight" in accepted_options("conv", conv)
+    for kind in ("decoder_label", "decoder_pseudo", "decoder_pseudo_dense", "moments_pseudo"):
+        options = accepted_options(kind, conv)
+        assert "align_weight" not in options and options["batch_size"] == 4
+        stitcher = make_stitcher(kind, (2, 2, 2), (2, 2, 2), **options)
+        assert "align_weight" not in stitcher.options
+        with pytest.raises(ValueError, match="trained through the frozen target decoder alone"):
+            stitcher.fit(torch.randn(8, 2, 2, 2))
+
+
+def test_what_an_unpaired_kind_does_not_apply_to_is_said():
+    assert "dense map" in not_applicable("moments", (32, 16, 16), (32, 16, 16))
+    assert "dense map" in not_applicable("decoder_pseudo_dense", (32, 16, 16), (32, 16, 16))
+    assert not_applicable("decoder_pseudo", (32, 16, 16), (32, 16, 16)) is None
+    reason = not_applicable("decoder_pseudo", (32, 16, 16), (32, 16, 16), "detection")
+    assert "pseudo-labels" in reason and "detection" in reason
+    assert not_applicable("decoder_label", (32, 4, 4), (32, 4, 4), "detection") is None
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("unpaired")
+
+
+def test_the_new_and_old_sides_share_no_state(root):
+    dataset = collect_dataset(CASES["case1"].dataset, root / "data", "tiny", TINY["steps"])
+    new, old, routes = unpaired_rows(dataset, None, seed=0)
+    assert routes["new"] and routes["old"] and not set(routes["new"]) & set(routes["old"])
+    episodes = [e for e in load_manifest(dataset)["episodes"] if e["split"] == "train"]
+    route_of_row = [e["route_seed"] for e in episodes for _ in range(e["length"])]
+    assert {route_of_row[i] for i in new.tolist()} == set(routes["new"])
+    assert {route_of_row[i] for i in old.tolist()} == set(routes["old"])
+    assert len(new) + len(old) == len(route_of_row)  # every train row, on one side only
+    few, _, again = unpaired_rows(dataset, 10, seed=0)
+    assert len(few) == 10 and set(few.tolist()) <= set(new.tolist()) and again == routes
+    assert any(unpaired_rows(dataset, None, seed=s)[2] != routes for s in range(1, 6))
+
+
+def test_pseudo_labels_are_the_source_models_own_decoded_bev(root):
+    model, _ = load_perception(checkpoint(root, "m2"))
+    z = torch.randn(5, *MODELS["m2"].config.latent_shape)
+    with torch.no_grad():
+        expected = model.decoder.eval()(z).argmax(1)
+    assert torch.equal(pseudo_labels(model, z)["bev"], expected)
+    detection, _ = load_perception(checkpoint(root, "m7"))
+    with pytest.raises(ValueError, match="source model decodes detection"):
+        pseudo_labels(detection, torch.randn(2, *MODELS["m7"].config.latent_shape))
+
+
+@pytest.mark.parametrize("kind", UNPAIRED_KINDS)
+def test_an_unpaired_stitcher_fits_on_the_new_side_and_records_both_sides_routes(root, kind):
+    spec = CASES["case1"]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    dataset = collect_dataset(spec.dataset, root / "data", "tiny", TINY["steps"])
+    options = {"epochs": 1, "batch_size": 6} if kind != "moments" else {}
+    metrics = stitch_case(spec, kind, options, src, tgt, dataset, root / kind, n_pairs=None)
+    sides = metrics["unpaired"]
+    assert not set(sides["new"]) & set(sides["old"])
+    assert metrics["n_pairs"] == sides["new_frames"] > 0 and sides["old_frames"] > 0
+    assert metrics["alignment_table"]["stitched"] is not None
+    written = json.loads((root / kind / "metrics.json").read_text())
+    assert written["unpaired"] == sides and written["stitcher"] == kind
