@@ -5,39 +5,39 @@ import json
 import pytest
 
 from torchrl_stitch.schedule import critical_path, describe_schedule, makespan, stage_seconds
-from torchrl_stitch.stages import RECORD, Stage
+from torchrl_stitch.stages import RECORD, Stage, entry_folder
 
 
 def graph(tmp_path):
-    """data (10 s) -> fit_a (30 s) -> eval_a (5 s); data -> fit_b (20 s) -> eval_b (5 s);
+    """data (10 s) -> fit/a (30 s) -> eval/a (5 s); data -> fit/b (20 s) -> eval/b (5 s);
     other (12 s) on its own."""
 
-    def stage(name, needs=(), script="trainer.py"):
-        return Stage(name, tmp_path / script, {}, tmp_path / name, needs=needs)
+    def stage(name, needs=()):
+        return Stage(name, tmp_path / "trainer.py", {}, tmp_path / name, needs=needs)
 
     return [
-        stage("data", script="collect.py"),
-        stage("fit_a", ["data"]),
-        stage("fit_b", ["data"]),
-        stage("eval_a", ["fit_a"]),
-        stage("eval_b", ["fit_b"]),
+        stage("data"),
+        stage("fit/a", ["data"]),
+        stage("fit/b", ["data"]),
+        stage("eval/a", ["fit/a"]),
+        stage("eval/b", ["fit/b"]),
         stage("other"),
     ]
 
 
-SECONDS = {"data": 10, "fit_a": 30, "fit_b": 20, "eval_a": 5, "eval_b": 5, "other": 12}
+SECONDS = {"data": 10, "fit/a": 30, "fit/b": 20, "eval/a": 5, "eval/b": 5, "other": 12}
 
 
 def test_the_critical_path_is_the_longest_chain(tmp_path):
-    assert critical_path(graph(tmp_path), SECONDS) == (45, ["data", "fit_a", "eval_a"])
+    assert critical_path(graph(tmp_path), SECONDS) == (45, ["data", "fit/a", "eval/a"])
 
 
 @pytest.mark.parametrize(
     "workers, seconds",
     [
         (1, 82),  # every stage one after the other
-        # data 0-10 and other 0-12; fit_a 10-40 (the longer chain first), fit_b 12-32;
-        # eval_b 32-37, eval_a 40-45
+        # data 0-10 and other 0-12; fit/a 10-40 (the longer chain first), fit/b 12-32;
+        # eval/b 32-37, eval/a 40-45
         (2, 45),
         (8, 45),  # no more than the critical path
     ],
@@ -46,16 +46,21 @@ def test_the_makespan_by_hand(tmp_path, workers, seconds):
     assert makespan(graph(tmp_path), SECONDS, workers) == seconds
 
 
-def test_unrecorded_stages_take_their_trainers_median(tmp_path):
+def test_unrecorded_stages_take_their_kinds_median_and_the_ledger_has_times(tmp_path):
     stages = graph(tmp_path)
     assert "no stage of this graph has a recorded time" in describe_schedule(stages, [2])
-    for name, s in (("fit_a", 30.0), ("fit_b", 20.0), ("eval_a", 4.0)):
-        (tmp_path / name).mkdir()
+    for name, s in (("fit/a", 30.0), ("fit/b", 20.0), ("eval/a", 4.0)):
+        (tmp_path / name).mkdir(parents=True)
         (tmp_path / name / RECORD).write_text(json.dumps({"key": "k", "seconds": s}))
     seconds, known = stage_seconds(stages)
-    assert known == 3 and seconds["eval_b"] == 20.0  # trainer.py's median of 30, 20, 4
-    assert seconds["data"] == 0.0  # no collect.py stage recorded
+    assert known == 3 and seconds["eval/b"] == 4.0  # the median of the eval stages recorded
+    assert seconds["data"] == 0.0  # no data stage recorded
     text = describe_schedule(stages, [1, 2])
     assert "3 of 6 stages recorded" in text and "on 2 workers: makespan" in text
     with pytest.raises(ValueError, match="workers must be at least 1"):
         makespan(stages, seconds, 0)
+    ledger = tmp_path / "ledger"  # a store's entry: a record of another machine's run
+    (entry_folder(ledger, "data")).mkdir(parents=True)
+    (entry_folder(ledger, "data") / RECORD).write_text(json.dumps({"key": "x", "seconds": 7.0}))
+    seconds, known = stage_seconds(stages, [ledger])
+    assert known == 4 and seconds["data"] == 7.0 and seconds["fit/a"] == 30.0

@@ -10,11 +10,12 @@ remaining chain (the classic highest-level-first rule).
 from __future__ import annotations
 
 import heapq
+import json
 import statistics
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from torchrl_stitch.stages import Stage, order, read_record
+from torchrl_stitch.stages import RECORD, Stage, entry_folder, order, read_record
 
 
 def _needed_by(stages: Sequence[Stage]) -> dict[str, list[str]]:
@@ -73,32 +74,45 @@ def makespan(stages: Sequence[Stage], seconds: Mapping[str, float], workers: int
     return now
 
 
-def stage_seconds(stages: Sequence[Stage]) -> tuple[dict[str, float], int]:
-    """Each stage's seconds: what its record says it took, else the median of the recorded
-    stages of the same trainer (0 where none of its trainer's is recorded); and how many
-    are recorded."""
+def stage_seconds(
+    stages: Sequence[Stage], stores: Sequence[str | Path] = ()
+) -> tuple[dict[str, float], int]:
+    """Each stage's seconds: what its record says it took (in its folder, else in the first
+    of ``stores`` holding it: the results ledger), else the median of the recorded stages of
+    its kind (``native``, ``eval``, ...: its name's first part; 0 where none is recorded); and
+    how many are recorded."""
     recorded = {}
     for s in stages:
         record = read_record(s)
+        for store in stores:
+            if record is not None:
+                break
+            entry = entry_folder(store, s.name) / RECORD
+            record = json.loads(entry.read_text()) if entry.exists() else None
         if record is not None:
             recorded[s.name] = float(record["seconds"])
-    by_script: dict[str, list[float]] = {}
-    for s in stages:
-        if s.name in recorded:
-            by_script.setdefault(Path(s.script).name, []).append(recorded[s.name])
-    medians = {k: statistics.median(v) for k, v in by_script.items()}
-    seconds = {s.name: recorded.get(s.name, medians.get(Path(s.script).name, 0.0)) for s in stages}
+    by_kind: dict[str, list[float]] = {}
+    for name, seconds in recorded.items():
+        by_kind.setdefault(_kind(name), []).append(seconds)
+    medians = {k: statistics.median(v) for k, v in by_kind.items()}
+    seconds = {s.name: recorded.get(s.name, medians.get(_kind(s.name), 0.0)) for s in stages}
     return seconds, len(recorded)
 
 
-def describe_schedule(stages: Sequence[Stage], workers: Sequence[int]) -> str:
+def _kind(name: str) -> str:
+    return name.split("/")[0]
+
+
+def describe_schedule(
+    stages: Sequence[Stage], workers: Sequence[int], stores: Sequence[str | Path] = ()
+) -> str:
     """The critical path and the makespan on each of ``workers``, from :func:`stage_seconds`."""
-    seconds, known = stage_seconds(stages)
+    seconds, known = stage_seconds(stages, stores)
     if known == 0:
         return "no stage of this graph has a recorded time yet: nothing to schedule from"
     total, path = critical_path(stages, seconds)
     lines = [
-        f"times: {known} of {len(stages)} stages recorded, the others at their trainer's median",
+        f"times: {known} of {len(stages)} stages recorded, the others at their kind's median",
         f"critical path {total / 3600:.2f} h: " + " -> ".join(path),
     ]
     lines += [

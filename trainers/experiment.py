@@ -291,7 +291,7 @@ def main(cfg: DictConfig) -> None:
         print(prerequisites.describe_plan(stages, stores))
         if cfg.workers is not None:
             workers = [cfg.workers] if isinstance(cfg.workers, int) else list(cfg.workers)
-            print(describe_schedule(stages, workers))
+            print(describe_schedule(stages, workers, stores))
         return
     bar = tqdm(total=len(stages), desc="experiment", unit="stage")
 
