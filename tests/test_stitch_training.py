@@ -102,7 +102,7 @@ def test_stitch_case_fills_the_alignment_table(root, case, kind):
     assert transform._apply_transform(z).shape == (2, *MODELS[spec.target].config.latent_shape)
 
 
-@pytest.mark.parametrize("case, kind", [("case1", "conv"), ("case7", "linear")])
+@pytest.mark.parametrize("case, kind", [("case1", "conv"), ("case1", "linear")])
 @pytest.mark.filterwarnings("ignore:underdetermined affine fit")
 def test_a_stitcher_fitted_on_the_encode_stages_pairs_is_the_one_fitted_on_its_own(
     root, case, kind

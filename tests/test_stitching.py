@@ -156,6 +156,13 @@ def test_save_load_round_trip(kind, tmp_path):
     options = {"epochs": 1} if STITCHERS[kind].through_decoder else {}
     if STITCHERS[kind].through_policy:
         options = {"objective": LatentObjective(z_tgt)}
+    if STITCHERS[kind].through_decoder and STITCHERS[kind].unpaired:
+        # trained on the decoder alone: a stand-in decoder and labels of its output's shape
+        options = {
+            "decoder": torch.nn.Conv2d(SHAPE[0], SHAPE[0], 1),
+            "labels": z_tgt,
+            "task_loss": lambda decoder, z, labels: (decoder(z) - labels).pow(2).mean(),
+        }
     stitcher = make_stitcher(kind, SHAPE, SHAPE, **({"epochs": 1} if options else {}))
     stitcher = stitcher.fit(z_src, z_tgt, progress=False, **options)
     save_stitcher(tmp_path / "s", stitcher, source="m2", target="m1")
