@@ -77,6 +77,7 @@ def exported(tmp_path, trainer):
 def test_the_ledger_keeps_records_and_figures_and_pretrained_the_hub_weights(exported):
     ledger, pretrained = ledger_dir("p", exported), pretrained_dir("p", exported)
     assert sorted(p.name for p in ledger.iterdir()) == [
+        "STATUS.md",
         "blind__m1",
         "collect__sim",
         "eval__case1__linear",
@@ -93,6 +94,8 @@ def test_the_ledger_keeps_records_and_figures_and_pretrained_the_hub_weights(exp
         "downstream.safetensors",
         RECORD,
     ]
+    status = (ledger / "STATUS.md").read_text()
+    assert "5 stages" in status and "| `native/m1` |" in status and "| yes |" in status
     manifest = json.loads((pretrained / MANIFEST).read_text())
     assert list(manifest) == ["native/m1"]
     record = json.loads((ledger / "native__m1" / RECORD).read_text())

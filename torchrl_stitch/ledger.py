@@ -33,6 +33,8 @@ from torchrl_stitch.stages import RECORD, entry_folder
 REPO = Path(__file__).resolve().parents[1]
 """The checkout holding the package (its ``pretrained/`` and ``docs/results/``)."""
 MANIFEST = "MANIFEST.json"
+STATUS = "STATUS.md"
+"""The ledger's table of its stages (rendered by every export)."""
 SHIPPED = {
     "perception": ("model.safetensors", "model.json"),
     "native": ("downstream.safetensors", "downstream.json"),
@@ -157,7 +159,35 @@ def export(root: str | Path, preset: str, repo: str | Path = REPO, write: bool =
             }
     if write and manifest:
         write_json(manifest_path, dict(sorted(manifest.items())))
+    if write and stages:
+        (ledger / STATUS).write_text(status_table(ledger, manifest))
     return changes
+
+
+def status_table(ledger: Path, manifest: dict) -> str:
+    """The ledger's stages as a Markdown table: how long each took, at which commit, and
+    whether its weights ship."""
+    rows = []
+    for record_path in sorted(ledger.glob(f"*/{RECORD}")):
+        record = _read(record_path)
+        rows.append(
+            f"| `{record['stage']}` | {record['seconds'] / 60:.1f} | `{record['commit'][:10]}` "
+            f"| {'yes' if record['stage'] in manifest else ''} |"
+        )
+    total = sum(_read(r)["seconds"] for r in ledger.glob(f"*/{RECORD}")) / 3600
+    return "\n".join(
+        [
+            "# Stages in the ledger",
+            "",
+            f"{len(rows)} stages, {total:.1f} h of stage time (written by "
+            "`python -m torchrl_stitch.ledger`).",
+            "",
+            "| stage | minutes | commit | weights in pretrained/ |",
+            "|---|---|---|---|",
+            *rows,
+            "",
+        ]
+    )
 
 
 def verify(store: str | Path) -> None:
