@@ -170,7 +170,7 @@ def tiny_downstream(latent_shape, action="discrete"):
 def test_policy_stitcher_lowers_the_action_divergence_and_leaves_the_downstream(kind):
     from torchrl_stitch.downstream import parameter_hash
     from torchrl_stitch.stitching import make_stitcher
-    from torchrl_stitch.training.stitch import PolicyObjective
+    from torchrl_stitch.training.policy_objective import PolicyObjective
 
     g = torch.Generator().manual_seed(0)
     shape = (4, 2, 2)

@@ -1,5 +1,6 @@
 """Stitchers ``T: z_src -> z_tgt``: a functional core under thin estimator modules."""
 
+from .conv import ConvLongStitcher, ConvLSStitcher, ConvStitcher
 from .kinds import (
     STITCHERS,
     accepted_options,
@@ -9,16 +10,12 @@ from .kinds import (
     save_stitcher,
     stitcher_class,
 )
+from .policy import PolicyConvStitcher, PolicyStitcher
 from .stitchers import (
     ChainStitcher,
     ConstantStitcher,
-    ConvLongStitcher,
-    ConvLSStitcher,
-    ConvStitcher,
     DirectStitcher,
     LinearStitcher,
-    PolicyConvStitcher,
-    PolicyStitcher,
     ProcrustesStitcher,
     SpatialLinearStitcher,
     Stitcher,

@@ -9,17 +9,14 @@ from pathlib import Path
 
 from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
 
+from .conv import ConvLongStitcher, ConvLSStitcher, ConvStitcher
+from .policy import PolicyConvStitcher, PolicyStitcher
 from .stitchers import (
     DENSE_MAX_VALUES,
     ChainStitcher,
     ConstantStitcher,
-    ConvLongStitcher,
-    ConvLSStitcher,
-    ConvStitcher,
     DirectStitcher,
     LinearStitcher,
-    PolicyConvStitcher,
-    PolicyStitcher,
     ProcrustesStitcher,
     SpatialLinearStitcher,
     Stitcher,

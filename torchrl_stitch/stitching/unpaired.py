@@ -23,7 +23,8 @@ import torch
 from torch import nn
 
 from . import functional as F
-from .stitchers import DENSE_MAX_VALUES, ConvStitcher, Stitcher, _numel
+from .conv import ConvStitcher
+from .stitchers import DENSE_MAX_VALUES, Stitcher, _numel
 
 
 class MomentsStitcher(Stitcher):
