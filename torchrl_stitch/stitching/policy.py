@@ -105,7 +105,7 @@ class PolicyStitcher(Stitcher):
         if objective is None:
             raise ValueError(
                 f"{self.kind} is fitted through the frozen downstream: pass objective= "
-                "(torchrl_stitch.training.stitch.PolicyObjective)"
+                "(torchrl_stitch.training.policy_objective.PolicyObjective)"
             )
         contexts = objective.contexts
         if contexts.shape[0] != z_src.shape[0]:
