@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -360,7 +359,7 @@ def _cached(stage: Stage, key: str, record: dict) -> Outcome:
     return Outcome(stage.name, key, "cached", 0.0, str(stage.output), None, record.get("commit"))
 
 
-def _settle(stage, key, record, action, entries, progress) -> Outcome | None:
+def settle(stage, key, record, action, entries, progress) -> Outcome | None:
     """A stage's outcome without running it (cached, or restored from a store), or ``None``
     once its folder is ready for its trainer (a stale or partial one moved aside)."""
     if action in ("cached", "partial"):
@@ -400,10 +399,12 @@ def run_stages(
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
     decided = decide(stages, stores)
     if executor == "ray":
-        return _run_on_ray(decided, log_dir, progress, address)
+        from torchrl_stitch.ray_executor import run_on_ray
+
+        return run_on_ray(decided, log_dir, progress, address)
     outcomes = []
     for stage, key, record, action, entries in decided:
-        outcome = _settle(stage, key, record, action, entries, progress)
+        outcome = settle(stage, key, record, action, entries, progress)
         if outcome is None:
             if progress:
                 progress(stage, "running")
@@ -412,43 +413,3 @@ def run_stages(
                 progress(stage, "ran")
         outcomes.append(outcome)
     return outcomes
-
-
-def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
-    import ray  # the optional extra: pip install torchrl-stitch[ray]
-
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-
-    threads = os.environ.get("OMP_NUM_THREADS")  # Ray sets a task's: a stage keeps the driver's
-
-    @ray.remote
-    def task(stage: Stage, key: str, log_dir: str, *needed: Outcome) -> Outcome:
-        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-        env.update({} if threads is None else {"OMP_NUM_THREADS": threads})
-        return run_stage(stage, key, log_dir, env)  # ``needed``: started once they are done
-
-    outcomes, refs = {}, {}
-    for stage, key, record, action, entries in decided:
-        outcome = _settle(stage, key, record, action, entries, progress)
-        if outcome is not None:
-            outcomes[stage.name] = outcome
-            continue
-        needed = [refs[n] for n in stage.needs if n in refs]
-        resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
-        refs[stage.name] = task.options(**resources).remote(stage, key, str(log_dir), *needed)
-        if progress:
-            progress(stage, "running")
-    by_ref = {ref: name for name, ref in refs.items()}
-    by_name = {row[0].name: row[0] for row in decided}
-    pending = list(refs.values())
-    while pending:
-        (done,), pending = ray.wait(pending, num_returns=1)
-        try:
-            outcomes[by_ref[done]] = ray.get(done)
-        except ray.exceptions.RayTaskError as error:
-            ray.wait(pending, num_returns=len(pending))  # let the running ones end
-            raise StageFailed(str(error.cause)) from None
-        if progress:
-            progress(by_name[by_ref[done]], "ran")
-    return [outcomes[row[0].name] for row in decided]
