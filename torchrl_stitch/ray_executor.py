@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from torchrl_stitch.stages import Outcome, Stage, StageFailed, settle, run_stage
+from torchrl_stitch.stages import Outcome, Stage, StageFailed, run_stage, settle
 
 
 def run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
