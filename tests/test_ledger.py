@@ -44,15 +44,15 @@ def trainer(tmp_path):
 def make_stages(root, trainer, routes=2):
     counter = root.parent / f"{root.name}_runs.txt"
 
-    def stage(name, config, needs=()):
-        out = root / name.replace("/", "_")
-        config = {"name": name, "preset": "p", **config}
+    def stage(name, config, needs=(), folder=None):
+        out = root / (folder or name.replace("/", "_"))
+        config = {"name": name, **({} if folder else {"preset": "p"}), **config}
         return Stage(
             name, trainer, config, out, paths={"out": out, "counter": counter}, needs=needs
         )
 
     return [
-        stage("collect/sim", {"steps": 10}),
+        stage("collect/sim", {"steps": 10}, folder="sim_p"),  # a dataset: its size, no preset
         stage("native/m1", {"weights": "downstream"}, needs=["collect/sim"]),
         stage("stitch/case1/linear", {"ridge": 0.0}, needs=["collect/sim"]),
         stage("eval/case1/linear", {"routes": routes}, needs=["native/m1", "stitch/case1/linear"]),
@@ -118,6 +118,7 @@ def test_a_fresh_root_restores_every_stage_and_runs_none(tmp_path, trainer, expo
     assert runs(fresh) == []
     assert (fresh / "native_m1" / "downstream.safetensors").read_bytes() == b"weights of native/m1"
     assert not (fresh / "stitch_case1_linear" / "step.pt").exists()
+    assert (fresh / "sim_p" / "metrics.json").exists()  # the dataset's record, by its folder
     again = run_stages(make_stages(fresh, trainer), tmp_path / "logs", stores=stores)
     assert {o.status for o in again} == {"cached"}
 

@@ -100,7 +100,7 @@ def finished_stages(root: str | Path, preset: str) -> dict[str, tuple[Path, dict
         folder = record_path.parent
         if ".stale-" in str(folder) or "restored_from" in (record := _read(record_path)):
             continue
-        if f"preset={preset}" not in record["command"]:
+        if not _of_preset(folder, record, preset):
             continue
         if record["stage"] in found:
             raise ValueError(
@@ -109,6 +109,15 @@ def finished_stages(root: str | Path, preset: str) -> dict[str, tuple[Path, dict
             )
         found[record["stage"]] = (folder, record)
     return found
+
+
+def _of_preset(folder: Path, record: dict, preset: str) -> bool:
+    """Whether a stage ran for ``preset``: its command names it, or (a dataset, whose command
+    names only its size) its folder is ``<dataset>_<preset>[_<action>]``."""
+    named = [a.split("=", 1)[1] for a in record["command"] if a.startswith("preset=")]
+    if named:
+        return named == [preset]
+    return folder.name.split("_")[1:2] == [preset]
 
 
 def export(root: str | Path, preset: str, repo: str | Path = REPO, write: bool = True) -> dict:
