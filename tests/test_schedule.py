@@ -5,7 +5,8 @@ import json
 import pytest
 
 from torchrl_stitch.schedule import critical_path, describe_schedule, makespan, stage_seconds
-from torchrl_stitch.stages import RECORD, Stage, entry_folder
+from torchrl_stitch.stages import Stage
+from torchrl_stitch.stores import RECORD, entry_folder
 
 
 def graph(tmp_path):

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stages import RECORD, entry_folder
+from torchrl_stitch.stores import RECORD, entry_folder
 
 REPO = Path(__file__).resolve().parents[1]
 """The checkout holding the package (its ``pretrained/`` and ``docs/results/``)."""

@@ -15,7 +15,8 @@ import statistics
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from torchrl_stitch.stages import RECORD, Stage, entry_folder, order, read_record
+from torchrl_stitch.stages import Stage, order, read_record
+from torchrl_stitch.stores import RECORD, entry_folder
 
 
 def _needed_by(stages: Sequence[Stage]) -> dict[str, list[str]]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -22,9 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_stitch.reporting import write_json
-
-RECORD = "stage.json"
-"""The file in a stage's folder that says which key produced it."""
+from torchrl_stitch.stores import RECORD, is_complete, ships_all, store_entries
 
 
 @dataclass(frozen=True)
@@ -229,28 +228,6 @@ def commits(outcomes: Sequence[Outcome]) -> dict[str | None, list[str]]:
     return by_commit
 
 
-def entry_folder(store: str | Path, name: str) -> Path:
-    """Where a store keeps the stage ``name`` (``native/m1/s1`` -> ``native__m1__s1``)."""
-    return Path(store) / name.replace("/", "__")
-
-
-def store_entries(stores: Sequence[str | Path], name: str, key: str) -> list[Path]:
-    """The entries of ``stores`` that hold the stage ``name`` made with ``key``."""
-    found = []
-    for store in stores:
-        folder = entry_folder(store, name)
-        record = folder / RECORD
-        if record.exists() and json.loads(record.read_text())["key"] == key:
-            found.append(folder)
-    return found
-
-
-def is_complete(record: dict) -> bool:
-    """Whether a stage's folder holds every output it made (a folder restored from a store
-    that ships only its record and figures does not)."""
-    return record.get("complete", True)
-
-
 def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
     """What a run does with each stage, in dependency order: ``(stage, key, record, action,
     entries)``, the action ``cached`` (its folder's record holds its key), ``partial`` (the
@@ -276,13 +253,9 @@ def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
         if action in ("resume", "stale", "new", "rebuild"):
             for need in stage.needs:
                 row = by_name[need]
-                if row[3] == "partial" or (row[3] == "restore" and not _ships_all(row[4])):
+                if row[3] == "partial" or (row[3] == "restore" and not ships_all(row[4])):
                     row[3] = "rebuild"
     return [tuple(row) for row in rows]
-
-
-def _ships_all(entries: Sequence[Path]) -> bool:
-    return any(is_complete(json.loads((e / RECORD).read_text())) for e in entries)
 
 
 def plan(
@@ -320,7 +293,7 @@ def restore(stage: Stage, entries: Sequence[Path]) -> Outcome:
             if file.is_file() and file.name != RECORD:
                 shutil.copyfile(file, output / file.name)
     record = json.loads((entries[0] / RECORD).read_text())
-    record |= {"complete": _ships_all(entries), "restored_from": [str(e) for e in entries]}
+    record |= {"complete": ships_all(entries), "restored_from": [str(e) for e in entries]}
     write_json(output / RECORD, record)
     return Outcome(
         stage.name, record["key"], "restored", 0.0, str(output), None, record.get("commit")
@@ -399,9 +372,7 @@ def run_stages(
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
     decided = decide(stages, stores)
     if executor == "ray":
-        from torchrl_stitch.ray_executor import run_on_ray
-
-        return run_on_ray(decided, log_dir, progress, address)
+        return _run_on_ray(decided, log_dir, progress, address)
     outcomes = []
     for stage, key, record, action, entries in decided:
         outcome = settle(stage, key, record, action, entries, progress)
@@ -413,3 +384,47 @@ def run_stages(
                 progress(stage, "ran")
         outcomes.append(outcome)
     return outcomes
+
+
+def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
+    """Run :func:`decide`'s stages as Ray tasks: each needs its stage's
+    CPUs and GPUs and starts once the tasks of the stages it needs are done; a stage cached or
+    restored is settled here, in the driver. ``ray.init(address)``: this machine by default,
+    a cluster's address otherwise."""
+    import ray  # the optional extra: pip install torchrl-stitch[ray]
+
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+
+    threads = os.environ.get("OMP_NUM_THREADS")  # Ray sets a task's: a stage keeps the driver's
+
+    @ray.remote
+    def task(stage: Stage, key: str, log_dir: str, *needed: Outcome) -> Outcome:
+        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+        env.update({} if threads is None else {"OMP_NUM_THREADS": threads})
+        return run_stage(stage, key, log_dir, env)  # ``needed``: started once they are done
+
+    outcomes, refs = {}, {}
+    for stage, key, record, action, entries in decided:
+        outcome = settle(stage, key, record, action, entries, progress)
+        if outcome is not None:
+            outcomes[stage.name] = outcome
+            continue
+        needed = [refs[n] for n in stage.needs if n in refs]
+        resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
+        refs[stage.name] = task.options(**resources).remote(stage, key, str(log_dir), *needed)
+        if progress:
+            progress(stage, "running")
+    by_ref = {ref: name for name, ref in refs.items()}
+    by_name = {row[0].name: row[0] for row in decided}
+    pending = list(refs.values())
+    while pending:
+        (done,), pending = ray.wait(pending, num_returns=1)
+        try:
+            outcomes[by_ref[done]] = ray.get(done)
+        except ray.exceptions.RayTaskError as error:
+            ray.wait(pending, num_returns=len(pending))  # let the running ones end
+            raise StageFailed(str(error.cause)) from None
+        if progress:
+            progress(by_name[by_ref[done]], "ran")
+    return [outcomes[row[0].name] for row in decided]
