@@ -91,9 +91,12 @@ def set_routes(run_set: RunSet, root: Path = ROOT) -> dict[int, list[dict]]:
 
 
 def records(root: Path = ROOT) -> list[Path]:
-    """Every committed ``metrics.json`` under ``docs/results/`` that keeps its routes."""
+    """Every committed ``metrics.json`` under ``docs/results/`` that keeps its routes, but
+    the results ledger's (a stage's record beside it: scored by today's rules when it ran)."""
     found = []
     for path in sorted((root / RESULTS).rglob("*.json")):
+        if (path.parent / "stage.json").exists():
+            continue
         driving = json.loads(path.read_text()).get("driving") if path.stat().st_size else None
         if isinstance(driving, dict) and driving.get("routes"):
             found.append(path)
