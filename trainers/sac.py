@@ -268,12 +268,12 @@ def d_a(
         spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
         perception_checkpoint(cfg, tested),
         spec.side(perception_ref(tested).suite, CASE_DOMAIN),
-        {"": stitcher, **{step: snapshot for step, snapshot in curve.items()}},
+        {"": stitcher, **{s: p for s, p in curve.items() if str(p) != stitcher}},
         native_downstream,
         downstream,
     )
-    if curve:
-        out[""]["fit_curve"] = [{"step": step, **out[step]} for step in curve]
+    if curve:  # the curve's last point is the fitted stitcher itself: measured once
+        out[""]["fit_curve"] = [{"step": s, **out.get(s, out[""])} for s in curve]
     return out[""]
 
 

@@ -149,25 +149,21 @@ class ConstantStitcher(Stitcher):
         return self.mean.expand(z.shape[0], *self.target_shape).clone()
 
 
-class LinearStitcher(Stitcher):
-    """Affine ``z A^T + b`` on flattened latents, by closed-form least squares (Eq. 9)."""
+class AffineStitcher(Stitcher):
+    """Affine ``z A^T + b`` on flattened latents, solved in closed form by :meth:`_solve`."""
 
-    kind = "linear"
-
-    def __init__(self, source_shape, target_shape, ridge: float = 0.0):
+    def __init__(self, source_shape, target_shape):
         super().__init__(source_shape, target_shape)
-        self.ridge = float(ridge)
         n, k = _numel(self.source_shape), _numel(self.target_shape)
         self.register_buffer("weight", torch.zeros(k, n))
         self.register_buffer("bias", torch.zeros(k))
 
-    @property
-    def options(self) -> dict:
-        return {"ridge": self.ridge}
+    def _solve(self, z_src, z_tgt) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
 
-    def fit(self, z_src, z_tgt, **kwargs) -> LinearStitcher:
+    def fit(self, z_src, z_tgt, **kwargs) -> AffineStitcher:
         self._check_fit_inputs(z_src, z_tgt)
-        a, b = F.fit_affine(z_src, z_tgt, self.ridge)
+        a, b = self._solve(z_src, z_tgt)
         self.weight.copy_(a)
         self.bias.copy_(b)
         self.fitted = True
@@ -175,6 +171,23 @@ class LinearStitcher(Stitcher):
 
     def _map(self, z):
         return F.apply_affine(z.flatten(1), self.weight, self.bias)
+
+
+class LinearStitcher(AffineStitcher):
+    """Affine ``z A^T + b`` on flattened latents, by closed-form least squares (Eq. 9)."""
+
+    kind = "linear"
+
+    def __init__(self, source_shape, target_shape, ridge: float = 0.0):
+        super().__init__(source_shape, target_shape)
+        self.ridge = float(ridge)
+
+    @property
+    def options(self) -> dict:
+        return {"ridge": self.ridge}
+
+    def _solve(self, z_src, z_tgt):
+        return F.fit_affine(z_src, z_tgt, self.ridge)
 
 
 class ProcrustesStitcher(Stitcher):

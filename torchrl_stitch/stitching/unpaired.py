@@ -24,10 +24,10 @@ from torch import nn
 
 from . import functional as F
 from .conv import ConvStitcher
-from .stitchers import DENSE_MAX_VALUES, Stitcher, _numel
+from .stitchers import DENSE_MAX_VALUES, AffineStitcher, _numel
 
 
-class MomentsStitcher(Stitcher):
+class MomentsStitcher(AffineStitcher):
     """Affine ``z A^T + b`` matching the new latents' mean and covariance to the old ones'
     (unpaired sets: other states, any counts)."""
 
@@ -36,30 +36,19 @@ class MomentsStitcher(Stitcher):
 
     def __init__(self, source_shape, target_shape, eps: float = 1e-6):
         super().__init__(source_shape, target_shape)
-        n, k = _numel(self.source_shape), _numel(self.target_shape)
-        if n != k:
+        if _numel(self.source_shape) != _numel(self.target_shape):
             raise ValueError(
                 f"moments needs latents of equal size, got {self.source_shape} and "
                 f"{self.target_shape}"
             )
         self.eps = float(eps)
-        self.register_buffer("weight", torch.zeros(k, n))
-        self.register_buffer("bias", torch.zeros(k))
 
     @property
     def options(self) -> dict:
         return {"eps": self.eps}
 
-    def fit(self, z_src, z_tgt, **kwargs) -> MomentsStitcher:
-        self._check_fit_inputs(z_src, z_tgt)
-        a, b = F.fit_moments(z_src, z_tgt, self.eps)
-        self.weight.copy_(a)
-        self.bias.copy_(b)
-        self.fitted = True
-        return self
-
-    def _map(self, z):
-        return F.apply_affine(z.flatten(1), self.weight, self.bias)
+    def _solve(self, z_src, z_tgt):
+        return F.fit_moments(z_src, z_tgt, self.eps)
 
 
 class _DecoderOnly(ConvStitcher):
