@@ -1,7 +1,6 @@
 """Every trainer takes a device: the argument reaches the models, and a GPU that is not there
 is refused with the way out (the tests run on the CPU)."""
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -9,6 +8,7 @@ import pytest
 import torch
 
 from torchrl_stitch.devices import resolve_device
+from torchrl_stitch.launcher import run_captured
 
 ROOT = Path(__file__).resolve().parents[1]
 NO_GPU = not torch.cuda.is_available()
@@ -35,7 +35,7 @@ def test_every_trainer_takes_device(script, tmp_path):
         "sac.py": ["perception_root", "stitch_root", "sac_root"],
     }[script]
     roots = [f"data_root={tmp_path}/data", *(f"{r}={tmp_path}/{r}" for r in roots)]
-    proc = subprocess.run(
+    proc = run_captured(
         [
             sys.executable,
             str(ROOT / "trainers" / script),
@@ -44,8 +44,6 @@ def test_every_trainer_takes_device(script, tmp_path):
             "logger.backend=none",
             *roots,
         ],
-        capture_output=True,
-        text=True,
         cwd=ROOT,
     )
     assert proc.returncode != 0 and "device=cuda but this torch" in proc.stderr

@@ -2,13 +2,13 @@
 
 import json
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 from torchrl_stitch.evaluation import read_gif
+from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.report import alignment_table, build_results, driving_table
 from torchrl_stitch.stage_names import NO_ACTION, method_stages, native_name, stitch_name
 from torchrl_stitch.stages import code_commit
@@ -16,10 +16,11 @@ from torchrl_stitch.stages import code_commit
 ROOT = Path(__file__).resolve().parents[1]
 # tiny datasets have fewer pairs than a latent has inputs: the closed forms need a ridge
 TINY = ["preset=tiny", "cases=[case1]", "extra_stitchers=[]", "ridge=1.0", "logger.backend=none"]
+SYNCHRONOUS = "collector.backend=direct"  # the same weights collect the same steps, loaded or not
 
 
 def experiment(root, *overrides):
-    out = subprocess.run(
+    out = run_captured(
         [
             sys.executable,
             str(ROOT / "trainers" / "experiment.py"),
@@ -27,8 +28,6 @@ def experiment(root, *overrides):
             f"root={root}",
             *overrides,
         ],
-        capture_output=True,
-        text=True,
         cwd=ROOT,
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
@@ -36,15 +35,20 @@ def experiment(root, *overrides):
     return json.loads((report / "results.json").read_text()), report
 
 
+FIRST_RUN = pytest.mark.xdist_group("first_run")
+"""The tests that read :func:`first_run`: one pytest-xdist worker runs them, so it runs once."""
+
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory, tiny_prerequisites):
     root = tmp_path_factory.mktemp("experiment")
     for folder in ("data", "perception"):  # the session's tiny dataset and models, current
         shutil.copytree(tiny_prerequisites / folder, root / folder)
-    results, report = experiment(root)
+    results, report = experiment(root, SYNCHRONOUS)
     return root, results, report
 
 
+@FIRST_RUN
 def test_runner_fills_the_three_tables_from_real_runs(first_run):
     root, results, report = first_run
     case = results["cases"]["case1"]
@@ -131,6 +135,7 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     assert len(side_by_side) >= len(alone) > 1
 
 
+@FIRST_RUN
 def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
     root, results, _ = first_run
     prebuilt = ("collect/", "perception/")  # copied in, current: the rest ran here
@@ -143,9 +148,7 @@ def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
     assert again["cases"]["case1"]["driving"] == results["cases"]["case1"]["driving"]
 
     command = [sys.executable, str(ROOT / "trainers" / "experiment.py"), *TINY, f"root={root}"]
-    planned = subprocess.run(
-        [*command, "conv.lr=0.002", "plan=true"], capture_output=True, text=True, cwd=ROOT
-    ).stdout.splitlines()
+    planned = run_captured([*command, "conv.lr=0.002", "plan=true"], cwd=ROOT).stdout.splitlines()
     assert {"stale   stitch/case1/conv", "stale   eval/case1/conv"} <= set(planned)
     assert sum(line.startswith("cached ") for line in planned) == len(again["meta"]["stages"]) - 2
     changed, _ = experiment(root, "conv.lr=0.002")
@@ -156,7 +159,7 @@ def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
     assert list(changed["meta"]["commits"]) == [code_commit(ROOT / "trainers")]
     record = root / "sac" / "m1_tiny_train_native_s0" / "stage.json"
     record.write_text(json.dumps({**json.loads(record.read_text()), "commit": "0" * 40}))
-    refused = subprocess.run([*command, "conv.lr=0.002"], capture_output=True, text=True, cwd=ROOT)
+    refused = run_captured([*command, "conv.lr=0.002"], cwd=ROOT)
     assert refused.returncode != 0
     assert "would mix the results of 2 versions of the code" in refused.stderr
     assert f"{'0' * 40}: native/m1" in refused.stderr
@@ -166,15 +169,13 @@ def test_rerun_is_cached_and_a_change_reruns_only_its_stages(first_run):
 
 
 def test_bad_case_is_named(tmp_path):
-    out = subprocess.run(
+    out = run_captured(
         [
             sys.executable,
             str(ROOT / "trainers" / "experiment.py"),
             "cases=[case9]",
             f"root={tmp_path}",
         ],
-        capture_output=True,
-        text=True,
         cwd=ROOT,
     )
     assert out.returncode != 0
@@ -409,21 +410,27 @@ def figures(tree):
     return tree
 
 
-def test_serial_and_ray_executors_give_the_same_results(tmp_path, tiny_prerequisites):
-    """executor=ray on the tiny preset with a synchronous collector: every figure of
-    results.json equals the serial run's (the seconds and memory apart)."""
+def within(tree, keys):
+    """``tree`` cut to the keys of ``keys``, level by level."""
+    if isinstance(keys, dict):
+        return {k: within(tree[k], v) for k, v in keys.items()}
+    return tree
+
+
+@FIRST_RUN
+def test_serial_and_ray_executors_give_the_same_results(first_run, tmp_path, tiny_prerequisites):
+    """executor=ray on the tiny preset with a synchronous collector: every figure of its
+    rows (no shift, no action, linear) equals the serial first run's (the seconds and memory
+    apart)."""
     pytest.importorskip("ray")
     small = ["stitchers=[linear]", "baselines=[]", "blind=false", "record_routes=[]"]
-    small.append("collector.backend=direct")
-    results = {}
-    for executor in ("serial", "ray"):
-        root = tmp_path / executor
-        for folder in ("data", "perception"):
-            shutil.copytree(tiny_prerequisites / folder, root / folder)
-        out, _ = experiment(root, *small, f"executor={executor}")
-        results[executor] = figures({k: v for k, v in out.items() if k not in ("meta", "figures")})
-        assert {s["status"] for s in out["meta"]["stages"] if s["name"].startswith("eval/")} == {
-            "ran"
-        }
-    assert results["ray"] == results["serial"]
-    assert results["serial"]["cases"]["case1"]["driving"]["linear"]["ds"]["n"] == 2
+    for folder in ("data", "perception"):
+        shutil.copytree(tiny_prerequisites / folder, tmp_path / folder)
+    ray, _ = experiment(tmp_path, *small, SYNCHRONOUS, "executor=ray")
+    assert {s["status"] for s in ray["meta"]["stages"] if s["name"].startswith("eval/")} == {"ran"}
+    serial, ray = first_run[1]["cases"]["case1"], ray["cases"]["case1"]
+    rows = ["no shift", NO_ACTION, "linear"]
+    assert list(ray["driving"]) == rows and ray["driving"]["linear"]["ds"]["n"] == 2
+    for method in rows:
+        assert figures(ray["driving"][method]) == figures(serial["driving"][method]), method
+    assert ray["alignment"] == within(serial["alignment"], ray["alignment"])

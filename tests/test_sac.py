@@ -37,6 +37,7 @@ from torchrl_stitch.downstream import (
 from torchrl_stitch.envs import EVAL_ROUTES, VALIDATION_ROUTES, DrivingEnv, action_spec_for
 from torchrl_stitch.envs.driving_env import REWARD_SETTINGS
 from torchrl_stitch.evaluation import RouteMismatch, drive_route
+from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.models import PerceptionModel
 from torchrl_stitch.models.downstream import DownstreamConfig
 from torchrl_stitch.registry import MODELS
@@ -564,6 +565,10 @@ def test_mismatched_latent_shape_names_both(encoder_checkpoints):
         check_latent_shape(ds, make(encoder_checkpoints["m7"]))
 
 
+SYNCHRONOUS = "collector.backend=direct"
+"""For the trainer tests that do not test the collector: no worker process to start."""
+
+
 def run_sac(tmp_path, *overrides):
     roots = [
         f"data_root={tmp_path}/data",
@@ -571,7 +576,7 @@ def run_sac(tmp_path, *overrides):
         f"stitch_root={tmp_path}/stitch",
         f"sac_root={tmp_path}/sac",
     ]
-    return subprocess.run(
+    return run_captured(
         [
             sys.executable,
             str(ROOT / "trainers" / "sac.py"),
@@ -580,10 +585,8 @@ def run_sac(tmp_path, *overrides):
             *roots,
             *overrides,
         ],
-        check=True,
-        capture_output=True,
-        text=True,
         cwd=ROOT,
+        check=True,
     )
 
 
@@ -620,7 +623,7 @@ def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
 def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
     """The issue's two commands: the second is refused, naming the key and both values; the
     perception trainer refuses too, and the stitch trainer, which fits whole, refits aside."""
-    run_sac(tmp_path, "env.transform=native", "mode=train")
+    run_sac(tmp_path, "env.transform=native", "mode=train", SYNCHRONOUS)
     run = next((tmp_path / "sac").glob("m1_tiny_train_native_s0"))
     before = (run / "metrics.json").read_text()
     with pytest.raises(subprocess.CalledProcessError) as err:
@@ -629,7 +632,9 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
         )
     assert "preset.sac.learning.alpha_init: 0.1 in the folder, 0.5 now" in err.value.stderr
     assert (run / "metrics.json").read_text() == before
-    longer = run_sac(tmp_path, "env.transform=native", "preset.sac.run.total_frames=70")
+    longer = run_sac(
+        tmp_path, "env.transform=native", "preset.sac.run.total_frames=70", SYNCHRONOUS
+    )
     assert "70 env steps" in longer.stdout  # a longer budget resumes the same run
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "env.transform=native", "preset.sac.run.total_frames=60")
@@ -637,7 +642,7 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
     roots = [f"data_root={tmp_path}/data", "logger.backend=none", "preset=tiny"]
     trainer = [sys.executable, str(ROOT / "trainers" / "perception.py"), *roots, "model=m1"]
     trainer.append(f"run_dir={tmp_path}/perception/m1_tiny")
-    refused = subprocess.run([*trainer, "preset.perception.lr=0.1"], capture_output=True, text=True)
+    refused = run_captured([*trainer, "preset.perception.lr=0.1"])
     assert refused.returncode != 0
     assert "preset.perception.lr: 0.002 in the folder, 0.1 now" in refused.stderr
     stitch = [
@@ -649,8 +654,8 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
         "figures=false",
         "case=case1",
     ]
-    subprocess.run([*stitch, "ridge=1.0"], check=True, capture_output=True, cwd=ROOT)
-    again = subprocess.run([*stitch, "ridge=2.0"], check=True, capture_output=True, text=True)
+    run_captured([*stitch, "ridge=1.0"], cwd=ROOT, check=True)
+    again = run_captured([*stitch, "ridge=2.0"], check=True)
     assert "ridge: 1.0 in the folder, 2.0 now" in again.stdout
     (aside,) = (tmp_path / "stitch").glob("mine.stale-*")
     assert json.loads((aside / "settings.json").read_text())["ridge"] == 1.0
@@ -659,7 +664,7 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
 
 @pytest.mark.usefixtures("tiny_root")  # copies of the session's tiny dataset and models
 def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
-    run_sac(tmp_path, "mode=train", "env.transform=native")
+    run_sac(tmp_path, "mode=train", "env.transform=native", SYNCHRONOUS)
     train = json.loads(next((tmp_path / "sac").glob("*train_native*/metrics.json")).read_text())
     assert train["interaction_steps"] == 60 and train["parameters_updated_pct"] == 100.0
     assert train["d_A"]["total_variation"] == 0.0
@@ -687,7 +692,9 @@ def test_a_clocked_stack_trains_and_drives_blind_through_the_trainer(tmp_path):
     """``preset.sac.env.clock=true``: the stack reads the time left (19 decisions on merge), its
     d_A contexts are rebuilt with it, and an eval through the same pipeline (the blind
     control) loads it; an env without the clock refuses the clocked stack."""
-    run_sac(tmp_path, "mode=train", "env.transform=native", "preset.sac.env.clock=true")
+    run_sac(
+        tmp_path, "mode=train", "env.transform=native", "preset.sac.env.clock=true", SYNCHRONOUS
+    )
     run = next((tmp_path / "sac").glob("*train_native*"))
     train = json.loads((run / "metrics.json").read_text())
     assert train["d_A"]["total_variation"] == 0.0

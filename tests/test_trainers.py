@@ -7,15 +7,15 @@ from pathlib import Path
 
 import pytest
 
+from torchrl_stitch.launcher import run_captured
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(script, *overrides):
-    return subprocess.run(
+    return run_captured(
         [sys.executable, str(ROOT / "trainers" / script), *overrides],
         check=True,
-        capture_output=True,
-        text=True,
         cwd=ROOT,
     )
 

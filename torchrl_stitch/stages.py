@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_stitch.launcher import run_script
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.stores import RECORD, is_complete, ships_all, store_entries
 
@@ -310,8 +311,7 @@ def run_stage(stage: Stage, key: str, log_dir: str | Path, env: dict | None = No
     start = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"$ {' '.join(stage.command())}\n")
-        f.flush()
-        rc = subprocess.call(stage.command(), stdout=f, stderr=subprocess.STDOUT, env=env)
+    rc = run_script(stage.command(), log, env=env)
     seconds = time.perf_counter() - start
     if rc != 0:
         tail = "".join(log.read_text().splitlines(keepends=True)[-15:])

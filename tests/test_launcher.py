@@ -1,0 +1,64 @@
+"""The warm launcher runs a script as `python script.py` would: its argv, folder, environment,
+output, exit code and exit handlers."""
+
+import json
+import os
+import signal
+import sys
+
+from torchrl_stitch.launcher import forks, run_captured
+
+SCRIPT = """
+import atexit, json, os, sys
+atexit.register(lambda: print("exit handler ran"))
+print(json.dumps({"argv": sys.argv[1:], "cwd": os.getcwd(), "path0": sys.path[0],
+                  "probe": os.environ.get("LAUNCHER_PROBE"), "main": __name__}))
+print("to stderr", file=sys.stderr)
+if "--fail" in sys.argv:
+    raise ValueError("the script failed")
+if "--kill" in sys.argv:
+    os.kill(os.getpid(), {signal})
+sys.exit(int(sys.argv[1]))
+"""
+
+
+def script(tmp_path):
+    path = tmp_path / "probe.py"
+    path.write_text(SCRIPT.replace("{signal}", str(int(signal.SIGKILL))))
+    return [sys.executable, str(path)]
+
+
+def test_a_warm_run_is_the_cold_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("LAUNCHER_PROBE", "seen")  # a changed environment: a fresh server
+    command = [*script(tmp_path), "3", "a b"]
+    assert forks(command) and not forks(command, env={})
+    work = tmp_path / "work"
+    work.mkdir()
+    done = run_captured(command, cwd=work)
+    assert done.returncode == 3
+    first, handler = done.stdout.splitlines()
+    assert handler == "exit handler ran"
+    assert json.loads(first) == {
+        "argv": ["3", "a b"],
+        "cwd": str(work),
+        "path0": str(tmp_path),
+        "probe": "seen",
+        "main": "__main__",
+    }
+    assert done.stderr == "to stderr\n"
+
+
+def test_a_failure_and_a_signal_are_exit_codes(tmp_path):
+    failed = run_captured([*script(tmp_path), "0", "--fail"])
+    assert failed.returncode == 1 and "ValueError: the script failed" in failed.stderr
+    killed = run_captured([*script(tmp_path), "0", "--kill"])
+    assert killed.returncode == -signal.SIGKILL
+    assert run_captured([*script(tmp_path), "0"]).returncode == 0
+
+
+def test_a_command_that_is_not_a_script_of_this_python_runs_cold(tmp_path):
+    command = ["sh", "-c", "echo cold; exit 4"]
+    assert not forks(command)
+    done = run_captured(command)
+    assert (done.returncode, done.stdout) == (4, "cold\n")
+    assert os.environ.get("LAUNCHER_PROBE") is None
