@@ -29,10 +29,10 @@ lint: setup
 test: lint
 	$(BIN)/pytest
 
-# Main job on a small embedded default: the experiment on cases 1 and 5 at the quick preset
-# (every stage trained here; prints Tables 1 and 2, writes runs/experiment/quick_discrete/).
+# Main job on a small embedded default: cases 1 and 5 from the shipped full-preset models
+# (trainers/config/demo.yaml; prints Tables 1 and 2, writes runs/experiment/demo/).
 demo: setup
-	$(BIN)/python trainers/experiment.py preset=quick
+	$(BIN)/python trainers/experiment.py --config-name demo
 
 bench: setup
 	$(BIN)/python benchmarks/env_speed.py

@@ -1,7 +1,10 @@
 """The experiment runner end to end on the tiny preset, and its cache."""
 
+import contextlib
 import json
+import os
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -417,20 +420,40 @@ def within(tree, keys):
     return tree
 
 
+@contextlib.contextmanager
+def cores_loaded():
+    """A busy process on every core for as long as the block runs: a loaded machine."""
+    spin = [sys.executable, "-c", "while True: pass"]
+    hogs = [subprocess.Popen(spin) for _ in range(os.cpu_count() or 1)]
+    try:
+        yield
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+
+
 @FIRST_RUN
-def test_serial_and_ray_executors_give_the_same_results(first_run, tmp_path, tiny_prerequisites):
-    """executor=ray on the tiny preset with a synchronous collector: every figure of its
-    rows (no shift, no action, linear) equals the serial first run's (the seconds and memory
-    apart)."""
+def test_a_run_on_ray_on_a_loaded_machine_gives_the_quiet_serial_runs_figures(
+    first_run, tmp_path, tiny_prerequisites
+):
+    """The demo's pipelines (no shift, no action, the stitchers, the blind control; no
+    retraining) with a synchronous collector, as Ray tasks while other processes load every
+    core: every figure of their rows equals the quiet serial first run's (the seconds and
+    memory apart), so a table does not depend on the executor or on the machine's load."""
     pytest.importorskip("ray")
-    small = ["stitchers=[linear]", "baselines=[]", "blind=false", "record_routes=[]"]
+    demo = ["baselines=[]", "record_routes=[]", SYNCHRONOUS, "executor=ray"]
     for folder in ("data", "perception"):
         shutil.copytree(tiny_prerequisites / folder, tmp_path / folder)
-    ray, _ = experiment(tmp_path, *small, SYNCHRONOUS, "executor=ray")
-    assert {s["status"] for s in ray["meta"]["stages"] if s["name"].startswith("eval/")} == {"ran"}
-    serial, ray = first_run[1]["cases"]["case1"], ray["cases"]["case1"]
-    rows = ["no shift", NO_ACTION, "linear"]
-    assert list(ray["driving"]) == rows and ray["driving"]["linear"]["ds"]["n"] == 2
-    for method in rows:
-        assert figures(ray["driving"][method]) == figures(serial["driving"][method]), method
-    assert ray["alignment"] == within(serial["alignment"], ray["alignment"])
+    with cores_loaded():
+        loaded, _ = experiment(tmp_path, *demo)
+    assert {s["status"] for s in loaded["meta"]["stages"] if s["name"].startswith("eval/")} == {
+        "ran"
+    }
+    quiet = first_run[1]
+    case = loaded["cases"]["case1"]
+    assert list(case["driving"]) == ["no shift", NO_ACTION, "linear", "conv"]
+    for method, row in case["driving"].items():
+        assert figures(row) == figures(quiet["cases"]["case1"]["driving"][method]), method
+    assert case["alignment"] == within(quiet["cases"]["case1"]["alignment"], case["alignment"])
+    assert figures(loaded["blind"]) == figures(quiet["blind"])

@@ -74,3 +74,40 @@ def test_a_tightened_route_makes_the_datasets_and_the_stacks_stale(monkeypatch):
     # hashed, never passed: the command is the one the stage had without them
     bare = dataclasses.replace(stages[0], definitions={})
     assert stages[0].definitions and bare.command() == stages[0].command()
+
+
+def keys(stages):
+    """Each stage's key, its needs' keys in: the graph's own keying."""
+    out = {}
+    for stage in order(stages):
+        out[stage.name] = stage_key(stage, {n: out[n] for n in stage.needs})
+    return out
+
+
+def test_a_paired_dataset_of_its_own_leaves_the_perception_and_the_stacks_alone():
+    """pairs_steps=N: the stitchers, the frozen evaluations (d_A, the blind control) read a
+    dataset of N rows, its own stage and folder; the perception models, the native stack and
+    every training keep their keys."""
+    stages = {}
+    for pairs in ("null", "500", "6000"):  # 6000: the preset's own size, its own dataset
+        cfg = sac_config(
+            "preset=full", "mode=eval", "env.transform=stitched", f"pairs_steps={pairs}"
+        )
+        graph = script.prerequisite_stages(cfg)
+        graph.append(
+            prerequisites.downstream_stage(cfg, "retrain/case5", "retrain", "direct", "m1", "m6")
+        )
+        graph.append(prerequisites.downstream_stage(cfg, "blind/m1", "eval", "blind", "m1"))
+        stages[pairs] = graph
+    plain, own, same = (keys(stages[p]) for p in ("null", "500", "6000"))
+    assert same == plain
+    assert set(own) == set(plain) | {"collect/sim_500steps"}
+    for name in ("collect/sim", "perception/m1", "perception/m6", "native/m1", "retrain/case5"):
+        assert own[name] == plain[name], name
+    by_name = {s.name: s for s in stages["500"]}
+    for name in ("encode/case5", "stitch/case5/linear", "blind/m1"):
+        assert own[name] != plain[name], name
+        assert "collect/sim_500steps" in by_name[name].needs, name
+        assert by_name[name].config["pairs_steps"] == 500, name
+    assert by_name["collect/sim_500steps"].config["steps"] == 500
+    assert by_name["collect/sim_500steps"].output.name == "sim_full_500steps"

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from torchrl_stitch.metrics.rescore import rescored
+from torchrl_stitch.report import driving_table
 from torchrl_stitch.reporting import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,7 +99,16 @@ def native_full(root: Path) -> str:
     return markdown_table(headers, rows)
 
 
-TABLES: dict[str, Callable[[Path], str]] = {"native_full": native_full}
+DEMO = "docs/results/demo/results.json"
+"""``make demo``'s results as it wrote them (``runs/experiment/demo/results.json``, copied)."""
+
+
+def demo(root: Path) -> str:
+    """Table 1 of the committed demo run, as ``make demo`` prints it."""
+    return driving_table(_read(root, DEMO))
+
+
+TABLES: dict[str, Callable[[Path], str]] = {"native_full": native_full, "demo": demo}
 """Every rendered table, by the name its markers give."""
 
 _BLOCK = re.compile(r"(<!-- table: (\w+) -->\n)(.*?)(<!-- /table: \2 -->)", re.S)

@@ -10,10 +10,14 @@ from pathlib import Path
 from torchrl_stitch.pipelines import get_pipeline
 
 
-def dataset_dir(root: str | Path, dataset: str, preset: str, action: str = "discrete") -> Path:
-    """A registry dataset collected at ``preset``'s size, the expert driving through the
-    ``action`` interface (``_continuous`` appended for continuous control)."""
-    return Path(root) / (f"{dataset}_{preset}" + ("" if action == "discrete" else f"_{action}"))
+def dataset_dir(
+    root: str | Path, dataset: str, preset: str, action: str = "discrete", steps: int | None = None
+) -> Path:
+    """A registry dataset collected at ``preset``'s size, or of ``steps`` rows (``_<steps>steps``
+    appended), the expert driving through the ``action`` interface (``_continuous`` appended
+    for continuous control)."""
+    name = f"{dataset}_{preset}" + ("" if steps is None else f"_{steps}steps")
+    return Path(root) / (name + ("" if action == "discrete" else f"_{action}"))
 
 
 def perception_dir(root: str | Path, model: str, preset: str) -> Path:

@@ -85,15 +85,38 @@ def _logger(cfg: DictConfig) -> dict:
     return out
 
 
-def dataset_stage(cfg: DictConfig, dataset: str, action: str = "discrete") -> Stage:
-    """A registry dataset at the preset's size, the expert acting in ``action``'s space
-    (perception trains on the discrete one; a continuous stack's ``d_A`` reads its own)."""
-    out = dataset_dir(roots_of(cfg)["data_root"], dataset, cfg.preset.name, action)
+def pairs_steps(cfg: DictConfig) -> int | None:
+    """The rows of the paired dataset of the downstream's world that this run reads past the
+    perception models (a stitcher's pairs, the blind control's mean latent, a frozen
+    evaluation's ``d_A`` states): ``cfg.pairs_steps``, ``None`` where that is the preset's own
+    dataset (unset, or the preset's size) and for a training (it reads the preset's)."""
+    steps = cfg.get("pairs_steps")
+    if steps is None or steps == cfg.preset.data.steps or cfg.get("mode", "eval") != "eval":
+        return None
+    if steps < 2:
+        raise ValueError(f"pairs_steps={steps}: a paired dataset needs 2 rows or more (or null)")
+    return int(steps)
+
+
+def _pairs(cfg: DictConfig) -> tuple[str, dict]:
+    """The paired dataset's stage name and the override that names it to a trainer."""
+    steps = pairs_steps(cfg)
+    return dataset_name(CASE_DOMAIN, steps=steps), {} if steps is None else {"pairs_steps": steps}
+
+
+def dataset_stage(
+    cfg: DictConfig, dataset: str, action: str = "discrete", steps: int | None = None
+) -> Stage:
+    """A registry dataset at the preset's size (or of ``steps`` rows), the expert acting in
+    ``action``'s space (perception trains on the discrete one; a continuous stack's ``d_A``
+    reads its own)."""
+    out = dataset_dir(roots_of(cfg)["data_root"], dataset, cfg.preset.name, action, steps)
     logger = {k: v for k, v in _logger(cfg).items() if k != "device"}  # collection: the CPU
+    rows = cfg.preset.data.steps if steps is None else steps
     return Stage(
-        dataset_name(dataset, action),
+        dataset_name(dataset, action, steps),
         TRAINERS / "collect.py",
-        {"dataset": dataset, "steps": cfg.preset.data.steps, "env.seed": 0, "env.action": action},
+        {"dataset": dataset, "steps": rows, "env.seed": 0, "env.action": action},
         out,
         paths={"out_dir": out, **logger},
         definitions={"routes": routes_digest()},
@@ -157,10 +180,11 @@ def encode_stage(
     update, config = _update_of(case, source, target)
     needs, files = _perception_inputs(update)
     out = encoded_dir(roots["stitch_root"], update.name, cfg.preset.name)
+    pairs, named = _pairs(cfg)
     return Stage(
         encode_name(update.name),
         TRAINERS / "encode.py",
-        {**config, **preset_overrides(cfg, "data", "perception")},
+        {**config, **named, **preset_overrides(cfg, "data", "perception")},
         out,
         paths={
             "data_root": roots["data_root"],
@@ -168,7 +192,7 @@ def encode_stage(
             "run_dir": out,
             **_logger(cfg),
         },
-        needs=[*needs, dataset_name(CASE_DOMAIN)],
+        needs=[*needs, pairs],
         files=files,
         gpus=_gpus(cfg),
     )
@@ -199,7 +223,8 @@ def stitch_stage(
     if n_pairs is not None:
         config["n_pairs"] = n_pairs
     config.update(overrides or {})
-    config.update(preset_overrides(cfg, "data", "perception"))
+    pairs, named = _pairs(cfg)
+    config.update({**named, **preset_overrides(cfg, "data", "perception")})
     needs, files = _perception_inputs(update)
     needs.append(encode_name(update.name))
     paths = {
@@ -223,7 +248,7 @@ def stitch_stage(
         config,
         out,
         paths=paths,
-        needs=[*dict.fromkeys(needs), dataset_name(CASE_DOMAIN)],
+        needs=[*dict.fromkeys(needs), pairs],
         files=files,
         gpus=_gpus(cfg),
     )
@@ -263,9 +288,10 @@ def downstream_stage(
         seed,
         scenario,
     )
+    steps = pairs_steps(cfg) if mode == "eval" else None  # a training reads the preset's
     datasets = [
-        dataset_name(CASE_DOMAIN),
-        *([] if action == "discrete" else [dataset_name(CASE_DOMAIN, action)]),
+        dataset_name(CASE_DOMAIN, steps=steps),
+        *([] if action == "discrete" else [dataset_name(CASE_DOMAIN, action, steps)]),
     ]
     models = (
         []
@@ -284,6 +310,8 @@ def downstream_stage(
         "env.action": action,
         **preset_overrides(cfg, "data", "perception", "sac"),
     }
+    if steps is not None:
+        config["pairs_steps"] = steps
     if updated is not None:
         config["updated"] = updated
     if stitcher is not None:
@@ -348,6 +376,11 @@ def with_prerequisites(
     base = [dataset_stage(cfg, d) for d in sorted(datasets)]
     if action != "discrete":
         base.append(dataset_stage(cfg, CASE_DOMAIN, action))
+    steps = pairs_steps(cfg)
+    if steps is not None:  # the downstream's paired dataset at a size of its own
+        base.append(dataset_stage(cfg, CASE_DOMAIN, steps=steps))
+        if action != "discrete":
+            base.append(dataset_stage(cfg, CASE_DOMAIN, action, steps))
     base += [perception_stage(cfg, m) for m in sorted(models)]
     base += encodes.values()
     have = {s.name for s in stages}

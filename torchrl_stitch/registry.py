@@ -56,8 +56,10 @@ class DatasetSpec:
             "pair_domain": self.rendering_b,
         }
 
-    def path(self, root: str | Path, preset: str, action: str = "discrete") -> Path:
-        return dataset_dir(root, self.name, preset, action)
+    def path(
+        self, root: str | Path, preset: str, action: str = "discrete", steps: int | None = None
+    ) -> Path:
+        return dataset_dir(root, self.name, preset, action, steps)
 
 
 DATASETS: dict[str, DatasetSpec] = {

@@ -14,9 +14,11 @@ from collections.abc import Sequence
 from torchrl_stitch.registry import CASES
 
 
-def dataset_name(dataset: str, action: str = "discrete") -> str:
-    """The stage that collects a registry dataset with the expert acting in ``action``'s space."""
-    return f"collect/{dataset}" + ("" if action == "discrete" else f"_{action}")
+def dataset_name(dataset: str, action: str = "discrete", steps: int | None = None) -> str:
+    """The stage that collects a registry dataset with the expert acting in ``action``'s space,
+    at the preset's size or of ``steps`` rows."""
+    name = f"collect/{dataset}" + ("" if steps is None else f"_{steps}steps")
+    return name + ("" if action == "discrete" else f"_{action}")
 
 
 def perception_name(model: str) -> str:

@@ -44,7 +44,7 @@ def main(cfg: DictConfig) -> None:
         update,
         update.source_ref.checkpoint(cfg.perception_root, p.name),
         update.target_ref.checkpoint(cfg.perception_root, p.name),
-        update.dataset.path(cfg.data_root, p.name),
+        update.dataset.path(cfg.data_root, p.name, steps=prerequisites.pairs_steps(cfg)),
         cfg.run_dir,
         seed=cfg.seed,
         device=device,

@@ -166,7 +166,8 @@ def make_blind_checkpoint(cfg: DictConfig) -> Path:
     if not checkpoint_exists(path):
         spec = get_model(cfg.native)
         model, _ = load_perception(perception_checkpoint(cfg, cfg.native))
-        dataset = spec.dataset.path(cfg.data_root, cfg.preset.name)
+        steps = prerequisites.pairs_steps(cfg) if spec.dataset.name == CASE_DOMAIN else None
+        dataset = spec.dataset.path(cfg.data_root, cfg.preset.name, steps=steps)
         data = side_data(dataset, spec.side, "train", model.config.sensor_keys)
         z = encode(model.encoder, data["sensors"], model.config.sensor_keys)
         stitcher = ConstantStitcher(z.shape[1:], z.shape[1:]).fit(z, z)
@@ -263,7 +264,7 @@ def d_a(
     stitcher = pipeline.get("stitchers", pipeline["stitcher"])  # one stitcher, or a chain
     curve = fit_curve_snapshots(stitcher)
     out = pipeline_discrepancies(
-        spec.path(cfg.data_root, cfg.preset.name, cfg.env.action),
+        spec.path(cfg.data_root, cfg.preset.name, cfg.env.action, prerequisites.pairs_steps(cfg)),
         perception_checkpoint(cfg, cfg.native),
         spec.side(MODELS[cfg.native].suite, CASE_DOMAIN),
         perception_checkpoint(cfg, tested),

@@ -77,7 +77,7 @@ def main(cfg: DictConfig) -> None:
         "source": update.source_ref.checkpoint(cfg.perception_root, p.name),
         "target": update.target_ref.checkpoint(cfg.perception_root, p.name),
     }
-    dataset = update.dataset.path(cfg.data_root, p.name)
+    dataset = update.dataset.path(cfg.data_root, p.name, steps=prerequisites.pairs_steps(cfg))
     kind = stitcher_class(cfg.stitcher)
     n_pairs = cfg.n_pairs or (
         None if kind.through_decoder or kind.through_policy else CLOSED_FORM_PAIRS

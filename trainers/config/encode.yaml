@@ -7,6 +7,9 @@ defaults:
 case: case1          # case1 ... case7: the update whose pairs are encoded
 source: null         # the updated encoder, a registry id or a perception checkpoint (null: the case's)
 target: null         # the frozen model, an id or a checkpoint (null: the case's target)
+pairs_steps: null    # rows of the paired dataset of the downstream's world to encode (null: the
+                     # preset's, preset.data.steps; N: a dataset of N rows of its own,
+                     # collected into data_root/sim_<preset>_<N>steps)
 seed: 0              # the t-SNE's seed
 device: cpu          # where the encoders run: cpu | cuda | cuda:N
 figures: true        # also write cka.png and tsne.png (layer-wise CKA, t-SNE of both latents)

@@ -22,6 +22,10 @@ extra_stitchers: [conv_ls, conv_long, spatial_linear, procrustes, policy, policy
                      # downstream)
 unpaired_stitchers: ${preset.experiment.unpaired_stitchers}  # beyond the paper, fitted with
                      # no pairs (new sensors' data only; old latents of other routes for moments*)
+pairs_steps: null    # rows of the paired dataset of the downstream's world that the stitchers
+                     # fit on, the frozen evaluations measure d_A on and the blind control
+                     # averages (null: the preset's, preset.data.steps; N: a dataset of N rows
+                     # of its own, collected into data_root/sim_<preset>_<N>steps)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control

@@ -18,6 +18,10 @@ stitcher_checkpoint: null  # a fitted stitcher to use instead (trainers/stitch.p
                      # <run_dir>/stitcher), or a list of them applied in order (a chain); its
                      # run folder ends in _file_<hash of the paths>, not in the stitcher kind
 ridge: 0.0           # ridge of a linear / spatial_linear stitcher fitted here
+pairs_steps: null    # rows of the paired dataset of the downstream's world a frozen evaluation
+                     # reads (d_A's states, the blind control's mean latent; null: the
+                     # preset's, preset.data.steps; N: a dataset of N rows of its own,
+                     # collected into data_root/sim_<preset>_<N>steps; a training: the preset's)
 downstream: null     # checkpoint to fine-tune / evaluate (null: this preset's native train run)
 collector:
   backend: process   # direct (one process) | process (worker processes) | ray (needs [ray])

@@ -18,6 +18,9 @@ stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | co
                      # five without pairs: docs/beyond_the_paper.md)
 downstream: null     # the native stack a policy stitcher is fitted through (null: the target's
                      # native run at this preset and seed, trained when missing)
+pairs_steps: null    # rows of the paired dataset of the downstream's world the stitcher fits on
+                     # (null: the preset's, preset.data.steps; N: a dataset of N rows of its
+                     # own, collected into data_root/sim_<preset>_<N>steps)
 n_pairs: null        # training pairs to fit on; null: 2048 for closed forms, all for conv (the paper)
 ridge: 0.0           # ridge term of linear / spatial_linear (needed when pairs < latent size + 1)
 seed: 0              # pair sampling and conv training
