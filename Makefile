@@ -30,7 +30,7 @@ test: lint
 	$(BIN)/pytest
 
 # Main job on a small embedded default: cases 1 and 5 from the shipped full-preset models
-# (trainers/config/demo.yaml; prints Tables 1 and 2, writes runs/experiment/demo/).
+# (trainers/config/demo.yaml; prints Tables 1-3, writes runs/experiment/demo/).
 demo: setup
 	$(BIN)/python trainers/experiment.py --config-name demo
 

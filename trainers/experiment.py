@@ -33,7 +33,13 @@ from torchrl_stitch.figures import adaptation_curves, fit_curves
 from torchrl_stitch.layout import native_downstream_dir
 from torchrl_stitch.ledger import default_stores
 from torchrl_stitch.registry import MODELS, get_case
-from torchrl_stitch.report import build_results, driving_table, efficiency_table, render_report
+from torchrl_stitch.report import (
+    alignment_table,
+    build_results,
+    driving_table,
+    efficiency_table,
+    render_report,
+)
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.schedule import describe_schedule
@@ -373,6 +379,7 @@ def main(cfg: DictConfig) -> None:
     (out / "REPORT.md").write_text(render_report(results, kinds, figures, meta))
     print("\nTable 1: driving\n\n" + driving_table(results))
     print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
+    print("\nTable 3: alignment\n\n" + alignment_table(results, kinds))
     print(
         f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached, "
         f"{meta['stages_restored']} restored; "
