@@ -27,7 +27,7 @@ def test_every_rendered_table_equals_its_files():
     for page in doc_tables.pages():
         text = page.read_text()
         assert doc_tables.render(text) == text, f"{page}: run python -m torchrl_stitch.doc_tables"
-    assert "<!-- table: native_full -->" in README.read_text()
+    assert "<!-- table: demo -->" in README.read_text()  # the first screen: the demo's Table 1
 
 
 def test_a_table_that_drifted_from_its_file_is_rewritten(tmp_path):
