@@ -457,3 +457,36 @@ def test_a_run_on_ray_on_a_loaded_machine_gives_the_quiet_serial_runs_figures(
         assert figures(row) == figures(quiet["cases"]["case1"]["driving"][method]), method
     assert case["alignment"] == within(quiet["cases"]["case1"]["alignment"], case["alignment"])
     assert figures(loaded["blind"]) == figures(quiet["blind"])
+
+
+def test_with_no_shipped_model_the_fallback_runs_instead_and_says_so_first(
+    tmp_path, tiny_prerequisites
+):
+    """fallback= (the demo's: the quick preset) runs when a perception model or a native stack
+    would train here; the first line says so and names them. Here the fallback only plans."""
+    import experiment as runner  # trainers/experiment.py
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_stitch import prerequisites
+
+    for folder in ("data", "perception"):  # the perception models: cached; the native: not
+        shutil.copytree(tiny_prerequisites / folder, tmp_path / folder)
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=[*TINY, f"root={tmp_path}"])
+    stages = runner.make_stages(cfg, ["case1"], ["case1"])
+    assert prerequisites.hubs_to_train(stages) == ["native/m1"]
+    out = run_captured(
+        [
+            sys.executable,
+            str(ROOT / "trainers" / "experiment.py"),
+            *TINY,
+            f"root={tmp_path}",
+            'fallback=["plan=true"]',
+        ],
+        cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    first, *planned = out.stdout.splitlines()
+    assert first.startswith("No shipped model matches this recipe (native/m1 would train here)")
+    assert "running plan=true instead" in first and "new     native/m1" in planned
+    assert not (tmp_path / "sac").exists()  # the fallback planned: nothing ran

@@ -29,7 +29,7 @@ from torchrl_stitch.layout import (
     sac_dir,
     stitch_dir,
 )
-from torchrl_stitch.ledger import default_stores
+from torchrl_stitch.ledger import SHIPPED, default_stores
 from torchrl_stitch.pipelines import get_pipeline
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
@@ -404,6 +404,17 @@ def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
 
 PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
 """What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
+
+
+def hubs_to_train(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) -> list[str]:
+    """The hub stages (every perception model, every native stack: what the model zoo ships,
+    :data:`~torchrl_stitch.ledger.SHIPPED`) that a run of ``stages`` would train here rather
+    than restore or find cached."""
+    return [
+        stage.name
+        for stage, action, _ in plan(stages, stores)
+        if stage.name.split("/")[0] in SHIPPED and action not in ("cached", "restore")
+    ]
 
 
 def describe_plan(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) -> str:

@@ -17,12 +17,15 @@ import json
 import os
 import platform
 import shutil
+import subprocess
+import sys
 import time
 from datetime import datetime, timezone
 from importlib.metadata import version
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
@@ -282,6 +285,23 @@ def machine() -> str:
     )
 
 
+def run_fallback(cfg: DictConfig, untrained: list[str]) -> int:
+    """Run this experiment again with ``cfg.fallback``'s overrides (replacing this run's
+    overrides of those keys) and no fallback, saying first why; returns its exit code."""
+    fallback = list(cfg.fallback)
+    replaced = {o.split("=", 1)[0] for o in fallback} | {"fallback"}
+    hydra_cfg = HydraConfig.get()
+    kept = [o for o in hydra_cfg.overrides.task if o.split("=", 1)[0] not in replaced]
+    print(
+        f"No shipped model matches this recipe ({', '.join(untrained)} would train here): "
+        f"running {' '.join(fallback)} instead, every stage trained here; its table is that "
+        "preset's, and noisy.",
+        flush=True,
+    )
+    command = [sys.executable, __file__, "--config-name", hydra_cfg.job.config_name, *kept]
+    return subprocess.call([*command, *fallback, "fallback=null"])
+
+
 @hydra.main(config_path="config", config_name="experiment", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     check_cfg(cfg)
@@ -293,6 +313,9 @@ def main(cfg: DictConfig) -> None:
     if cfg.only is not None:
         stages = select(stages, list(cfg.only))
     stores = default_stores(cfg.preset.name) if cfg.restore else []
+    untrained = [] if cfg.fallback is None else prerequisites.hubs_to_train(stages, stores)
+    if untrained and not cfg.plan:
+        sys.exit(run_fallback(cfg, untrained))
     if cfg.plan:
         print(prerequisites.describe_plan(stages, stores))
         if cfg.workers is not None:

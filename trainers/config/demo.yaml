@@ -20,4 +20,6 @@ record_routes: []    # no videos
 collector:
   backend: direct    # nothing here collects; named so that no run depends on machine load
 out_dir: ${root}/experiment/demo
+fallback:            # no shipped model matches (a changed recipe): the quick preset, trained here
+  [preset=quick, pairs_steps=null, "out_dir=${root}/experiment/demo_quick"]
 allow_mixed: true    # the shipped stages were made at the commit their manifest names (REPORT.md lists it)

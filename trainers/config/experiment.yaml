@@ -37,6 +37,9 @@ seeds: ${preset.experiment.seeds}  # env seeds: per seed a native stack, its sti
 baseline_seeds: null # the seeds whose retrain / finetune run (null: every seed; e.g. [0]: one
                      # seed's baselines, every other row on all seeds); a baseline's row pools
                      # its own seeds and is paired to no shift on them
+fallback: null       # overrides to run with instead when a perception model or a native stack would
+                     # be trained here, not restored or found cached (the demo: the quick preset);
+                     # null: train them as configured
 plan: false          # true: list every stage and what a run would do with it (cached, resume,
                      # stale, new), then stop without running any
 workers: null        # with plan=true: also the critical path and the makespan on this many
