@@ -422,8 +422,9 @@ def within(tree, keys):
 
 @contextlib.contextmanager
 def cores_loaded():
-    """A busy process on every core for as long as the block runs: a loaded machine."""
-    spin = [sys.executable, "-c", "while True: pass"]
+    """A busy process on every core for as long as the block runs: a loaded machine (at the
+    lowest priority, so that the run it loads still ends: Ray's workers run niced)."""
+    spin = [sys.executable, "-c", "import os\nos.nice(19)\nwhile True: pass"]
     hogs = [subprocess.Popen(spin) for _ in range(os.cpu_count() or 1)]
     try:
         yield
