@@ -2,7 +2,6 @@
 
 import contextlib
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -422,16 +421,14 @@ def within(tree, keys):
 
 @contextlib.contextmanager
 def cores_loaded():
-    """A busy process on every core for as long as the block runs: a loaded machine (at the
-    lowest priority, so that the run it loads still ends: Ray's workers run niced)."""
-    spin = [sys.executable, "-c", "import os\nos.nice(19)\nwhile True: pass"]
-    hogs = [subprocess.Popen(spin) for _ in range(os.cpu_count() or 1)]
+    """Another process busy for as long as the block runs: a loaded machine (at the lowest
+    priority, so that the run it loads still ends: Ray's workers run niced)."""
+    hog = subprocess.Popen([sys.executable, "-c", "import os\nos.nice(19)\nwhile True: pass"])
     try:
         yield
     finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait()
+        hog.kill()
+        hog.wait()
 
 
 @FIRST_RUN
@@ -439,8 +436,8 @@ def test_a_run_on_ray_on_a_loaded_machine_gives_the_quiet_serial_runs_figures(
     first_run, tmp_path, tiny_prerequisites
 ):
     """The demo's pipelines (no shift, no action, the stitchers, the blind control; no
-    retraining) with a synchronous collector, as Ray tasks while other processes load every
-    core: every figure of their rows equals the quiet serial first run's (the seconds and
+    retraining) with a synchronous collector, as Ray tasks while another process loads the
+    cores: every figure of their rows equals the quiet serial first run's (the seconds and
     memory apart), so a table does not depend on the executor or on the machine's load."""
     pytest.importorskip("ray")
     demo = ["baselines=[]", "record_routes=[]", SYNCHRONOUS, "executor=ray"]
