@@ -130,9 +130,7 @@ def run_captured(
     with tempfile.TemporaryDirectory() as folder:
         out, err = Path(folder) / "stdout", Path(folder) / "stderr"
         rc = run_script(command, out, err, cwd=cwd)
-        done = subprocess.CompletedProcess(
-            list(command), rc, out.read_text() if out.exists() else "", err.read_text()
-        )
+        done = subprocess.CompletedProcess(list(command), rc, out.read_text(), err.read_text())
     if check:
         done.check_returncode()
     return done

@@ -376,11 +376,10 @@ def with_prerequisites(
     base = [dataset_stage(cfg, d) for d in sorted(datasets)]
     if action != "discrete":
         base.append(dataset_stage(cfg, CASE_DOMAIN, action))
-    steps = pairs_steps(cfg)
-    if steps is not None:  # the downstream's paired dataset at a size of its own
-        base.append(dataset_stage(cfg, CASE_DOMAIN, steps=steps))
-        if action != "discrete":
-            base.append(dataset_stage(cfg, CASE_DOMAIN, action, steps))
+    steps = pairs_steps(cfg)  # the downstream's paired dataset at a size of its own, if read
+    for kind in dict.fromkeys(("discrete", action)) if steps is not None else ():
+        if dataset_name(CASE_DOMAIN, kind, steps) in wanted:
+            base.append(dataset_stage(cfg, CASE_DOMAIN, kind, steps))
     base += [perception_stage(cfg, m) for m in sorted(models)]
     base += encodes.values()
     have = {s.name for s in stages}
