@@ -3,13 +3,13 @@ included, resumes and finishes with consistent counters and a loadable checkpoin
 file fails naming itself."""
 
 import json
-import subprocess
 import sys
 
 import pytest
 import torch
 
 from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
+from torchrl_stitch.launcher import run_captured
 
 RUN = r"""
 import json, os, signal, sys
@@ -74,11 +74,7 @@ print(json.dumps({"frames": record["frames"], "updates": record["updates"],
 def run(tmp_path, where, nth):
     script = tmp_path / "run.py"
     script.write_text(RUN)
-    return subprocess.run(
-        [sys.executable, str(script), str(tmp_path / "run"), where, str(nth)],
-        capture_output=True,
-        text=True,
-    )
+    return run_captured([sys.executable, str(script), str(tmp_path / "run"), where, str(nth)])
 
 
 def test_sigkill_anywhere_then_resume_finishes_consistently(tmp_path):

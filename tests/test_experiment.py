@@ -11,7 +11,7 @@ import pytest
 
 from torchrl_stitch.evaluation import read_gif
 from torchrl_stitch.launcher import run_captured
-from torchrl_stitch.report import alignment_table, build_results, driving_table
+from torchrl_stitch.report import alignment_table, build_results, driving_table, unpaired_table
 from torchrl_stitch.stage_names import NO_ACTION, method_stages, native_name, stitch_name
 from torchrl_stitch.stages import code_commit
 
@@ -282,6 +282,46 @@ def test_seeds_pool_into_the_tables_as_computed_by_hand():
     assert "| case1 | linear |" in driving_table(results)
 
 
+def test_an_unpaired_row_is_paired_to_linear_on_the_same_routes():
+    scores = {
+        "no shift": [80, 90, 100],
+        "no action": [20, 30, 40],
+        "linear": [70, 90, 100],
+        "moments": [60, 90, 70],
+        "decoder_pseudo": [70, 100, 100],
+    }
+    kinds = ["linear", "moments", "decoder_pseudo"]
+    metrics = {
+        stage: drive(0, scores[m]) for m, stage in method_stages("case1", kinds, [], 0).items()
+    }
+    for kind in kinds:
+        metrics[stitch_name("case1", kind, 0)] = fitted(0, 0.8)
+    sides = {"new": 3, "old": 4, "new_frames": 300, "old_frames": 400}
+    for kind in ("moments", "decoder_pseudo"):
+        metrics[stitch_name("case1", kind, 0)]["unpaired"] = sides
+    results = build_results(
+        metrics, ["case1"], ["case1"], {"case1": kinds}, {}, {"case1": []}, False
+    )
+    case = results["cases"]["case1"]
+    # the old side is read by moments only (decoder_pseudo reads no old latent)
+    assert case["unpaired"] == {
+        "moments": {"new_frames": 300, "old_frames": 400},
+        "decoder_pseudo": {"new_frames": 300, "old_frames": None},
+    }
+    moments = case["driving"]["moments"]
+    assert moments["ds_minus_linear"]["mean"] == pytest.approx(-40 / 3)  # -10, 0, -30
+    assert moments["ds_minus_no_shift"]["mean"] == pytest.approx(-50 / 3)  # -20, 0, -30
+    assert case["driving"]["decoder_pseudo"]["ds_minus_linear"]["mean"] == pytest.approx(10 / 3)
+    assert "ds_minus_linear" not in case["driving"]["linear"]
+    rows = {r.split(" | ")[1]: r.split(" | ") for r in unpaired_table(results).splitlines()[2:]}
+    assert list(rows) == ["moments", "decoder_pseudo"]
+    assert rows["moments"][4].startswith("-13.3 [") and rows["moments"][-2:] == ["300", "400 |"]
+    assert rows["decoder_pseudo"][-1] == "- |"
+    assert unpaired_table(build_results(
+        metrics, ["case1"], ["case1"], {"case1": ["linear"]}, {}, {"case1": []}, False
+    )) == ""  # fmt: skip
+
+
 def test_two_runs_of_one_seed_in_a_row_are_refused_naming_both():
     metrics = {}
     for seed in (0, 1):
@@ -437,17 +477,21 @@ def test_a_run_on_ray_on_a_loaded_machine_gives_the_quiet_serial_runs_figures(
 ):
     """The demo's pipelines (no shift, no action, the stitchers, the blind control; no
     retraining) with a synchronous collector, as Ray tasks while another process loads the
-    cores: every figure of their rows equals the quiet serial first run's (the seconds and
-    memory apart), so a table does not depend on the executor or on the machine's load."""
+    cores, from the first run's native stack (as the demo starts from the shipped one): every
+    figure of their rows equals the quiet serial first run's (the seconds and memory apart),
+    so a table does not depend on the executor or on the machine's load."""
     pytest.importorskip("ray")
     demo = ["baselines=[]", "record_routes=[]", SYNCHRONOUS, "executor=ray"]
+    demo.append("allow_mixed=true")  # as the demo's: the native stage records its own commit
     for folder in ("data", "perception"):
         shutil.copytree(tiny_prerequisites / folder, tmp_path / folder)
+    native = Path("sac") / "m1_tiny_train_native_s0"
+    shutil.copytree(first_run[0] / native, tmp_path / native)
     with cores_loaded():
         loaded, _ = experiment(tmp_path, *demo)
-    assert {s["status"] for s in loaded["meta"]["stages"] if s["name"].startswith("eval/")} == {
-        "ran"
-    }
+    statuses = {s["name"]: s["status"] for s in loaded["meta"]["stages"]}
+    assert statuses.pop("native/m1") == "cached"
+    assert {v for k, v in statuses.items() if k.startswith(("stitch/", "eval/"))} == {"ran"}
     quiet = first_run[1]
     case = loaded["cases"]["case1"]
     assert list(case["driving"]) == ["no shift", NO_ACTION, "linear", "conv"]

@@ -6,7 +6,10 @@ import os
 import signal
 import sys
 
-from torchrl_stitch.launcher import forks, run_captured
+import pytest
+
+from torchrl_stitch import launcher
+from torchrl_stitch.launcher import forks, run_captured, start_script
 
 SCRIPT = """
 import atexit, json, os, sys
@@ -62,3 +65,39 @@ def test_a_command_that_is_not_a_script_of_this_python_runs_cold(tmp_path):
     done = run_captured(command)
     assert (done.returncode, done.stdout) == (4, "cold\n")
     assert os.environ.get("LAUNCHER_PROBE") is None
+
+
+def test_the_server_lives_until_a_variable_it_reads_changes(tmp_path, monkeypatch):
+    """pytest renames the running test in the environment at every step: the server stays
+    (the child still sees the new name); any other change starts a fresh one."""
+    probe = [*script(tmp_path), "0"]
+    run_captured(probe)
+    server = launcher._server.process.pid
+    monkeypatch.setenv("PYTEST_CURRENT_TEST", "another test")
+    run_captured(probe)
+    assert launcher._server.process.pid == server
+    monkeypatch.setenv("LAUNCHER_PROBE", "changed")
+    assert json.loads(run_captured(probe).stdout.splitlines()[0])["probe"] == "changed"
+    assert launcher._server.process.pid != server
+
+
+def test_a_started_script_is_read_live_and_signalled_by_its_pid(tmp_path):
+    """start_script returns while the script runs: its output read through a FIFO as it is
+    written, its pid killed, its exit code the signal's."""
+    path = tmp_path / "slow.py"
+    path.write_text(
+        "import signal, sys\nprint('ready', file=sys.stderr, flush=True)\nsignal.pause()\n"
+    )
+    fifo = tmp_path / "stderr"
+    os.mkfifo(fifo)
+    with start_script([sys.executable, str(path)], os.devnull, fifo) as run:
+        with open(fifo, "rb") as errors:
+            assert errors.readline() == b"ready\n"  # it runs, waiting for a signal
+            os.kill(run.pid, signal.SIGKILL)
+        assert run.wait() == -signal.SIGKILL == run.returncode
+    with start_script([sys.executable, str(path)], os.devnull, os.devnull) as run:
+        pass  # left running: killed on leaving the block, and the server serves again
+    assert run.returncode == -signal.SIGKILL
+    assert run_captured([*script(tmp_path), "0"]).returncode == 0
+    with pytest.raises(ValueError, match="start_script forks a .py script of"):
+        start_script(["sh", "-c", "true"], os.devnull)

@@ -1,11 +1,11 @@
 """A run folder is never labelled with settings it was not made with: every key of a trainer's
 resolved config is checked before it writes (``torchrl_stitch.run_settings``)."""
 
+import contextlib
 import json
 import os
 import random
 import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,13 +16,21 @@ from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from torchrl_stitch.checkpoints import load_state
+from torchrl_stitch.launcher import run_captured, start_script
 from torchrl_stitch.run_settings import SETTINGS, claim_run_dir, differences, may_change
 
 ROOT = Path(__file__).resolve().parents[1]
 
 PRESETS = ("tiny", "quick", "full")
 # the oracle rung trains on the true kinematics: a real run of the trainer with no perception
-ORACLE = ["env.transform=privileged", "mode=train", "preset=tiny", "logger.backend=none"]
+# (synchronous: no collector process to start)
+ORACLE = [
+    "env.transform=privileged",
+    "mode=train",
+    "preset=tiny",
+    "logger.backend=none",
+    "collector.backend=direct",
+]
 
 
 def test_a_new_folder_records_its_settings_and_the_same_ones_resume(tmp_path):
@@ -70,18 +78,18 @@ def test_a_folder_with_files_but_no_settings_is_refused(tmp_path):
         claim_run_dir(tmp_path / "run", {"a": 1})
 
 
-def train_oracle(sac_root, *overrides, **popen):
-    command = [sys.executable, str(ROOT / "trainers" / "sac.py"), *ORACLE, f"sac_root={sac_root}"]
-    return subprocess.Popen([*command, *overrides], cwd=ROOT, text=True, **popen)
+def oracle(sac_root, *overrides) -> list[str]:
+    """The command of a tiny training of the oracle rung into ``sac_root``."""
+    trainer = [sys.executable, str(ROOT / "trainers" / "sac.py"), *ORACLE]
+    return [*trainer, f"sac_root={sac_root}", *overrides]
 
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     """A tiny training run of the trainer, finished."""
     sac_root = tmp_path_factory.mktemp("finished") / "sac"
-    done = train_oracle(sac_root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, err = done.communicate()
-    assert done.returncode == 0, err[-3000:]
+    done = run_captured(oracle(sac_root), cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
     return sac_root
 
 
@@ -107,6 +115,7 @@ def another(value):
     raise TypeError(f"no other value for {value!r}")
 
 
+@pytest.mark.xdist_group("finished_run")  # one worker runs them all: the run is made once
 @pytest.mark.parametrize("key", sac_keys())
 def test_a_finished_run_with_any_preset_key_changed_is_refused_or_resumes(finished_run, key):
     with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
@@ -142,30 +151,29 @@ def test_the_allow_list_is_the_bookkeeping_and_the_budget():
     }
 
 
-KILLED = ["collector.backend=direct", "preset.sac.train.checkpoint_every_frames=10"]
+KILLED = ["preset.sac.train.checkpoint_every_frames=10"]
 
 
 def test_a_run_killed_at_random_moments_ends_as_one_uninterrupted_run(tmp_path):
     """SIGKILL a tiny training at seeded random moments (after a random share of its output)
     three times, resuming each time: it ends with the counters, curve and replay size of a
     run never killed."""
-    whole = train_oracle(tmp_path / "whole", *KILLED, stdout=subprocess.DEVNULL)
-    assert whole.wait() == 0
+    assert run_captured(oracle(tmp_path / "whole", *KILLED), cwd=ROOT).returncode == 0
     rng = random.Random(0)
     killed = 0
-    for _ in range(3):
-        run = train_oracle(
-            tmp_path / "killed", *KILLED, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
-        )
-        for _ in range(rng.randint(1, 40)):  # tqdm's refreshes, the imports' warnings, ...
-            if not os.read(run.stderr.fileno(), 64):
-                break
-        run.send_signal(signal.SIGKILL)
-        killed += run.wait() == -signal.SIGKILL
-        run.stderr.close()
-    assert killed >= 2  # (a run may finish before its kill)
-    resumed = train_oracle(tmp_path / "killed", *KILLED, stdout=subprocess.DEVNULL)
-    assert resumed.wait() == 0
+    for i in range(3):
+        output = tmp_path / f"stderr_{i}"  # read as the run writes it
+        os.mkfifo(output)
+        with start_script(oracle(tmp_path / "killed", *KILLED), os.devnull, output, ROOT) as run:
+            with open(output, "rb", buffering=0) as errors:
+                for _ in range(rng.randint(1, 40)):  # tqdm's refreshes, the trainer's lines...
+                    if not errors.read(64):
+                        break
+                with contextlib.suppress(ProcessLookupError):  # (it may finish before its kill)
+                    os.kill(run.pid, signal.SIGKILL)
+            killed += run.wait() == -signal.SIGKILL
+    assert killed >= 2
+    assert run_captured(oracle(tmp_path / "killed", *KILLED), cwd=ROOT).returncode == 0
 
     def end(sac_root):
         (run_dir,) = sac_root.glob("oracle_*")

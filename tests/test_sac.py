@@ -611,7 +611,7 @@ def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
     assert stitched["parameters_updated"] == 0 and stitched["d_A"]["states"] > 0
     again = run_sac(tmp_path, "env.transform=direct")
     assert "building" not in again.stdout  # every prerequisite is current: nothing rebuilt
-    stale = run_sac(tmp_path, "env.transform=direct", "preset.perception.epochs=2")
+    stale = run_sac(tmp_path, "env.transform=direct", "preset.perception.epochs=2", SYNCHRONOUS)
     assert "building perception/m1" in stale.stdout and "building native/m1" in stale.stdout
     assert list(tmp_path.glob("perception/m1_tiny.stale-*"))  # the old one kept, aside
     # the evaluation's own folder held the one-epoch run: measured again, the old one aside

@@ -11,17 +11,20 @@ does.
 A command runs cold, as a plain subprocess, where there is no ``fork`` (Windows), where it is
 not a Python script of this interpreter, or where it is given an environment of its own (the
 preloaded libraries read theirs, ``OMP_NUM_THREADS`` for one, when the server imports them; a
-server whose environment is no longer this process's is restarted).
+server whose environment is no longer this process's, but for :data:`UNREAD`, is restarted).
 
 The server is ``python -m torchrl_stitch.launcher``: one request a line on its stdin (JSON:
-``argv``, ``stdout``, ``stderr``, ``env``, ``cwd``), the exit code a line on its stdout.
+``argv``, ``stdout``, ``stderr``, ``env``, ``cwd``); on its stdout a line with the forked
+child's ``pid``, then one with its exit code ``rc``.
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -41,27 +44,40 @@ PRELOAD = (
 )
 """What the server imports once: the third-party libraries the trainers load."""
 
+UNREAD = ("PYTEST_CURRENT_TEST",)
+"""Variables no preloaded library reads, which change while the server serves: a change of
+only these keeps the server (each child still gets the whole environment). pytest names the
+running test in ``PYTEST_CURRENT_TEST``."""
+
+
+def _read_environment() -> dict:
+    """This process's environment as the preloaded libraries read it."""
+    return {k: v for k, v in os.environ.items() if k not in UNREAD}
+
 
 class _Server:
     """The warm server this process talks to, started on first use."""
 
     def __init__(self) -> None:
-        self.env = dict(os.environ)
+        self.env = _read_environment()
         self.process = subprocess.Popen(
             [sys.executable, "-m", "torchrl_stitch.launcher"],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
-            env=self.env,
         )
 
-    def run(self, request: dict) -> int:
+    def start(self, request: dict) -> int:
+        """Send a request; the forked child's pid."""
         self.process.stdin.write(json.dumps(request) + "\n")
         self.process.stdin.flush()
-        reply = self.process.stdout.readline()
-        if not reply:
+        return self.reply()["pid"]
+
+    def reply(self) -> dict:
+        line = self.process.stdout.readline()
+        if not line:
             raise RuntimeError(f"the launcher's server ended (exit code {self.process.wait()})")
-        return json.loads(reply)["rc"]
+        return json.loads(line)
 
     def close(self) -> None:
         self.process.stdin.close()
@@ -74,7 +90,7 @@ _lock = threading.Lock()
 
 def _warm_server() -> _Server:
     global _server
-    if _server is not None and _server.env != dict(os.environ):
+    if _server is not None and _server.env != _read_environment():
         _server.close()
         _server = None
     if _server is None:
@@ -107,19 +123,66 @@ def run_script(
     appended to the file ``stdout`` (and its errors to ``stderr``; default: the same file).
     ``env`` is its environment (default: this process's; given, the command runs cold),
     ``cwd`` its working folder (default: this one's)."""
-    cwd = str(cwd or os.getcwd())
     if not forks(command, env):
         with open(stdout, "a") as out, open(stderr or stdout, "a") as err:
             return subprocess.call(list(command), stdout=out, stderr=err, env=env, cwd=cwd)
+    return start_script(command, stdout, stderr, cwd).wait()
+
+
+class Started:
+    """A script the warm server forked: its ``pid`` (to signal it) and :meth:`wait`. The
+    server runs one script at a time: until it is waited for, another start waits. As a
+    context manager it is killed and waited for on leaving the block, if still running."""
+
+    def __init__(self, server: _Server, pid: int) -> None:
+        self.server, self.pid = server, pid
+        self.returncode: int | None = None
+
+    def __enter__(self) -> Started:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.returncode is None:
+            with contextlib.suppress(ProcessLookupError):  # it ended on its own
+                os.kill(self.pid, signal.SIGKILL)
+            self.wait()
+
+    def wait(self) -> int:
+        """Its exit code, once it ended (minus the signal's number where a signal ended it)."""
+        if self.returncode is None:
+            try:
+                self.returncode = self.server.reply()["rc"]
+            finally:
+                _lock.release()
+        return self.returncode
+
+
+def start_script(
+    command: Sequence[str],
+    stdout: str | Path,
+    stderr: str | Path | None = None,
+    cwd: str | Path | None = None,
+) -> Started:
+    """Fork ``command`` (``[sys.executable, script, *args]``, in this process's environment)
+    from the warm server and return at once; its output is appended to ``stdout`` and
+    ``stderr`` as :func:`run_script` appends it (a FIFO reads it live). Refuses a command
+    that :func:`forks` does not start warm."""
+    if not forks(command):
+        raise ValueError(f"start_script forks a .py script of {sys.executable}, not {command}")
     request = {
         "argv": list(command[1:]),
         "stdout": str(stdout),
         "stderr": str(stderr or stdout),
         "env": dict(os.environ),
-        "cwd": cwd,
+        "cwd": str(cwd or os.getcwd()),
     }
-    with _lock:
-        return _warm_server().run(request)
+    _lock.acquire()
+    try:
+        server = _warm_server()
+        return Started(server, server.start(request))
+    except BaseException:
+        _lock.release()
+        raise
 
 
 def run_captured(
@@ -178,7 +241,8 @@ def _child(request: dict, replies: int) -> None:
 
 
 def _serve() -> None:
-    """The server: preload, then fork a child per request and reply with its exit code."""
+    """The server: preload, then fork a child per request and reply with its pid, then its
+    exit code."""
     import importlib
 
     for module in PRELOAD:
@@ -193,6 +257,7 @@ def _serve() -> None:
         pid = os.fork()
         if pid == 0:
             _child(request, replies)
+        os.write(replies, (json.dumps({"pid": pid}) + "\n").encode())
         _, status = os.waitpid(pid, 0)
         os.write(replies, (json.dumps({"rc": os.waitstatus_to_exitcode(status)}) + "\n").encode())
 

@@ -42,6 +42,7 @@ from torchrl_stitch.report import (
     driving_table,
     efficiency_table,
     render_report,
+    unpaired_table,
 )
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.resolvers import register_resolvers
@@ -403,6 +404,8 @@ def main(cfg: DictConfig) -> None:
     print("\nTable 1: driving\n\n" + driving_table(results))
     print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
     print("\nTable 3: alignment\n\n" + alignment_table(results, kinds))
+    if unpaired := unpaired_table(results):
+        print("\nBeyond the paper: stitching without pairs\n\n" + unpaired)
     print(
         f"\n{meta['stages_ran']} stages ran, {meta['stages_cached']} cached, "
         f"{meta['stages_restored']} restored; "

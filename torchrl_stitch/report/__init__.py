@@ -6,7 +6,14 @@
 """
 
 from .results import build_results, paired_to_no_shift
-from .tables import DRIVING_HEADERS, alignment_table, driving_table, efficiency_table, render_report
+from .tables import (
+    DRIVING_HEADERS,
+    alignment_table,
+    driving_table,
+    efficiency_table,
+    render_report,
+    unpaired_table,
+)
 
 __all__ = [
     "DRIVING_HEADERS",
@@ -16,4 +23,5 @@ __all__ = [
     "efficiency_table",
     "paired_to_no_shift",
     "render_report",
+    "unpaired_table",
 ]

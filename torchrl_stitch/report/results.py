@@ -16,6 +16,7 @@ from torchrl_stitch.stage_names import (
     native_name,
     stitch_name,
 )
+from torchrl_stitch.stitching.kinds import STITCHERS
 
 
 def _driving(runs: Sequence[Mapping]) -> dict:
@@ -98,6 +99,26 @@ def paired_to_no_shift(driving: Mapping[str, Mapping]) -> dict[str, dict | None]
     return paired
 
 
+PAIRED_REFERENCE = "linear"
+"""The paired stitcher an unpaired one is compared with, route by route."""
+
+
+def _unpaired(metrics: Mapping, case: str, kinds: Sequence[str], seeds: Sequence[int]) -> dict:
+    """Each unpaired stitcher's frames on the new side and on the old side (means over the
+    seeds' fits; ``None`` on the old side for a fit that reads no old latent)."""
+    rows = {}
+    for kind in (k for k in kinds if STITCHERS[k].unpaired):
+        sides = [metrics[stitch_name(case, kind, s)]["unpaired"] for s in seeds]
+        mean = {
+            side: sum(f[f"{side}_frames"] for f in sides) / len(sides) for side in ("new", "old")
+        }
+        rows[kind] = {
+            "new_frames": mean["new"],
+            "old_frames": mean["old"] if STITCHERS[kind].reads_target_latents else None,
+        }
+    return rows
+
+
 def _fit_curve(metrics: dict, case: str, kind: str, seed: int, driven: bool) -> list[dict]:
     """A trained stitcher's fit curve (its stitch stage's), each point with the ``d_A`` its
     driven evaluation measured through the native stack at that step's snapshot."""
@@ -158,6 +179,13 @@ def build_results(
             }
             for method, diff in paired_to_no_shift(entry["driving"]).items():
                 entry["driving"][method]["ds_minus_no_shift"] = diff
+            entry["unpaired"] = _unpaired(metrics, name, kinds, seeds)
+            if PAIRED_REFERENCE in entry["driving"]:
+                reference = route_units(entry["driving"][PAIRED_REFERENCE]["ds_by_route"])
+                for kind in entry["unpaired"]:
+                    tested = route_units(entry["driving"][kind]["ds_by_route"])
+                    diff = paired_difference(tested, reference)
+                    entry["driving"][kind][f"ds_minus_{PAIRED_REFERENCE}"] = diff
             costs = {s: _costs(metrics, name, methods[s], kinds, s) for s in seeds}
             entry["efficiency"] = _with_shares_of_retrain(
                 {

@@ -169,6 +169,45 @@ def alignment_table(results: Mapping, stitchers: Sequence[str]) -> str:
     )
 
 
+def unpaired_table(results: Mapping) -> str:
+    """The stitchers fitted without pairs: DS, paired to no shift and to paired ``linear``
+    on the same seeds and routes, ``d_A``, the target decoder's metric and the frames each
+    fit read on the new side and the old side (empty where no case has one)."""
+    rows = []
+    for name, case in results["cases"].items():
+        for kind, frames in case.get("unpaired", {}).items():
+            d = case["driving"][kind]
+            rows.append(
+                [
+                    name,
+                    kind,
+                    mean_std(d["ds"]),
+                    _paired(d.get("ds_minus_no_shift")),
+                    _paired(d.get("ds_minus_linear")),
+                    _fmt(d["d_A"], 3),
+                    _fmt(case["alignment"].get(kind), 3),
+                    _count(frames["new_frames"]),
+                    _count(frames["old_frames"]),
+                ]
+            )
+    if not rows:
+        return ""
+    return markdown_table(
+        [
+            "case",
+            "stitcher",
+            "DS",
+            "DS - no shift (paired)",
+            "DS - linear (paired)",
+            "d_A",
+            "target metric",
+            "new-side frames",
+            "old-side frames",
+        ],
+        rows,
+    )
+
+
 def _baseline_seeds_note(meta: Mapping) -> str:
     """Which seeds retrain / finetune ran on, where not every seed."""
     chosen = list(meta["baseline_seeds"])
@@ -243,6 +282,19 @@ def render_report(
         alignment_table(results, stitchers),
         "",
     ]
+    unpaired = unpaired_table(results)
+    if unpaired:
+        lines += [
+            "## Beyond the paper: stitching without pairs",
+            "",
+            "Fitted on the new sensors' data only (and, for `moments*`, old latents of other "
+            "routes: the two sides share no route); each row paired route by route to no shift "
+            "and to paired `linear` (95 % bootstrap intervals). Old-side frames: `-` where the "
+            "fit reads no old latent.",
+            "",
+            unpaired,
+            "",
+        ]
     lines += [
         f"n/a: {kind} for {name}: {reason}."
         for name, case in results["cases"].items()
