@@ -7,6 +7,7 @@ import subprocess
 import pytest
 
 from torchrl_stitch.ledger import MANIFEST, default_stores, export, ledger_dir, pretrained_dir
+from torchrl_stitch.prerequisites import without_unheld
 from torchrl_stitch.stages import RECORD, Stage, plan, run_stages
 
 # a stand-in trainer: writes its arguments, a checkpoint, and with weights=<name> the weights
@@ -121,6 +122,21 @@ def test_a_fresh_root_restores_every_stage_and_runs_none(tmp_path, trainer, expo
     assert (fresh / "sim_p" / "metrics.json").exists()  # the dataset's record, by its folder
     again = run_stages(make_stages(fresh, trainer), tmp_path / "logs", stores=stores)
     assert {o.status for o in again} == {"cached"}
+
+
+def test_a_run_that_only_reads_some_stages_keeps_those_held_and_names_the_others(
+    tmp_path, trainer, exported
+):
+    """The demo's baselines: read where the ledger (or the root) holds them, never run."""
+    stores = default_stores("p", exported)
+    stages = make_stages(tmp_path / "fresh", trainer, routes=5)  # the eval's key: not held
+    kept, unheld = without_unheld(stages, ["blind/m1", "eval/case1/linear"], stores)
+    assert unheld == ["eval/case1/linear"]
+    assert [s.name for s in kept] == [s.name for s in stages if s.name != "eval/case1/linear"]
+    assert without_unheld(stages, ["blind/m1"], [])[1] == ["blind/m1"]  # no store: not held
+    run_stages(kept, tmp_path / "logs", stores=stores)  # held by the root from now on
+    assert without_unheld(stages, ["blind/m1"], [])[1] == []
+    assert runs(tmp_path / "fresh") == []
 
 
 def test_a_changed_stage_rebuilds_only_the_unshipped_outputs_it_reads(tmp_path, trainer, exported):

@@ -611,12 +611,13 @@ def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
     assert stitched["parameters_updated"] == 0 and stitched["d_A"]["states"] > 0
     again = run_sac(tmp_path, "env.transform=direct")
     assert "building" not in again.stdout  # every prerequisite is current: nothing rebuilt
-    stale = run_sac(tmp_path, "env.transform=direct", "preset.perception.epochs=2", SYNCHRONOUS)
-    assert "building perception/m1" in stale.stdout and "building native/m1" in stale.stdout
-    assert list(tmp_path.glob("perception/m1_tiny.stale-*"))  # the old one kept, aside
-    # the evaluation's own folder held the one-epoch run: measured again, the old one aside
-    assert "preset.perception.epochs: 1 in the folder, 2 now" in stale.stdout
-    assert list(tmp_path.glob("sac/m1_tiny_eval_direct_m6_s0.stale-*/metrics.json"))
+    stale = run_sac(tmp_path, "env.transform=stitched", "ridge=2.0")
+    assert "building stitch/case5/linear" in stale.stdout  # the prerequisite that changed,
+    assert "building native/m1" not in stale.stdout  # not the ones it does not touch
+    assert list(tmp_path.glob("stitch/case5_linear_tiny_s0.stale-*"))  # the old one kept, aside
+    # the evaluation's own folder held the ridge-1 run: measured again, the old one aside
+    assert "ridge: 1.0 in the folder, 2.0 now" in stale.stdout
+    assert list(tmp_path.glob("sac/m1_tiny_eval_stitched_m6_linear_s0.stale-*/metrics.json"))
 
 
 @pytest.mark.usefixtures("tiny_root")  # copies of the session's tiny dataset and models

@@ -405,6 +405,20 @@ PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
 """What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
 
 
+def without_unheld(
+    stages: Sequence[Stage], names: Iterable[str], stores: Sequence[str | Path] = ()
+) -> tuple[list[Stage], list[str]]:
+    """``stages`` less those of ``names`` that would run here (no store holds their key and
+    no folder caches it), and those names: what a run that only reads ``names`` keeps."""
+    names = set(names)
+    unheld = [
+        stage.name
+        for stage, action, _ in plan(stages, stores)
+        if stage.name in names and action not in ("cached", "restore")
+    ]
+    return [s for s in stages if s.name not in unheld], unheld
+
+
 def hubs_to_train(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) -> list[str]:
     """The hub stages (every perception model, every native stack: what the model zoo ships,
     :data:`~torchrl_stitch.ledger.SHIPPED`) that a run of ``stages`` would train here rather

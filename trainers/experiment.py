@@ -114,6 +114,11 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
 
+def baseline_names(cfg: DictConfig, driven: list[str]) -> list[str]:
+    """The stage names of every retrain / finetune run."""
+    return [s.name for seed in baseline_seeds(cfg) for s in baseline_stages(cfg, driven, seed)]
+
+
 def baseline_seeds(cfg: DictConfig) -> list[int]:
     """The env seeds whose retrain / finetune run: ``baseline_seeds``, or every seed."""
     return list(cfg.seeds if cfg.baseline_seeds is None else cfg.baseline_seeds)
@@ -198,6 +203,8 @@ def check_cfg(cfg: DictConfig) -> None:
         raise ValueError(f"seeds must list distinct env seeds, e.g. [0,1,2]; got {list(cfg.seeds)}")
     if not cfg.stitchers:
         raise ValueError("stitchers must name at least one stitcher (e.g. [linear, conv])")
+    if cfg.baselines_from not in ("run", "ledger"):
+        raise ValueError(f"unknown baselines_from {cfg.baselines_from!r}; valid: ['run', 'ledger']")
     unknown = set(cfg.baselines) - {"retrain", "finetune"}
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; valid: ['retrain', 'finetune']")
@@ -250,7 +257,7 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
                 f"figures/{name}"
             )
         if "driving" in entry:
-            modes = case_baselines(cfg, case)
+            modes = [m for m in cfg.baselines if m in entry["driving"]]  # those it holds
             names = method_stages(case, kinds, [], seed)
             clips = {"native": record_name(entry["target"], seed), NO_ACTION: names[NO_ACTION]}
             clips.update({kind: names[kind] for kind in kinds})
@@ -314,6 +321,19 @@ def main(cfg: DictConfig) -> None:
     if cfg.only is not None:
         stages = select(stages, list(cfg.only))
     stores = default_stores(cfg.preset.name) if cfg.restore else []
+    baselines = {c: case_baselines(cfg, c) for c in driven}
+    if cfg.baselines_from == "ledger":  # read where held, never trained here
+        stages, unheld = prerequisites.without_unheld(stages, baseline_names(cfg, driven), stores)
+        baselines = {
+            c: [
+                m
+                for m in modes
+                if not any(method_stages(c, [], [m], s)[m] in unheld for s in baseline_seeds(cfg))
+            ]
+            for c, modes in baselines.items()
+        }
+        if unheld:
+            print(f"Not in the results ledger, left out: {', '.join(unheld)}", flush=True)
     untrained = [] if cfg.fallback is None else prerequisites.hubs_to_train(stages, stores)
     if untrained and not cfg.plan:
         sys.exit(run_fallback(cfg, untrained))
@@ -367,10 +387,11 @@ def main(cfg: DictConfig) -> None:
         aligned,
         {c: a[0] for c, a in applicable.items()},
         {c: a[1] for c, a in applicable.items() if a[1]},
-        {c: case_baselines(cfg, c) for c in driven},
+        baselines,
         cfg.blind,
         list(cfg.seeds),
         baseline_seeds(cfg),
+        {o.name for o in outcomes if o.status == "restored"},
     )
     roots = prerequisites.roots_of(cfg)
     meta = {

@@ -4,7 +4,7 @@ structure (driving with paired intervals, costs, alignment), by the names
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference
 from torchrl_stitch.registry import CASES
@@ -144,12 +144,15 @@ def build_results(
     blind: bool,
     seeds: Sequence[int] = (0,),
     baseline_seeds: Sequence[int] | None = None,
+    restored: Collection[str] = (),
 ) -> dict:
     """``results.json``'s tables from ``metrics`` (stage name -> its ``metrics.json``) of
     every seed; ``stitchers`` lists the stitchers fitted for each case, ``not_applicable`` why
     the others were not, ``baselines`` the baselines run for each driven case, on
     ``baseline_seeds`` (a subset of ``seeds``; ``None``: all of them). Driving figures pool
-    the seeds x routes a method ran on; costs and alignment are means over those seeds."""
+    the seeds x routes a method ran on; costs and alignment are means over those seeds. A
+    driving row whose stages are all ``restored`` (read from the ledger or the shipped models'
+    records, not run) says so (``"restored": true``)."""
     baseline_seeds = list(seeds if baseline_seeds is None else baseline_seeds)
     cases = {}
     for name in (c for c in CASES if c in {*driven, *aligned}):
@@ -179,6 +182,9 @@ def build_results(
             }
             for method, diff in paired_to_no_shift(entry["driving"]).items():
                 entry["driving"][method]["ds_minus_no_shift"] = diff
+            for m, on in ran_on.items():
+                if all(methods[s][m] in restored for s in on):
+                    entry["driving"][m]["restored"] = True
             entry["unpaired"] = _unpaired(metrics, name, kinds, seeds)
             if PAIRED_REFERENCE in entry["driving"]:
                 reference = route_units(entry["driving"][PAIRED_REFERENCE]["ds_by_route"])

@@ -48,6 +48,10 @@ def _driving_cells(d: Mapping) -> list:
 
 DRIVING_HEADERS = ["RC", "DS", "DS 95% CI", "DS per seed", "seeds x routes"]
 
+RESTORED = "(ledger)"
+"""The mark of a driving row read from the committed ledger or the shipped models' records
+(its stages restored, not run here)."""
+
 
 def driving_table(results: Mapping) -> str:
     """Table 1: RC and DS (mean ± std over seeds x routes, the two-level bootstrap 95 %
@@ -59,7 +63,7 @@ def driving_table(results: Mapping) -> str:
             rows.append(
                 [
                     name,
-                    method,
+                    f"{method} {RESTORED}" if d.get("restored") else method,
                     *_driving_cells(d),
                     _paired(d.get("ds_minus_no_shift")),
                     _fmt(d["d_A"], 3),
@@ -257,7 +261,8 @@ def render_report(
         "",
         "`no shift` is the native stack with its own encoder; `d_A` is the mean total variation "
         "between the native pipeline's and the tested pipeline's action distributions on "
-        "paired test states.",
+        "paired test states. A method marked (ledger) was not run here: its row is the "
+        "committed results ledger's (or the shipped models' records'), restored by stage key.",
         "",
         driving_table(results),
         "",

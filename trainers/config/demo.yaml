@@ -8,13 +8,14 @@ defaults:
   - _self_
 
 cases: [case1, case5]
-baseline_cases: []
+baseline_cases: [case1, case5]
 alignment_cases: null
 seeds: [0]
 stitchers: [linear, conv]
 extra_stitchers: []
 unpaired_stitchers: []
-baselines: []        # the full preset's retrain / finetune train for an hour each: not run here
+baselines: [retrain, finetune]
+baselines_from: ledger  # an hour of training each: read from the results ledger, never run here
 pairs_steps: 1000    # the stitchers' paired dataset: 1,000 rows (the full preset's: 6,000)
 record_routes: []    # no videos
 collector:

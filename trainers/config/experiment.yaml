@@ -27,6 +27,9 @@ pairs_steps: null    # rows of the paired dataset of the downstream's world that
                      # averages (null: the preset's, preset.data.steps; N: a dataset of N rows
                      # of its own, collected into data_root/sim_<preset>_<N>steps)
 baselines: [retrain, finetune]  # downstream adaptations compared against (Table 1 and 2)
+baselines_from: run  # run: the baselines' stages run here (or restore where held); ledger:
+                     # they never run here: each row is read where the results ledger or
+                     # this root holds its stage, and left out (named) where neither does
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 blind: true          # drive each native stack blind (a constant latent): the perception control
 ridge: 0.0           # ridge term of linear / spatial_linear stitchers
