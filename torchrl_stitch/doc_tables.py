@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from torchrl_stitch.metrics.rescore import rescored
-from torchrl_stitch.report import driving_table
+from torchrl_stitch.report import driving_table, unpaired_table
 from torchrl_stitch.reporting import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,7 +108,21 @@ def demo(root: Path) -> str:
     return driving_table(_read(root, DEMO))
 
 
-TABLES: dict[str, Callable[[Path], str]] = {"native_full": native_full, "demo": demo}
+UNPAIRED = "docs/results/beyond/unpaired_s0/results.json"
+"""The unpaired stitchers beside paired ``linear`` at the full preset, env seed 0 (an
+experiment's ``results.json``, copied)."""
+
+
+def unpaired(root: Path) -> str:
+    """The table of the stitchers fitted without pairs, as the experiment prints it."""
+    return unpaired_table(_read(root, UNPAIRED))
+
+
+TABLES: dict[str, Callable[[Path], str]] = {
+    "native_full": native_full,
+    "demo": demo,
+    "unpaired": unpaired,
+}
 """Every rendered table, by the name its markers give."""
 
 _BLOCK = re.compile(r"(<!-- table: (\w+) -->\n)(.*?)(<!-- /table: \2 -->)", re.S)
