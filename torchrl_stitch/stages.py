@@ -301,8 +301,8 @@ def restore(stage: Stage, entries: Sequence[Path]) -> Outcome:
     )
 
 
-def run_stage(stage: Stage, key: str, log_dir: str | Path, env: dict | None = None) -> Outcome:
-    """Run one stage's command (in ``env``, default this process's environment), its output
+def run_stage(stage: Stage, key: str, log_dir: str | Path) -> Outcome:
+    """Run one stage's command (in this process's environment, started warm), its output
     into ``log_dir/<stage>.log``, and write its record (:data:`RECORD`); raises
     :class:`StageFailed` naming the stage and its log's last lines."""
     log = Path(log_dir) / (stage.name.replace("/", "__") + ".log")
@@ -311,7 +311,7 @@ def run_stage(stage: Stage, key: str, log_dir: str | Path, env: dict | None = No
     start = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"$ {' '.join(stage.command())}\n")
-    rc = run_script(stage.command(), log, env=env)
+    rc = run_script(stage.command(), log)
     seconds = time.perf_counter() - start
     if rc != 0:
         tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
@@ -400,9 +400,13 @@ def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
 
     @ray.remote
     def task(stage: Stage, key: str, log_dir: str, *needed: Outcome) -> Outcome:
-        env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-        env.update({} if threads is None else {"OMP_NUM_THREADS": threads})
-        return run_stage(stage, key, log_dir, env)  # ``needed``: started once they are done
+        if threads is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = threads
+        # started warm, from this Ray worker's own launcher server (a worker runs many tasks);
+        # ``needed``: the task starts once they are done
+        return run_stage(stage, key, log_dir)
 
     outcomes, refs = {}, {}
     for stage, key, record, action, entries in decided:
