@@ -19,9 +19,10 @@ from torchrl_stitch.stages import (
     stage_key,
 )
 
-# a stand-in trainer: writes <out>/metrics.json holding its arguments, counts its runs
+# a stand-in trainer: writes <out>/metrics.json holding its arguments and its thread count,
+# counts its runs
 TRAINER = """
-import json, sys
+import json, os, sys
 from pathlib import Path
 args = dict(a.split("=", 1) for a in sys.argv[1:])
 if args.get("fail") == "true":
@@ -29,7 +30,8 @@ if args.get("fail") == "true":
     sys.exit(3)
 out = Path(args["out"])
 out.mkdir(parents=True, exist_ok=True)
-(out / "metrics.json").write_text(json.dumps(args))
+threads = os.environ.get("OMP_NUM_THREADS")
+(out / "metrics.json").write_text(json.dumps({**args, "threads": threads}))
 with open(args["counter"], "a") as f:
     f.write(args["name"] + "\\n")
 """
@@ -212,7 +214,8 @@ def test_every_stage_records_the_commit_its_code_ran_at(tmp_path):
 
 def test_ray_runs_the_graph_as_the_serial_executor_does(tmp_path, trainer):
     """executor="ray": each stage a Ray task after the stages it needs; the same keys,
-    records and outputs as serial, a rerun all cached, a failing stage named."""
+    records and outputs as serial (the driver's thread count, not the one Ray gives a task),
+    a rerun all cached, a failing stage named."""
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
