@@ -405,6 +405,11 @@ PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
 """What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
 
 
+HELD = ("cached", "restore")
+"""The plan's actions of a stage that does not run here: its folder holds its key, or a store
+(the shipped weights, the ledger) does."""
+
+
 def without_unheld(
     stages: Sequence[Stage], names: Iterable[str], stores: Sequence[str | Path] = ()
 ) -> tuple[list[Stage], list[str]]:
@@ -414,7 +419,7 @@ def without_unheld(
     unheld = [
         stage.name
         for stage, action, _ in plan(stages, stores)
-        if stage.name in names and action not in ("cached", "restore")
+        if stage.name in names and action not in HELD
     ]
     return [s for s in stages if s.name not in unheld], unheld
 
@@ -426,7 +431,7 @@ def hubs_to_train(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) ->
     return [
         stage.name
         for stage, action, _ in plan(stages, stores)
-        if stage.name.split("/")[0] in SHIPPED and action not in ("cached", "restore")
+        if stage.name.split("/")[0] in SHIPPED and action not in HELD
     ]
 
 

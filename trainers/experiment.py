@@ -114,9 +114,9 @@ def make_stages(cfg: DictConfig, driven: list[str], aligned: list[str]) -> list[
     return prerequisites.with_prerequisites(cfg, stages, cfg.action)
 
 
-def baseline_names(cfg: DictConfig, driven: list[str]) -> list[str]:
-    """The stage names of every retrain / finetune run."""
-    return [s.name for seed in baseline_seeds(cfg) for s in baseline_stages(cfg, driven, seed)]
+def baseline_names(cfg: DictConfig, case: str, mode: str) -> list[str]:
+    """The stages of one case's retrain or finetune, one per baseline seed."""
+    return [method_stages(case, [], [mode], seed)[mode] for seed in baseline_seeds(cfg)]
 
 
 def baseline_seeds(cfg: DictConfig) -> list[int]:
@@ -323,13 +323,12 @@ def main(cfg: DictConfig) -> None:
     stores = default_stores(cfg.preset.name) if cfg.restore else []
     baselines = {c: case_baselines(cfg, c) for c in driven}
     if cfg.baselines_from == "ledger":  # read where held, never trained here
-        stages, unheld = prerequisites.without_unheld(stages, baseline_names(cfg, driven), stores)
+        wanted = [
+            n for c, modes in baselines.items() for m in modes for n in baseline_names(cfg, c, m)
+        ]
+        stages, unheld = prerequisites.without_unheld(stages, wanted, stores)
         baselines = {
-            c: [
-                m
-                for m in modes
-                if not any(method_stages(c, [], [m], s)[m] in unheld for s in baseline_seeds(cfg))
-            ]
+            c: [m for m in modes if not set(baseline_names(cfg, c, m)) & set(unheld)]
             for c, modes in baselines.items()
         }
         if unheld:

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from torchrl_stitch.metrics import paired_difference
 from torchrl_stitch.reporting import markdown_table, mean_std
 
-from .results import route_units
+from .results import PAIRED_REFERENCE, route_units
 
 
 def _fmt(value, digits: int = 1, suffix: str = "") -> str:
@@ -187,7 +187,7 @@ def unpaired_table(results: Mapping) -> str:
                     kind,
                     mean_std(d["ds"]),
                     _paired(d.get("ds_minus_no_shift")),
-                    _paired(d.get("ds_minus_linear")),
+                    _paired(d.get(f"ds_minus_{PAIRED_REFERENCE}")),
                     _fmt(d["d_A"], 3),
                     _fmt(case["alignment"].get(kind), 3),
                     _count(frames["new_frames"]),
@@ -202,7 +202,7 @@ def unpaired_table(results: Mapping) -> str:
             "stitcher",
             "DS",
             "DS - no shift (paired)",
-            "DS - linear (paired)",
+            f"DS - {PAIRED_REFERENCE} (paired)",
             "d_A",
             "target metric",
             "new-side frames",
