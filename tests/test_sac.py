@@ -665,10 +665,8 @@ def test_no_trainer_relabels_a_folder_made_with_other_settings(tmp_path):
 
 @pytest.mark.usefixtures("tiny_root")  # copies of the session's tiny dataset and models
 def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
-    run_sac(tmp_path, "mode=train", "env.transform=native", SYNCHRONOUS)
-    train = json.loads(next((tmp_path / "sac").glob("*train_native*/metrics.json")).read_text())
-    assert train["interaction_steps"] == 60 and train["parameters_updated_pct"] == 100.0
-    assert train["d_A"]["total_variation"] == 0.0
+    """The first evaluation trains the native stack it drives (a prerequisite, through the
+    graph); the second finds it current; both drive the trained weights, frozen."""
     for transform in ("direct", "stitched"):
         out = run_sac(
             tmp_path,
@@ -678,7 +676,12 @@ def test_trainer_train_then_eval_native_direct_stitched(tmp_path):
             "stitcher=spatial_linear",
             "record=true",
             "record_routes=[1000001]",
+            SYNCHRONOUS,
         )
+        assert ("building native/m1" in out.stdout) == (transform == "direct")
+        train = json.loads(next((tmp_path / "sac").glob("*train_native*/metrics.json")).read_text())
+        assert train["interaction_steps"] == 60 and train["parameters_updated_pct"] == 100.0
+        assert train["d_A"]["total_variation"] == 0.0
         assert f"eval env.transform={transform}" in out.stdout
         run = next((tmp_path / "sac").glob(f"*eval_{transform}_m2*/metrics.json"))
         metrics = json.loads(run.read_text())
@@ -693,16 +696,14 @@ def test_a_clocked_stack_trains_and_drives_blind_through_the_trainer(tmp_path):
     """``preset.sac.env.clock=true``: the stack reads the time left (19 decisions on merge), its
     d_A contexts are rebuilt with it, and an eval through the same pipeline (the blind
     control) loads it; an env without the clock refuses the clocked stack."""
-    run_sac(
-        tmp_path, "mode=train", "env.transform=native", "preset.sac.env.clock=true", SYNCHRONOUS
-    )
+    # the blind control's prerequisite: the clocked native stack, trained through the graph
+    out = run_sac(tmp_path, "env.transform=blind", "preset.sac.env.clock=true", SYNCHRONOUS)
+    assert "building native/m1" in out.stdout and "eval env.transform=blind" in out.stdout
     run = next((tmp_path / "sac").glob("*train_native*"))
     train = json.loads((run / "metrics.json").read_text())
     assert train["d_A"]["total_variation"] == 0.0
     stack, _ = load_downstream(run / "downstream")
     assert stack.config.clock_steps == 19
-    out = run_sac(tmp_path, "env.transform=blind", "preset.sac.env.clock=true")
-    assert "eval env.transform=blind" in out.stdout
     with pytest.raises(subprocess.CalledProcessError) as err:
         run_sac(tmp_path, "mode=eval", "env.transform=native", f"downstream={run / 'downstream'}")
     assert "(a clock of 19 decisions) but the env's pipeline writes" in err.value.stderr
