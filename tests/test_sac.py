@@ -481,13 +481,14 @@ def test_a_compiled_update_is_the_eager_update(encoder_checkpoints):
     assert diffs.max() <= 2 * lr * updates
     assert parameter_hash(compiled) != parameter_hash(downstream(env))  # it did learn
     # weights changed in place (as SoftUpdate and Adam change them) reach the compiled graph
+    # (called with gradients on, as in an update: the graph compiled above, not a new one)
     losses = []
     for ds in (eager, compiled):
         with torch.no_grad():
             for p in ds.sac_loss.target_qvalue_network_params.values(True, True):
                 p.mul_(3.0)
-            out = ds._sac_loss(ds.summarize(batch.clone()))
-        losses.append(out["loss_qvalue"])
+        out = ds._sac_loss(ds.summarize(batch.clone()))
+        losses.append(out["loss_qvalue"].detach())
     assert torch.allclose(losses[1], losses[0], rtol=1e-4)
 
 
