@@ -17,6 +17,10 @@ from torchrl_stitch.transforms import EncoderTransform
 
 CONFIG = MODELS["m1"].config
 ENV = partial(make_env, suite="suite1", modality="fused", labels=False, seed=0)
+FORKED = {"mp_start_method": "fork"}
+"""Batched envs here hold the simulator only (the transform runs in this process): workers
+forked, not spawned, start without importing torch again. Spawned workers, which pickle the
+env factory, are tested in tests/test_envs.py."""
 
 
 def encoder():
@@ -56,7 +60,7 @@ def test_serial_env_inside():
 
 
 def test_parallel_env_outside():
-    env = TransformedEnv(ParallelEnv(2, ENV), EncoderTransform.for_perception(encoder()))
+    env = TransformedEnv(ParallelEnv(2, ENV, **FORKED), EncoderTransform.for_perception(encoder()))
     try:
         check_env_specs(env)
         td = env.rollout(2)
@@ -147,7 +151,8 @@ def test_any_module_in_keys_order_and_inferred_specs(batched):
         in_keys=[("sensors", "lidar"), ("sensors", "cameras")],
         out_keys=["pooled", "diff"],
     )
-    env = TransformedEnv(ENV() if batched is None else batched(2, ENV), t)
+    batched_kwargs = FORKED if batched is ParallelEnv else {}
+    env = TransformedEnv(ENV() if batched is None else batched(2, ENV, **batched_kwargs), t)
     try:
         check_env_specs(env)
         td = env.rollout(2)

@@ -60,7 +60,8 @@ def test_out_key_and_other_target_shape():
 
 def test_serial_and_parallel_envs():
     serial = SerialEnv(2, lambda: TransformedEnv(ENV(), pipeline()))
-    parallel = TransformedEnv(ParallelEnv(2, ENV), pipeline())
+    # (the workers hold the simulator only: forked, they start without importing torch again)
+    parallel = TransformedEnv(ParallelEnv(2, ENV, mp_start_method="fork"), pipeline())
     try:
         for env in (serial, parallel):
             check_env_specs(env)

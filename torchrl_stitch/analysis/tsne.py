@@ -16,20 +16,23 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from sklearn.cluster import KMeans  # noqa: E402
-from sklearn.manifold import TSNE  # noqa: E402
-from sklearn.metrics import adjusted_rand_score  # noqa: E402
 
 from torchrl_stitch.figures import save_figure  # noqa: E402
 
 from .cka import to_matrix  # noqa: E402
 
 
+# scikit-learn is imported where a figure is computed: importing it costs a second of every
+# process that reads this package (each stitch stage among them)
 def _kmeans_labels(z: np.ndarray, n_clusters: int, seed: int) -> np.ndarray:
+    from sklearn.cluster import KMeans
+
     return KMeans(n_clusters=n_clusters, random_state=seed, n_init=10).fit_predict(z)
 
 
 def _tsne(z: np.ndarray, seed: int, perplexity: float) -> np.ndarray:
+    from sklearn.manifold import TSNE
+
     return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(
         z
     )
@@ -59,6 +62,8 @@ def tsne_pair(
     if perplexity <= 0:
         raise ValueError(f"perplexity must be positive, got {perplexity}")
     perplexity = min(float(perplexity), n - 1.0)
+    from sklearn.metrics import adjusted_rand_score
+
     labels = _kmeans_labels(a, n_clusters, seed)
     return {
         "embedding_a": _tsne(a, seed, perplexity),
