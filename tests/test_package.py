@@ -59,6 +59,13 @@ def test_the_transforms_and_stitchers_import_no_simulator_pygame_or_hydra():
     assert imported("torchrl_stitch.transforms, torchrl_stitch.stitching", watched) == []
 
 
+def test_the_stages_libraries_import_scikit_learn_only_for_a_figure():
+    """scikit-learn (the t-SNE figures) costs a second of every process that imports it: the
+    stitch, encode and downstream stages start without it."""
+    stages = "torchrl_stitch.training.stitch, torchrl_stitch.downstream, torchrl_stitch.analysis"
+    assert imported(stages, {"sklearn"}) == []
+
+
 def test_the_data_tables_import_neither_torch_nor_the_simulator():
     tables = "torchrl_stitch.registry, torchrl_stitch.layout, torchrl_stitch.stage_names"
     assert imported(tables, {"highway_env", "torch"}) == []
