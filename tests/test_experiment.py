@@ -551,6 +551,7 @@ def test_with_no_shipped_model_the_fallback_runs_instead_and_says_so_first(
             *TINY,
             f"root={tmp_path}",
             'fallback=["plan=true"]',
+            "baselines_from=ledger",  # (the ledger holds no tiny baseline: said after the first)
         ],
         cwd=ROOT,
     )

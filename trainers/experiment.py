@@ -322,6 +322,7 @@ def main(cfg: DictConfig) -> None:
         stages = select(stages, list(cfg.only))
     stores = default_stores(cfg.preset.name) if cfg.restore else []
     baselines = {c: case_baselines(cfg, c) for c in driven}
+    unheld = []
     if cfg.baselines_from == "ledger":  # read where held, never trained here
         wanted = [
             n for c, modes in baselines.items() for m in modes for n in baseline_names(cfg, c, m)
@@ -331,11 +332,11 @@ def main(cfg: DictConfig) -> None:
             c: [m for m in modes if not set(baseline_names(cfg, c, m)) & set(unheld)]
             for c, modes in baselines.items()
         }
-        if unheld:
-            print(f"Not in the results ledger, left out: {', '.join(unheld)}", flush=True)
     untrained = [] if cfg.fallback is None else prerequisites.hubs_to_train(stages, stores)
-    if untrained and not cfg.plan:
+    if untrained and not cfg.plan:  # (its first line says so: before any other)
         sys.exit(run_fallback(cfg, untrained))
+    if unheld:
+        print(f"Not in the results ledger, left out: {', '.join(unheld)}", flush=True)
     if cfg.plan:
         print(prerequisites.describe_plan(stages, stores))
         if cfg.workers is not None:
