@@ -99,4 +99,25 @@ def test_the_pairs_table_has_one_row_per_m(tmp_path):
     ] == ["16", "64", "622"]
     assert smallest == {"case1/linear": {"miou": 16, "d_A": 64, "ds": 16}}
     assert "| case1 | 0 | 0.500 | 0.500 | 20.0 |" in text  # the lambda table
+    assert "without pairs" not in text
     assert pairs_script.figure(tmp_path / "pairs.png", cfg, rows).stat().st_size > 0
+
+
+def test_the_pairs_table_says_what_m_counts_for_an_unpaired_stitcher():
+    cfg = config("pairs", "cases=[case1]", "stitchers=[decoder_pseudo]", "align_weights=[]")
+    rows = [
+        {
+            "case": "case1",
+            "stitcher": "decoder_pseudo",
+            "pairs": m,
+            "all_pairs": m == 2260,
+            "align_weight": None,
+            "miou": 0.7,
+            "d_A": 0.6,
+            "ds": 30.0,
+        }
+        for m in (256, 2260)
+    ]
+    text, _ = pairs_script.tables(cfg, rows)
+    assert "(decoder_pseudo), m counts their new-side frames" in text
+    assert "against lambda" not in text  # no lambda swept: no empty table

@@ -16,11 +16,13 @@ DS), ``pairs.png`` and ``results.json`` to ``out_dir``.
 from __future__ import annotations
 
 import json
+import shlex
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_stitch import prerequisites
@@ -29,6 +31,7 @@ from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import markdown_table
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.stage_names import native_name
+from torchrl_stitch.stitching.kinds import STITCHERS
 
 register_resolvers()
 
@@ -170,10 +173,17 @@ def tables(cfg: DictConfig, rows: list[dict]) -> tuple[str, dict]:
             for k, v in smallest.items()
         ],
     )
-    text = (
-        f"## Against the number of pairs\n\n{markdown_table(headers, body)}\n\n"
-        f"{keep}\n\n## conv (plain start, all pairs) against lambda\n\n{lam_table}\n"
+    unpaired = [k for k in cfg.stitchers if STITCHERS[k].unpaired]
+    note = (
+        f"For the stitchers fitted without pairs ({', '.join(unpaired)}), m counts their "
+        "new-side frames; the old side, where one is read, stays the other half of the train "
+        "routes.\n\n"
+        if unpaired
+        else ""
     )
+    text = f"## Against the number of pairs\n\n{markdown_table(headers, body)}\n\n{note}{keep}\n"
+    if lam:
+        text += f"\n## conv (plain start, all pairs) against lambda\n\n{lam_table}\n"
     return text, smallest
 
 
@@ -206,7 +216,7 @@ def main(cfg: DictConfig) -> None:
     outcomes = prerequisites.run_graph(everything, out / "logs", "pairs")
     rows = point_rows(cfg, stages)
     text, smallest = tables(cfg, rows)
-    command = f"python trainers/pairs.py preset={cfg.preset.name}"
+    command = shlex.join(["python", "trainers/pairs.py", *HydraConfig.get().overrides.task])
     (out / "pairs.md").write_text(
         f"Stitchers against the pairs they are fitted on, preset `{cfg.preset.name}`, env seed "
         f"{cfg.seed}; DS on {cfg.preset.sac.run.final_eval_routes} eval routes, `d_A` on the "
