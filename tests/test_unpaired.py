@@ -2,18 +2,22 @@
 pseudo-labels, and the new and old sides on disjoint routes."""
 
 import json
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 from test_stitch_training import TINY, checkpoint
 
-from torchrl_stitch.data import collect_dataset, load_manifest
+from torchrl_stitch.data import collect_dataset, collect_paired, load_manifest
+from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASES, MODELS
 from torchrl_stitch.stitching import accepted_options, make_stitcher, not_applicable
 from torchrl_stitch.stitching import functional as F
 from torchrl_stitch.training.stitch import pseudo_labels, stitch_case, unpaired_rows
 
+ROOT = Path(__file__).resolve().parents[1]
 UNPAIRED_KINDS = [
     "moments",
     "decoder_label",
@@ -129,3 +133,78 @@ def test_an_unpaired_stitcher_fits_on_the_new_side_and_records_both_sides_routes
     assert metrics["alignment_table"]["stitched"] is not None
     written = json.loads((root / kind / "metrics.json").read_text())
     assert written["unpaired"] == sides and written["stitcher"] == kind
+
+
+def new_sensors_dataset(root):
+    """A dataset of case 5's new sensors only (suite2 on both sides, other routes than the
+    paired dataset's: another seed), as a user after the hardware change collects it."""
+    sides = {"scenario": "merge", "suite": "suite2", "domain": "sim"}
+    path = root / "data" / "new_sensors_only"
+    if not (path / "manifest.json").exists():
+        both = {**sides, "pair_suite": "suite2", "pair_domain": "sim"}
+        collect_paired(path, both, TINY["steps"], seed=7, test_fraction=0.5)  # both splits
+    return path
+
+
+def test_a_dataset_of_the_new_sensors_only_fits_through_the_new_model_alone(root):
+    spec = CASES["case5"]  # m6 (suite2) -> m1 (suite1): suite1 is gone
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    new_data = new_sensors_dataset(root)
+    options = {"epochs": 1, "batch_size": 6}
+    metrics = stitch_case(
+        spec, "decoder_pseudo", options, src, tgt, new_data, root / "new", new_sensors_only=True
+    )
+    episodes = [e for e in load_manifest(new_data)["episodes"] if e["split"] == "train"]
+    assert metrics["unpaired"]["new"] == sorted(e["route_seed"] for e in episodes)
+    assert metrics["unpaired"]["old"] == [] and metrics["unpaired"]["old_frames"] == 0
+    assert metrics["n_pairs"] == sum(e["length"] for e in episodes)  # every new-side frame
+    table = metrics["alignment_table"]
+    assert table["target_native"] is None  # the old sensors are gone: nothing to compare
+    assert 0.0 <= table["stitched"] <= 1.0 and 0.0 <= table["source_native"] <= 1.0
+    assert set(metrics["alignment"].values()) == {None}
+    assert metrics["pairs_cost"]["dataset_rows"] == load_manifest(new_data)["written"]
+
+
+def test_a_dataset_of_the_new_sensors_only_refuses_what_it_cannot_fit(root):
+    spec = CASES["case5"]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    new_data = new_sensors_dataset(root)
+    with pytest.raises(ValueError, match=r"'moments' reads old latents .* \['decoder_label'"):
+        stitch_case(spec, "moments", {}, src, tgt, new_data, root / "m", new_sensors_only=True)
+    with pytest.raises(ValueError, match="no side of .* shows the new model's suite 'suite1'"):
+        stitch_case(  # case 1's new model sees suite1, which this dataset does not show
+            CASES["case1"],
+            "decoder_pseudo",
+            {"epochs": 1},
+            checkpoint(root, "m2"),
+            tgt,
+            new_data,
+            root / "m2",
+            new_sensors_only=True,
+        )
+
+
+def test_the_trainer_fits_on_a_dataset_of_the_new_sensors_only(root, tiny_root):
+    new_data = new_sensors_dataset(root)  # (collected by this module: anywhere on disk)
+    command = [
+        sys.executable,
+        str(ROOT / "trainers" / "stitch.py"),
+        "preset=tiny",
+        "logger.backend=none",
+        f"data_root={tiny_root}/data",
+        f"perception_root={tiny_root}/perception",
+        f"stitch_root={tiny_root}/stitch",
+        "source=m6",
+        "target=m1",
+        "stitcher=decoder_pseudo",
+        f"new_data={new_data}",
+    ]
+    out = run_captured(command, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "building" not in out.stdout  # its two models are current; nothing paired is read
+    metrics = json.loads(
+        next((tiny_root / "stitch").glob("case5_decoder_pseudo_*/metrics.json")).read_text()
+    )
+    assert metrics["unpaired"]["old"] == [] and metrics["alignment_table"]["target_native"] is None
+    refused = run_captured([*command[:-2], "stitcher=linear", f"new_data={new_data}"], cwd=ROOT)
+    assert refused.returncode != 0 and "'linear' reads old latents" in refused.stderr

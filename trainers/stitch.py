@@ -4,12 +4,14 @@
     python trainers/stitch.py source=m3 target=m2 stitcher=linear       # any two registry models
     python trainers/stitch.py source=runs/perception/mine/model target=m1   # a user's checkpoint
     python trainers/stitch.py case=case5 stitcher=policy                # through the downstream
+    python trainers/stitch.py source=m6 target=m1 stitcher=decoder_pseudo new_data=runs/data/mine
 
 ``source`` / ``target`` are registry ids or perception checkpoints (default: the case's); the
 pairs come from the paired dataset whose sides show both suites, encoded once per update by
-``trainers/encode.py``. Builds the dataset, the registry perception models, the encoded pairs
-and (for a policy stitcher) the target's native stack first, when missing or stale, through
-the stage graph of :mod:`prerequisites`. Writes
+``trainers/encode.py``; with ``new_data``, a dataset of the new sensors only (the old ones
+gone) is read instead, by the source model alone. Builds the dataset, the registry
+perception models, the encoded pairs and (for a policy stitcher) the target's native stack
+first, when missing or stale, through the stage graph of :mod:`prerequisites`. Writes
 ``stitcher.safetensors`` + ``stitcher.json``, ``metrics.json`` and the figures; a folder that
 holds a fit with other settings is moved aside first.
 """
@@ -26,7 +28,11 @@ from torchrl_stitch.reporting import make_logger, markdown_table
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.run_settings import claim_run_dir, run_settings
 from torchrl_stitch.stitching import accepted_options, stitcher_class
-from torchrl_stitch.training.stitch import CLOSED_FORM_PAIRS, stitch_case
+from torchrl_stitch.training.stitch import (
+    CLOSED_FORM_PAIRS,
+    check_new_sensors_only,
+    stitch_case,
+)
 from torchrl_stitch.updates import update_of
 
 
@@ -57,11 +63,17 @@ register_resolvers()
 def main(cfg: DictConfig) -> None:
     device = resolve_device(cfg.device)  # a device that is not there, refused before any work
     update = make_update(cfg)
+    if cfg.new_data is not None:  # a kind that reads old latents, refused before any work
+        check_new_sensors_only(cfg.stitcher)
     claim_run_dir(cfg.run_dir, run_settings(cfg), rebuild=True)  # a fit is made whole each time
     p = cfg.preset
     policy = stitcher_class(cfg.stitcher).through_policy
     downstream = cfg.downstream
-    stages = [prerequisites.encode_stage(cfg, cfg.case, cfg.source, cfg.target)]
+    if cfg.new_data is not None:  # the new sensors only: the two models, nothing paired
+        refs = (update.source_ref.model, update.target_ref.model)
+        stages = [prerequisites.perception_stage(cfg, m) for m in refs if m is not None]
+    else:
+        stages = [prerequisites.encode_stage(cfg, cfg.case, cfg.source, cfg.target)]
     if policy and downstream is None:  # the target's native stack, this seed's
         if update.target_ref.model is None:
             raise ValueError(
@@ -72,12 +84,15 @@ def main(cfg: DictConfig) -> None:
         downstream = prerequisites.native_checkpoint(
             cfg, update.target_ref.model, cfg.seed, "discrete"
         )
-    prerequisites.build(prerequisites.with_prerequisites(cfg, stages), cfg.build_logs)
+    if stages:  # (two checkpoints on a dataset of the new sensors: nothing to build)
+        prerequisites.build(prerequisites.with_prerequisites(cfg, stages), cfg.build_logs)
     checkpoints = {
         "source": update.source_ref.checkpoint(cfg.perception_root, p.name),
         "target": update.target_ref.checkpoint(cfg.perception_root, p.name),
     }
-    dataset = update.dataset.path(cfg.data_root, p.name, steps=prerequisites.pairs_steps(cfg))
+    dataset = cfg.new_data or update.dataset.path(
+        cfg.data_root, p.name, steps=prerequisites.pairs_steps(cfg)
+    )
     kind = stitcher_class(cfg.stitcher)
     n_pairs = cfg.n_pairs or (
         None if kind.through_decoder or kind.through_policy else CLOSED_FORM_PAIRS
@@ -95,7 +110,8 @@ def main(cfg: DictConfig) -> None:
         device=device,
         downstream_checkpoint=downstream,
         figures=cfg.figures,
-        pairs=encoded_dir(cfg.stitch_root, update.name, p.name) / "pairs",
+        pairs=None if cfg.new_data else encoded_dir(cfg.stitch_root, update.name, p.name) / "pairs",
+        new_sensors_only=cfg.new_data is not None,
     )
     logger = make_logger(
         cfg.logger.backend, cfg.run_dir, f"stitch_{update.name}", cfg.logger.project
@@ -112,7 +128,8 @@ def main(cfg: DictConfig) -> None:
 
     print(
         f"\n{update.name} ({update.factor}): {update.source} -> {update.target}, {cfg.stitcher} "
-        f"stitcher fitted on {metrics['n_pairs']} pairs in {metrics['fit_time_s']:.3f} s\n"
+        f"stitcher fitted on {metrics['n_pairs']} {'new-side frames' if kind.unpaired else 'pairs'}"
+        f" in {metrics['fit_time_s']:.3f} s\n"
     )
     print(
         markdown_table(

@@ -25,6 +25,7 @@ from torchrl_stitch.analysis import (
     tsne_pair,
 )
 from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
+from torchrl_stitch.data import load_manifest
 from torchrl_stitch.models.perception import PerceptionModel, load_perception
 from torchrl_stitch.training.perception import (
     encode,
@@ -65,10 +66,50 @@ def encode_splits(
     return splits, seconds
 
 
+def encode_new_side(
+    source: PerceptionModel, dataset_path
+) -> tuple[dict[str, TensorDict], dict[str, float]]:
+    """Per split, the source latents ``z_src`` and the ``labels`` of a dataset of the new
+    sensors only (the side that shows the source model's suite in its domain; no target
+    latents: the old sensors are gone); and the seconds each split took."""
+    side = new_sensors_side(dataset_path, source.config)
+    keys = source.config.sensor_keys
+    splits, seconds = {}, {}
+    for split in SPLITS:
+        tic = time.perf_counter()
+        data = side_data(dataset_path, side, split, keys)
+        if data.shape[0] == 0:
+            raise ValueError(
+                f"{dataset_path} holds no {split} rows: collect more steps (or a larger "
+                "test_fraction), so that the stitcher has rows to fit on and to be scored on"
+            )
+        z_src = encode(source.encoder, data["sensors"], keys)
+        splits[split] = TensorDict(
+            {"z_src": z_src, "labels": data["labels"]}, batch_size=[z_src.shape[0]]
+        )
+        seconds[split] = time.perf_counter() - tic
+    return splits, seconds
+
+
+def new_sensors_side(dataset_path, config) -> str:
+    """The side (``"a"``, else ``"b"``) of a collected dataset that shows ``config``'s suite
+    rendered in its domain; refused, naming both sides, where neither does."""
+    env = load_manifest(dataset_path)["identity"]["env"]
+    sides = {"a": (env["suite"], env["domain"]), "b": (env["pair_suite"], env["pair_domain"])}
+    for side, shown in sides.items():
+        if shown == (config.suite, config.domain):
+            return side
+    raise ValueError(
+        f"no side of {dataset_path} shows the new model's suite {config.suite!r} in domain "
+        f"{config.domain!r} (sides: a={'/'.join(sides['a'])}, b={'/'.join(sides['b'])}): "
+        "collect it with trainers/collect.py env.suite=<its suite> env.domain=<its domain>"
+    )
+
+
 def native_scores(source: PerceptionModel, target: PerceptionModel, test: TensorDict) -> dict:
     """The decoders' metrics on the test split without a stitcher: the source decoder on its
-    own latents, the target decoder on its own and on the source's (``direct``, where the
-    shapes match; else ``None``)."""
+    own latents, the target decoder on its own (``None`` without target latents) and on the
+    source's (``direct``, where the shapes match; else ``None``)."""
     extent = target.config.bev_extent_m
 
     def score(decoder, latents, supervision):
@@ -78,7 +119,9 @@ def native_scores(source: PerceptionModel, target: PerceptionModel, test: Tensor
     supervision = target.config.supervision
     return {
         "source_native": score(source.decoder, test["z_src"], source.config.supervision),
-        "target_native": score(target.decoder, test["z_tgt"], supervision),
+        "target_native": score(target.decoder, test["z_tgt"], supervision)
+        if "z_tgt" in test.keys()
+        else None,
         "direct": score(target.decoder, test["z_src"], supervision) if same_shape else None,
     }
 

@@ -3,7 +3,9 @@
 Source encoder on the source side of the case's paired dataset, target encoder on the target
 side; the stitcher is fitted on ``n_pairs`` training pairs and evaluated on the held-out test
 split: alignment MSE and CKA, and the *target decoder's* metric on source-native,
-target-native, direct and stitched latents.
+target-native, direct and stitched latents. A stitcher that reads no old latent may instead
+fit on a dataset of the new sensors only (``new_sensors_only``): the old sensors are gone, so
+the measures that compare with target latents are ``None``.
 """
 
 from __future__ import annotations
@@ -26,9 +28,11 @@ from torchrl_stitch.models import decode_detections
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CaseSpec
 from torchrl_stitch.reporting import write_json
-from torchrl_stitch.stitching import make_stitcher, save_stitcher
+from torchrl_stitch.stitching import make_stitcher, save_stitcher, stitcher_class
+from torchrl_stitch.stitching.kinds import STITCHERS
 from torchrl_stitch.training.encoded import (
     check_models,
+    encode_new_side,
     encode_splits,
     load_pairs,
     native_scores,
@@ -44,6 +48,15 @@ from torchrl_stitch.updates import Update, case_update
 
 CLOSED_FORM_PAIRS = 2048
 """Pairs the paper fits its linear stitcher on."""
+ALIGNMENT_MEASURES = (
+    "mse_stitched",
+    "relative_residual",
+    "mse_direct",
+    "cka_stitched",
+    "cka_source_target",
+)
+"""What a fit's ``alignment`` holds: the stitched and the source latents against the target
+latents of the same test states."""
 
 
 def pairs_cost(dataset_path: str | Path, pairs: int) -> dict:
@@ -106,6 +119,31 @@ def unpaired_rows(
     return new, old, routes
 
 
+def new_sensors_rows(
+    dataset_path: str | Path, new_frames: int | None, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Train rows of a dataset of the new sensors only, for a stitcher fitted without pairs:
+    every train episode on the new side (``new_frames`` of its rows drawn by ``seed``;
+    ``None``: all), none on the old side. Returns them as :func:`unpaired_rows` does."""
+    episodes = [e for e in load_manifest(dataset_path)["episodes"] if e["split"] == "train"]
+    rows = sum(e["length"] for e in episodes)
+    new = torch.randperm(rows, generator=torch.Generator().manual_seed(seed))
+    new = new[:new_frames] if new_frames is not None else new
+    routes = {"new": sorted(e["route_seed"] for e in episodes), "old": []}
+    return new, torch.zeros(0, dtype=torch.long), routes
+
+
+def check_new_sensors_only(kind: str) -> None:
+    """Refuse a stitcher that cannot fit on the new sensors alone, naming those that can."""
+    able = [k for k, c in STITCHERS.items() if c.unpaired and not c.reads_target_latents]
+    if kind not in able:
+        stitcher_class(kind)  # an unknown kind: named as such
+        raise ValueError(
+            f"stitcher {kind!r} reads old latents (pairs, or old data of other routes), which "
+            f"a dataset of the new sensors only does not hold; stitchers fitted on it: {able}"
+        )
+
+
 def pseudo_labels(source, z_src: torch.Tensor, batch_size: int = 256) -> TensorDict:
     """The BEV the source model's own decoder reads from ``z_src``: the labels an unpaired
     stitcher is trained on when no ground truth is kept."""
@@ -146,6 +184,7 @@ def stitch_case(
     downstream_checkpoint: str | Path | None = None,
     figures: bool = True,
     pairs: str | Path | None = None,
+    new_sensors_only: bool = False,
 ) -> dict:
     """Fit a ``kind`` stitcher for ``case`` (a registry case or any :class:`Update`) on
     ``n_pairs`` training pairs (``None``: all); write ``stitcher.*``, ``metrics.json`` and,
@@ -153,9 +192,14 @@ def stitch_case(
     update's encode stage (:func:`~torchrl_stitch.training.encoded.encode_update`: both
     splits encoded, the native decoders scored); without it both are computed here. A
     stitcher fitted through the policy (``policy``, ``policy_conv``) reads the frozen
-    downstream at ``downstream_checkpoint`` and the pairs' recorded actions."""
+    downstream at ``downstream_checkpoint`` and the pairs' recorded actions. With
+    ``new_sensors_only``, ``dataset_path`` is a dataset of the new sensors only
+    (:func:`check_new_sensors_only` says which kinds fit on it): its side that shows the
+    source model's sensors is read, nothing else."""
     if n_pairs is not None and n_pairs <= 0:
         raise ValueError(f"n_pairs must be positive, got {n_pairs}")
+    if new_sensors_only:
+        check_new_sensors_only(kind)
     if isinstance(case, CaseSpec):
         case = case_update(case.name)
     run_dir = Path(run_dir)
@@ -164,7 +208,10 @@ def stitch_case(
     source.to(device)  # encoding on the device; the closed forms fit in float64 on the CPU
     target.to(device)
     check_models(case, src_meta, tgt_meta)
-    if pairs is None:
+    if new_sensors_only:
+        splits, encode_s = encode_new_side(source, dataset_path)
+        natives = native_scores(source, target, splits["test"])
+    elif pairs is None:
         splits, encode_s = encode_splits(case, source, target, dataset_path)
         natives = native_scores(source, target, splits["test"])
     else:  # the update's encode stage, shared by its stitchers
@@ -179,7 +226,8 @@ def stitch_case(
     if stitcher.through_policy:  # fitted on sequences: whole episodes
         pick, starts = episode_pick(split_episodes(dataset_path, "train"), n_pairs, seed)
     elif stitcher.unpaired:  # the new side and the old side on disjoint routes
-        pick, old_rows, routes = unpaired_rows(dataset_path, n_pairs, seed)
+        rows = new_sensors_rows if new_sensors_only else unpaired_rows
+        pick, old_rows, routes = rows(dataset_path, n_pairs, seed)
         unpaired = {**routes, "new_frames": len(pick), "old_frames": len(old_rows)}
     else:
         pick = torch.randperm(available, generator=torch.Generator().manual_seed(seed))
@@ -275,18 +323,22 @@ def stitch_case(
         **natives,
         "stitched": evaluate_latents(target.decoder, stitched, test["labels"], supervision, extent),
     }
-    alignment = {
-        "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
-        # the held-out residual against the target latents' own spread (1: no better than
-        # their mean)
-        "relative_residual": float(
-            (stitched - test["z_tgt"]).pow(2).sum()
-            / (test["z_tgt"] - test["z_tgt"].mean(0)).pow(2).sum()
-        ),
-        "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean()) if same_shape else None,
-        "cka_stitched": linear_cka(stitched, test["z_tgt"]),
-        "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
-    }
+    alignment = dict.fromkeys(ALIGNMENT_MEASURES)  # no target latents: none measured
+    if not new_sensors_only:
+        alignment = {
+            "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
+            # the held-out residual against the target latents' own spread (1: no better
+            # than their mean)
+            "relative_residual": float(
+                (stitched - test["z_tgt"]).pow(2).sum()
+                / (test["z_tgt"] - test["z_tgt"].mean(0)).pow(2).sum()
+            ),
+            "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean())
+            if same_shape
+            else None,
+            "cka_stitched": linear_cka(stitched, test["z_tgt"]),
+            "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
+        }
     n_params = stitcher.num_parameters()
     fit_steps = len(getattr(stitcher, "loss_curve", None) or [])
     if curve and curve[-1]["step"] != fit_steps:
@@ -360,10 +412,9 @@ def comparison_figure(
     idx = torch.linspace(0, test["z_src"].shape[0] - 1, n).long()
     labels = test["labels"][idx]
     same_shape = source.config.latent_shape == target.config.latent_shape
-    latents = {
-        f"source ({case.source})": (source.decoder, test["z_src"][idx]),
-        f"target ({case.target})": (target.decoder, test["z_tgt"][idx]),
-    }
+    latents = {f"source ({case.source})": (source.decoder, test["z_src"][idx])}
+    if "z_tgt" in test.keys():  # (a dataset of the new sensors only holds none)
+        latents[f"target ({case.target})"] = (target.decoder, test["z_tgt"][idx])
     if same_shape:
         latents["direct"] = (target.decoder, test["z_src"][idx])
     latents[kind] = (target.decoder, stitched[idx])

@@ -21,6 +21,10 @@ downstream: null     # the native stack a policy stitcher is fitted through (nul
 pairs_steps: null    # rows of the paired dataset of the downstream's world the stitcher fits on
                      # (null: the preset's, preset.data.steps; N: a dataset of N rows of its
                      # own, collected into data_root/sim_<preset>_<N>steps)
+new_data: null       # a dataset of the new sensors only (trainers/collect.py env.suite=<the new
+                     # model's suite>): a stitcher that reads no old latent (decoder_label,
+                     # decoder_pseudo, decoder_pseudo_dense) fits on its train split and is scored
+                     # on its test split; null: the update's paired dataset
 n_pairs: null        # training pairs to fit on; null: 2048 for closed forms, all for conv (the paper)
 ridge: 0.0           # ridge term of linear / spatial_linear (needed when pairs < latent size + 1)
 seed: 0              # pair sampling and conv training
