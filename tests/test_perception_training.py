@@ -1,6 +1,7 @@
 """All nine perception presets train end to end (tiny sizes), resume, and reload."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -13,8 +14,9 @@ from torchrl_stitch.training.perception import train_perception
 
 
 @pytest.fixture(scope="module")
-def datasets(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data")
+def datasets(tmp_path_factory, tiny_prerequisites):
+    root = tmp_path_factory.mktemp("data")  # the session's sim dataset, copied: found current
+    shutil.copytree(tiny_prerequisites / "data" / "sim_tiny", root / "sim_tiny")
     return {
         name: collect_dataset(DATASETS[name], root, "tiny", steps=90) for name in ("sim", "real")
     }

@@ -1,6 +1,7 @@
 """The stitch trainer on tiny models: the alignment table is filled from real runs."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -20,9 +21,19 @@ from torchrl_stitch.updates import case_update
 TINY = {"steps": 90, "epochs": 1, "batch_size": 16, "lr": 2e-3}
 
 
+def module_root(tmp_path_factory, tiny_prerequisites, name):
+    """A module's root holding copies of the session's tiny dataset and models m1, m2 and m6
+    (found current by :func:`checkpoint` and ``collect_dataset``); the others are collected
+    and trained there, once."""
+    root = tmp_path_factory.mktemp(name)
+    for folder in ("data", "perception"):
+        shutil.copytree(tiny_prerequisites / folder, root / folder)
+    return root
+
+
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return tmp_path_factory.mktemp("stitch")
+def root(tmp_path_factory, tiny_prerequisites):
+    return module_root(tmp_path_factory, tiny_prerequisites, "stitch")
 
 
 def checkpoint(root, name):

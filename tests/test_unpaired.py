@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_stitch_training import TINY, checkpoint
+from test_stitch_training import TINY, checkpoint, module_root
 
 from torchrl_stitch.data import collect_dataset, collect_paired, load_manifest
 from torchrl_stitch.launcher import run_captured
@@ -91,8 +91,8 @@ def test_what_an_unpaired_kind_does_not_apply_to_is_said():
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return tmp_path_factory.mktemp("unpaired")
+def root(tmp_path_factory, tiny_prerequisites):
+    return module_root(tmp_path_factory, tiny_prerequisites, "unpaired")
 
 
 def test_the_new_and_old_sides_share_no_state(root):
