@@ -591,17 +591,17 @@ def run_sac(tmp_path, *overrides):
     )
 
 
-def test_the_card_command_runs_bare_and_builds_through_the_graph(tmp_path):
+def test_the_card_command_builds_what_is_missing_through_the_graph(tiny_root):
+    """The card command on a root holding the dataset and m1 but not m6: it builds m6 and
+    every stage after it, and finds the dataset and m1 current (their building is the session
+    fixture's, through the same graph)."""
+    tmp_path = tiny_root
+    shutil.rmtree(tmp_path / "perception" / "m6_tiny")
     # the defaults: case 5 (m6 -> m1), linear (a ridge: the tiny preset has 73 pairs)
     out = run_sac(tmp_path, "env.transform=stitched", "ridge=1.0")
-    for stage in (
-        "collect/sim",
-        "perception/m1",
-        "perception/m6",
-        "stitch/case5/linear",
-        "native/m1",
-    ):
+    for stage in ("perception/m6", "encode/case5", "stitch/case5/linear", "native/m1"):
         assert f"building {stage}" in out.stdout
+    assert "building collect/sim" not in out.stdout and "building perception/m1" not in out.stdout
     assert "eval env.transform=stitched" in out.stdout
     sac = tmp_path / "sac"
     native = json.loads(next(sac.glob("m1_tiny_train_native_s0/metrics.json")).read_text())
