@@ -48,15 +48,6 @@ from torchrl_stitch.updates import Update, case_update
 
 CLOSED_FORM_PAIRS = 2048
 """Pairs the paper fits its linear stitcher on."""
-ALIGNMENT_MEASURES = (
-    "mse_stitched",
-    "relative_residual",
-    "mse_direct",
-    "cka_stitched",
-    "cka_source_target",
-)
-"""What a fit's ``alignment`` holds: the stitched and the source latents against the target
-latents of the same test states."""
 
 
 def pairs_cost(dataset_path: str | Path, pairs: int) -> dict:
@@ -242,7 +233,6 @@ def stitch_case(
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
     decoder_metric = "miou" if supervision == "bev" else "map50"
-    same_shape = source.config.latent_shape == target.config.latent_shape
     fit_kwargs, weights, objectives = {}, None, {}
     if stitcher.through_policy:
         if downstream_checkpoint is None:
@@ -323,22 +313,7 @@ def stitch_case(
         **natives,
         "stitched": evaluate_latents(target.decoder, stitched, test["labels"], supervision, extent),
     }
-    alignment = dict.fromkeys(ALIGNMENT_MEASURES)  # no target latents: none measured
-    if not new_sensors_only:
-        alignment = {
-            "mse_stitched": float((stitched - test["z_tgt"]).pow(2).mean()),
-            # the held-out residual against the target latents' own spread (1: no better
-            # than their mean)
-            "relative_residual": float(
-                (stitched - test["z_tgt"]).pow(2).sum()
-                / (test["z_tgt"] - test["z_tgt"].mean(0)).pow(2).sum()
-            ),
-            "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean())
-            if same_shape
-            else None,
-            "cka_stitched": linear_cka(stitched, test["z_tgt"]),
-            "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
-        }
+    alignment = alignment_measures(stitched, test["z_src"], test.get("z_tgt", None))
     n_params = stitcher.num_parameters()
     fit_steps = len(getattr(stitcher, "loss_curve", None) or [])
     if curve and curve[-1]["step"] != fit_steps:
@@ -402,6 +377,29 @@ def stitch_case(
         comparison_figure(run_dir / "comparison.png", case, kind, source, target, test, stitched)
     write_json(run_dir / "metrics.json", metrics)
     return metrics
+
+
+def alignment_measures(
+    stitched: torch.Tensor, z_src: torch.Tensor, z_tgt: torch.Tensor | None
+) -> dict:
+    """The stitched and the source latents of the test states against their target latents
+    (each ``None`` without target latents: a dataset of the new sensors only)."""
+    held = z_tgt is not None
+    return {
+        "mse_stitched": float((stitched - z_tgt).pow(2).mean()) if held else None,
+        # the held-out residual against the target latents' own spread (1: no better than
+        # their mean)
+        "relative_residual": float(
+            (stitched - z_tgt).pow(2).sum() / (z_tgt - z_tgt.mean(0)).pow(2).sum()
+        )
+        if held
+        else None,
+        "mse_direct": float((z_src - z_tgt).pow(2).mean())
+        if held and z_src.shape == z_tgt.shape
+        else None,
+        "cka_stitched": linear_cka(stitched, z_tgt) if held else None,
+        "cka_source_target": linear_cka(z_src, z_tgt) if held else None,
+    }
 
 
 def comparison_figure(
