@@ -66,32 +66,26 @@ def test_a_chain_needs_two_updates():
         chain_script.check_cfg(config("chain", "chain=[m2,m1]"))
 
 
+def point(stitcher, pairs, all_pairs, miou, d_a, ds, align_weight=None) -> dict:
+    """One row of the pairs sweep, as :func:`pairs.point_rows` writes it (case 1)."""
+    return {
+        "case": "case1",
+        "stitcher": stitcher,
+        "pairs": pairs,
+        "all_pairs": all_pairs,
+        "align_weight": align_weight,
+        "miou": miou,
+        "d_A": d_a,
+        "ds": ds,
+    }
+
+
 def test_the_pairs_table_has_one_row_per_m(tmp_path):
     cfg = config("pairs", "cases=[case1]", "stitchers=[linear]", "pairs=[16,64,null]")
     rows = [
-        {
-            "case": "case1",
-            "stitcher": "linear",
-            "pairs": m,
-            "all_pairs": m == 622,
-            "align_weight": None,
-            "miou": 0.7,
-            "d_A": d,
-            "ds": 50.0,
-        }
-        for m, d in ((16, 0.2), (64, 0.1), (622, 0.099))
-    ] + [
-        {
-            "case": "case1",
-            "stitcher": "conv",
-            "pairs": 622,
-            "all_pairs": True,
-            "align_weight": 0.0,
-            "miou": 0.5,
-            "d_A": 0.5,
-            "ds": 20.0,
-        }
+        point("linear", m, m == 622, 0.7, d, 50.0) for m, d in ((16, 0.2), (64, 0.1), (622, 0.099))
     ]
+    rows.append(point("conv", 622, True, 0.5, 0.5, 20.0, align_weight=0.0))
     text, smallest = pairs_script.tables(cfg, rows)
     sweep = text.split("## conv")[0]
     assert [
@@ -105,19 +99,7 @@ def test_the_pairs_table_has_one_row_per_m(tmp_path):
 
 def test_the_pairs_table_says_what_m_counts_for_an_unpaired_stitcher():
     cfg = config("pairs", "cases=[case1]", "stitchers=[decoder_pseudo]", "align_weights=[]")
-    rows = [
-        {
-            "case": "case1",
-            "stitcher": "decoder_pseudo",
-            "pairs": m,
-            "all_pairs": m == 2260,
-            "align_weight": None,
-            "miou": 0.7,
-            "d_A": 0.6,
-            "ds": 30.0,
-        }
-        for m in (256, 2260)
-    ]
+    rows = [point("decoder_pseudo", m, m == 2260, 0.7, 0.6, 30.0) for m in (256, 2260)]
     text, _ = pairs_script.tables(cfg, rows)
     assert "(decoder_pseudo), m counts their new-side frames" in text
     assert "against lambda" not in text  # no lambda swept: no empty table
