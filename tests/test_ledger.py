@@ -6,9 +6,16 @@ import subprocess
 
 import pytest
 
-from torchrl_stitch.ledger import MANIFEST, default_stores, export, ledger_dir, pretrained_dir
+from torchrl_stitch.ledger import (
+    MANIFEST,
+    REPO,
+    default_stores,
+    export,
+    ledger_dir,
+    pretrained_dir,
+)
 from torchrl_stitch.prerequisites import without_unheld
-from torchrl_stitch.stages import RECORD, Stage, plan, run_stages
+from torchrl_stitch.stages import RECORD, Stage, decide, plan, run_stages
 
 # a stand-in trainer: writes its arguments, a checkpoint, and with weights=<name> the weights
 # a hub stage ships; counts its runs
@@ -170,3 +177,19 @@ def test_shipped_weights_that_differ_from_the_manifest_are_refused(exported):
     weights.write_bytes(b"version https://git-lfs.github.com/spec/v1")
     with pytest.raises(ValueError, match=r"native__m1/downstream.safetensors is not the file"):
         default_stores("p", exported)
+
+
+def test_every_stage_the_committed_ledger_holds_restores_in_the_full_presets_graph(tmp_path):
+    """The long run's stages stay valid across commits: a change to a stage's config or
+    definitions that moved its key would make the full report rerun it from scratch."""
+    import experiment as runner  # trainers/experiment.py
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(REPO / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=["preset=full", f"root={tmp_path}"])
+    stages = runner.make_stages(cfg, list(cfg.cases), list(cfg.alignment_cases or cfg.cases))
+    held = {p.name.replace("__", "/") for p in ledger_dir("full").iterdir() if p.is_dir()}
+    actions = {s.name: action for s, _, _, action, _ in decide(stages, default_stores("full"))}
+    assert {"native/m1", "perception/m1", "stitch/case1/linear"} <= held & set(actions)
+    moved = {n: a for n, a in actions.items() if n in held and a not in ("restore", "rebuild")}
+    assert not moved, f"ledger stages whose key the full preset's graph no longer computes: {moved}"
