@@ -115,6 +115,7 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
     text = (report / "REPORT.md").read_text()
     for title in ("Table 1: driving", "Table 2: update efficiency", "Table 3: alignment"):
         assert title in text
+    assert "## Beside the paper" in text and "| case1 | linear |" in text.split("Beside")[1]
     assert "preset `tiny`" in text.lower() and "torchrl 0.15" in text
     for path in results["figures"].values():
         assert (report / path).stat().st_size > 0

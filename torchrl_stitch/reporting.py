@@ -40,6 +40,13 @@ def mean_std(stat: dict, digits: int = 1) -> str:
     return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
+def paired_interval(diff: Mapping | None) -> str:
+    """A paired difference with its 95 % interval, ``+1.2 [-0.3, +2.7]`` (``-`` for none)."""
+    if diff is None:
+        return "-"
+    return f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]"
+
+
 def make_logger(backend: str, run_dir: str | Path, name: str, project: str = "torchrl-stitch"):
     """A ``torchrl.record.loggers`` logger writing under ``run_dir`` (``None`` for ``none``).
 

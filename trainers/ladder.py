@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 from torchrl_stitch import prerequisites
 from torchrl_stitch.figures import seed_curves
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
-from torchrl_stitch.reporting import markdown_table
+from torchrl_stitch.reporting import markdown_table, paired_interval
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.stages import Stage
 from torchrl_stitch.transforms import ORACLES
@@ -109,9 +109,7 @@ def ladder_table(runs: dict[str, dict[int, dict]], reference: str = "native") ->
                 f"{ds['mean']:.1f} ± {_std(dss):.1f}",
                 f"[{ds['ci_low']:.1f}, {ds['ci_high']:.1f}]",
                 ", ".join(f"{v:.1f}" for v in seeds.values()),
-                "-"
-                if diff is None
-                else f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]",
+                paired_interval(diff),
                 f"{max(minutes):.0f}" if minutes else "-",
             ]
         )

@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from torchrl_stitch.reporting import markdown_table
+from torchrl_stitch.reporting import markdown_table, paired_interval
 
 from .driving import RouteResult, paired_difference, route_score, seed_route_scores
 from .paired import route_results
@@ -134,7 +134,7 @@ def report(root: Path = ROOT) -> str:
                 u: v for u, v in seed_route_scores(runs[reference], key).items() if u[0] in seeds
             }
             d = paired_difference(test, ref)
-            cells.append(f"{d['mean']:+.1f} [{d['ci_low']:+.1f}, {d['ci_high']:+.1f}]")
+            cells.append(paired_interval(d))
         rows.append(cells)
     decisions = markdown_table(
         ["decision (tested vs reference)", "decided", "paired DS recorded", "paired DS now"],

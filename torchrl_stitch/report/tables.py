@@ -6,8 +6,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from torchrl_stitch.metrics import paired_difference
-from torchrl_stitch.reporting import markdown_table, mean_std
+from torchrl_stitch.reporting import markdown_table, mean_std, paired_interval
 
+from .paper import alignment_beside_paper, driving_beside_paper, efficiency_beside_paper
 from .results import PAIRED_REFERENCE, route_units
 
 
@@ -26,12 +27,6 @@ def _count(value) -> str:
 
 def _interval(ci: Mapping) -> str:
     return f"[{ci['ci_low']:.1f}, {ci['ci_high']:.1f}]"
-
-
-def _paired(diff: Mapping | None) -> str:
-    if diff is None:
-        return "-"
-    return f"{diff['mean']:+.1f} [{diff['ci_low']:+.1f}, {diff['ci_high']:+.1f}]"
 
 
 def _driving_cells(d: Mapping) -> list:
@@ -65,7 +60,7 @@ def driving_table(results: Mapping) -> str:
                     name,
                     f"{method} {RESTORED}" if d.get("restored") else method,
                     *_driving_cells(d),
-                    _paired(d.get("ds_minus_no_shift")),
+                    paired_interval(d.get("ds_minus_no_shift")),
                     _fmt(d["d_A"], 3),
                 ]
             )
@@ -77,7 +72,7 @@ def driving_table(results: Mapping) -> str:
                 f"blind ({target})",
                 "constant latent",
                 *_driving_cells(d),
-                _paired(diff),
+                paired_interval(diff),
                 _fmt(d["d_A"], 3),
             ]
         )
@@ -186,8 +181,8 @@ def unpaired_table(results: Mapping) -> str:
                     name,
                     kind,
                     mean_std(d["ds"]),
-                    _paired(d.get("ds_minus_no_shift")),
-                    _paired(d.get(f"ds_minus_{PAIRED_REFERENCE}")),
+                    paired_interval(d.get("ds_minus_no_shift")),
+                    paired_interval(d.get(f"ds_minus_{PAIRED_REFERENCE}")),
                     _fmt(d["d_A"], 3),
                     _fmt(case["alignment"].get(kind), 3),
                     _count(frames["new_frames"]),
@@ -287,6 +282,20 @@ def render_report(
         alignment_table(results, stitchers),
         "",
     ]
+    beside = [driving_beside_paper(results), efficiency_beside_paper(results)]
+    beside.append(alignment_beside_paper(results))
+    if any(beside):
+        lines += [
+            "## Beside the paper",
+            "",
+            "This run's figures / the paper's (CARLA; its Tables 1, 2 and 3). The worlds "
+            "differ, so compare each method's difference to its own stack's no shift, not "
+            "absolute scores. Parameters: a stitcher's own parameters as a share of this "
+            "run's downstream; the paper reports 0.0 % for its linear and 0.001 % for its conv "
+            "stitcher, beside a far larger downstream.",
+            "",
+            *(f"{table}\n" for table in beside if table),
+        ]
     unpaired = unpaired_table(results)
     if unpaired:
         lines += [
