@@ -20,7 +20,9 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from torchrl_stitch.ledger import MANIFEST, ledger_dir, pretrained_dir
 from torchrl_stitch.metrics.rescore import rescored
+from torchrl_stitch.registry import MODELS
 from torchrl_stitch.report import driving_table, unpaired_table
 from torchrl_stitch.reporting import markdown_table
 
@@ -118,10 +120,52 @@ def unpaired(root: Path) -> str:
     return unpaired_table(_read(root, UNPAIRED))
 
 
+ZOO_PRESET = "full"
+"""The preset whose shipped weights the model zoo lists."""
+
+METRIC_NAMES = {"miou": "mIoU", "map50": "mAP@50"}
+
+
+def _stage_metrics(root: Path, stage: str) -> dict | None:
+    """A stage's ``metrics.json`` in the ledger (``None`` where it holds none)."""
+    path = ledger_dir(ZOO_PRESET, root) / stage.replace("/", "__") / "metrics.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def model_zoo(root: Path) -> str:
+    """The shipped weights: each perception model (what it is, its test metric) and native
+    stack (its DS and its blind control's on the 100 eval routes), with the size of its
+    files and the commit that trained it; then the total size."""
+    manifest = json.loads((pretrained_dir(ZOO_PRESET, root) / MANIFEST).read_text())
+    rows, total = [], 0
+    for stage in sorted(manifest, key=lambda s: (not s.startswith("perception/"), s)):
+        kind, model, *seed = stage.split("/")
+        metrics = _stage_metrics(root, stage)
+        if kind == "perception":
+            spec = MODELS[model]
+            what = f"{spec.representation} {spec.modality}, {spec.suite} {spec.domain}, "
+            what += spec.supervision
+            metric = "miou" if spec.supervision == "bev" else "map50"
+            score = f"{METRIC_NAMES[metric]} {metrics['test'][metric]:.3f}"
+        else:
+            what = f"world model + SAC on {model}'s latent, env seed {seed[0][1:] if seed else 0}"
+            score = f"DS {metrics['driving']['ds']['mean']:.1f}"
+            blind = _stage_metrics(root, stage.replace("native/", "blind/", 1))
+            if blind is not None:
+                score += f" (blind {blind['driving']['ds']['mean']:.1f})"
+        size = sum(f["bytes"] for f in manifest[stage]["files"].values())
+        total += size
+        commit = f"`{manifest[stage]['commit'][:7]}`"
+        rows.append([f"`{stage}`", what, score, f"{size / 1e6:.1f}", commit])
+    rows.append([f"**{len(manifest)} stages**", "", "", f"**{total / 1e6:.1f}**", ""])
+    return markdown_table(["stage", "what it is", "test metric / DS", "MB", "commit"], rows)
+
+
 TABLES: dict[str, Callable[[Path], str]] = {
     "native_full": native_full,
     "demo": demo,
     "unpaired": unpaired,
+    "model_zoo": model_zoo,
 }
 """Every rendered table, by the name its markers give."""
 
