@@ -24,6 +24,7 @@ from torchrl_stitch.ledger import MANIFEST, ledger_dir, pretrained_dir
 from torchrl_stitch.metrics.rescore import rescored
 from torchrl_stitch.registry import MODELS
 from torchrl_stitch.report import driving_table, unpaired_table
+from torchrl_stitch.report.paper import alignment_beside_paper, driving_beside_paper
 from torchrl_stitch.reporting import markdown_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,6 +121,13 @@ def unpaired(root: Path) -> str:
     return unpaired_table(_read(root, UNPAIRED))
 
 
+def beside_paper(root: Path) -> str:
+    """Tables 1 and 3 of the full preset's runs so far beside the paper's (the unpaired
+    report's: no shift, no action and paired ``linear`` on cases 1-6, env seed 0)."""
+    results = _read(root, UNPAIRED)
+    return f"{driving_beside_paper(results)}\n\n{alignment_beside_paper(results)}"
+
+
 ZOO_PRESET = "full"
 """The preset whose shipped weights the model zoo lists."""
 
@@ -166,6 +174,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "demo": demo,
     "unpaired": unpaired,
     "model_zoo": model_zoo,
+    "beside_paper": beside_paper,
 }
 """Every rendered table, by the name its markers give."""
 
