@@ -71,7 +71,7 @@ def test_alignment_and_costs_beside_the_papers_with_dashes_where_this_run_has_no
 def test_the_papers_cases_and_metrics_are_the_registrys():
     for name in {*PAPER_DS, *PAPER_ALIGNMENT}:
         case = get_case(name)  # refused if the registry lacks it
-        metric = "miou" if MODELS[case.target].supervision == "bev" else "map50"
+        metric = MODELS[case.target].config.metric
         if name in PAPER_ALIGNMENT:
             assert PAPER_ALIGNMENT[name][0] == metric, name
     assert set(PAPER_DS) == {"case1", "case5", "case6"}  # the paper drove these three

@@ -41,7 +41,7 @@ def train(name, datasets, run_dir, epochs=1, logger=None):
 @pytest.mark.parametrize("name", list(MODELS))
 def test_every_preset_trains(name, datasets, tmp_path):
     metrics = train(name, datasets, tmp_path)
-    key = "miou" if MODELS[name].supervision == "bev" else "map50"
+    key = MODELS[name].config.metric
     assert key in metrics["test"] and len(metrics["loss_curve"]) == 1
     assert json.loads((tmp_path / "metrics.json").read_text())["model"] == name
     assert (tmp_path / "samples.png").stat().st_size > 0

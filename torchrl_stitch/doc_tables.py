@@ -153,7 +153,7 @@ def model_zoo(root: Path) -> str:
             spec = MODELS[model]
             what = f"{spec.representation} {spec.modality}, {spec.suite} {spec.domain}, "
             what += spec.supervision
-            metric = "miou" if spec.supervision == "bev" else "map50"
+            metric = spec.config.metric
             score = f"{METRIC_NAMES[metric]} {metrics['test'][metric]:.3f}"
         else:
             what = f"world model + SAC on {model}'s latent, env seed {seed[0][1:] if seed else 0}"

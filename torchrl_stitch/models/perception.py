@@ -27,7 +27,9 @@ from torchrl_stitch.envs.sensors import camera_rig, ego_to_grid
 KIND = "perception"
 """``kind`` of a perception checkpoint's JSON."""
 REPRESENTATIONS = ("vae", "ae", "cnn_mlp")
-SUPERVISIONS = ("bev", "detection")
+DECODER_METRICS = {"bev": "miou", "detection": "map50"}
+"""The test metric of each supervision's decoder: BEV segmentation mIoU, box mAP@50."""
+SUPERVISIONS = tuple(DECODER_METRICS)
 BEV_FEATURE_SIZE = 32
 """Side of the BEV grid the camera and LiDAR features are pooled into."""
 CAMERA_STRIDE = 2
@@ -76,6 +78,11 @@ class PerceptionConfig:
     def latent_shape(self) -> tuple[int, int, int]:
         side = 16 if self.representation == "cnn_mlp" else 4
         return (self.latent_channels, side, side)
+
+    @property
+    def metric(self) -> str:
+        """Its decoder's test metric (:data:`DECODER_METRICS`)."""
+        return DECODER_METRICS[self.supervision]
 
     @property
     def sensor_keys(self) -> tuple[str, ...]:

@@ -194,14 +194,13 @@ def encode_update(
     target.to(device)
     splits, seconds = encode_splits(update, source, target, dataset_path)
     scores = native_scores(source, target, splits["test"])
-    supervision = target.config.supervision
     test = splits["test"]
     metrics = {
         "update": update.name,
         "factor": update.factor,
         "source": update.source,
         "target": update.target,
-        "decoder_metric": "miou" if supervision == "bev" else "map50",
+        "decoder_metric": target.config.metric,
         "decoder_scores": scores,
         "cka_source_target": linear_cka(test["z_src"], test["z_tgt"]),
         "mse_direct": float((test["z_src"] - test["z_tgt"]).pow(2).mean())

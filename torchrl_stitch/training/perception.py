@@ -286,7 +286,7 @@ def train_perception(
         "parameters": sum(p.numel() for p in model.parameters()),
     }
     if logger is not None:
-        key = "miou" if config.supervision == "bev" else "map50"
+        key = config.metric
         if scores[key] is not None:
             logger.log_scalar(f"perception/test_{key}", scores[key], step=epoch)
     save_checkpoint(run_dir / "model", model.state_dict(), {**meta, "test": scores})

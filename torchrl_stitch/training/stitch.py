@@ -232,7 +232,7 @@ def stitch_case(
             labels = pseudo_labels(source, z_src)
 
     supervision, extent = target.config.supervision, target.config.bev_extent_m
-    decoder_metric = "miou" if supervision == "bev" else "map50"
+    decoder_metric = target.config.metric
     fit_kwargs, weights, objectives = {}, None, {}
     if stitcher.through_policy:
         if downstream_checkpoint is None:
