@@ -44,6 +44,7 @@ from torchrl_stitch.report import (
     render_report,
     unpaired_table,
 )
+from torchrl_stitch.report.paper import driving_beside_paper
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.schedule import describe_schedule
@@ -425,6 +426,8 @@ def main(cfg: DictConfig) -> None:
     print("\nTable 1: driving\n\n" + driving_table(results))
     print("\nTable 2: update efficiency\n\n" + efficiency_table(results))
     print("\nTable 3: alignment\n\n" + alignment_table(results, kinds))
+    if beside := driving_beside_paper(results):
+        print("\nTable 1 beside the paper's (ours / paper)\n\n" + beside)
     if unpaired := unpaired_table(results):
         print("\nBeyond the paper: stitching without pairs\n\n" + unpaired)
     print(
