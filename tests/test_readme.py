@@ -1,4 +1,5 @@
-"""The README's library example runs as written."""
+"""The README and the docs: the library example runs as written, every table is its
+files', the README stays an entry."""
 
 import re
 from pathlib import Path
@@ -47,3 +48,35 @@ def test_the_readme_is_an_entry_and_its_links_resolve():
         assert (ROOT / target).exists(), target
     for name in ("LICENSE", "CITATION.cff", "CHANGELOG.md"):
         assert (ROOT / name).exists()
+
+
+def test_the_model_zoo_lists_each_shipped_stage_with_its_score_and_size(tmp_path):
+    """A seeded native stack names its env seed and its own blind control's DS."""
+    import json
+
+    from torchrl_stitch import doc_tables
+
+    files = {"model.safetensors": {"sha256": "0", "bytes": 2_500_000}}
+    manifest = {
+        "native/m1/s2": {"commit": "c" * 40, "files": {"w": {"sha256": "0", "bytes": 5_600_000}}},
+        "perception/m7": {"commit": "a" * 40, "files": files},
+    }
+    (tmp_path / "pretrained" / "full").mkdir(parents=True)
+    (tmp_path / "pretrained" / "full" / "MANIFEST.json").write_text(json.dumps(manifest))
+    for stage, metrics in {
+        "perception__m7": {"test": {"map50": 0.95}},
+        "native__m1__s2": {"driving": {"ds": {"mean": 90.04}}},
+        "blind__m1__s2": {"driving": {"ds": {"mean": 25.0}}},
+    }.items():
+        (tmp_path / "docs" / "results" / "full" / stage).mkdir(parents=True)
+        (tmp_path / "docs" / "results" / "full" / stage / "metrics.json").write_text(
+            json.dumps(metrics)
+        )
+    rows = doc_tables.model_zoo(tmp_path).splitlines()[2:]
+    assert rows == [
+        "| `perception/m7` | cnn_mlp fused, suite2 sim, detection | mAP@50 0.950 | 2.5 "
+        "| `aaaaaaa` |",
+        "| `native/m1/s2` | world model + SAC on m1's latent, env seed 2 | DS 90.0 (blind 25.0) "
+        "| 5.6 | `ccccccc` |",
+        "| **2 stages** |  |  | **8.1** |  |",
+    ]
