@@ -80,3 +80,34 @@ def test_the_model_zoo_lists_each_shipped_stage_with_its_score_and_size(tmp_path
         "| 5.6 | `ccccccc` |",
         "| **2 stages** |  |  | **8.1** |  |",
     ]
+
+
+def test_the_frames_table_pivots_every_cases_sweep_and_leaves_a_missing_m_empty(tmp_path):
+    """One row per case and stitcher across the sweeps' files; a case swept without some m
+    shows '-' there; the every-frame column names its count; lambda points are not frames."""
+    import json
+
+    from torchrl_stitch import doc_tables
+
+    def point(case, m, every, ds, miou, align_weight=None):
+        return {"case": case, "stitcher": "moments", "pairs": m, "all_pairs": every,
+                "align_weight": align_weight, "ds": ds, "miou": miou}  # fmt: skip
+
+    sweeps = {
+        "case1": [point("case1", 256, False, 20.04, 0.31), point("case1", 2048, True, 23.0, 0.5)],
+        "case2": [
+            point("case2", 512, False, 30.0, 0.4),
+            point("case2", 2048, True, 31.0, 0.6),
+            point("case2", 2048, True, 99.0, 0.9, align_weight=0.0),
+        ],
+    }
+    for case, points in sweeps.items():
+        folder = tmp_path / "docs" / "results" / "beyond" / f"unpaired_frames_{case}"
+        folder.mkdir(parents=True)
+        (folder / "results.json").write_text(json.dumps({"points": points}))
+    lines = doc_tables.unpaired_frames(tmp_path).splitlines()
+    assert lines[0] == "| case | stitcher | m = 256 | m = 512 | every frame (m) |"
+    assert lines[2:] == [
+        "| case1 | moments | 20.0 / 0.310 | - | 23.0 / 0.500 (2,048) |",
+        "| case2 | moments | - | 30.0 / 0.400 | 31.0 / 0.600 (2,048) |",
+    ]

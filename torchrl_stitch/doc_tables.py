@@ -128,6 +128,34 @@ def beside_paper(root: Path) -> str:
     return f"{driving_beside_paper(results)}\n\n{alignment_beside_paper(results)}"
 
 
+UNPAIRED_FRAMES = "docs/results/beyond/unpaired_frames_case*/results.json"
+"""The pairs sweeps of the unpaired stitchers, one per case (``trainers/pairs.py``'s
+``results.json``, copied)."""
+
+
+def unpaired_frames(root: Path) -> str:
+    """Each unpaired stitcher's DS / target mIoU against its new-side frames m: a row per
+    case and stitcher, a column per m of the sweeps, the last every frame (its count given)."""
+    points = [
+        p
+        for path in sorted(root.glob(UNPAIRED_FRAMES))
+        for p in json.loads(path.read_text())["points"]
+        if p["align_weight"] is None
+    ]
+    frames = sorted({p["pairs"] for p in points if not p["all_pairs"]})
+    rows = []
+    for case, kind in dict.fromkeys((p["case"], p["stitcher"]) for p in points):
+        group = {p["pairs"]: p for p in points if (p["case"], p["stitcher"]) == (case, kind)}
+        every = next(p for p in group.values() if p["all_pairs"])
+        cells = [
+            f"{group[m]['ds']:.1f} / {group[m]['miou']:.3f}" if m in group else "-" for m in frames
+        ]
+        cells.append(f"{every['ds']:.1f} / {every['miou']:.3f} ({every['pairs']:,})")
+        rows.append([case, kind, *cells])
+    headers = ["case", "stitcher", *(f"m = {m:,}" for m in frames), "every frame (m)"]
+    return markdown_table(headers, rows)
+
+
 ZOO_PRESET = "full"
 """The preset whose shipped weights the model zoo lists."""
 
@@ -173,6 +201,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "native_full": native_full,
     "demo": demo,
     "unpaired": unpaired,
+    "unpaired_frames": unpaired_frames,
     "model_zoo": model_zoo,
     "beside_paper": beside_paper,
 }
