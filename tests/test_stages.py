@@ -244,3 +244,43 @@ def test_ray_runs_the_graph_as_the_serial_executor_does(tmp_path, trainer):
             run_stages(make_stages(root, trainer, fail=True), root / "logs", executor="ray")
     finally:
         ray.shutdown()
+
+
+def test_a_resumed_stage_records_the_seconds_of_every_attempt(tmp_path, trainer):
+    """A killed attempt leaves its seconds beside its folder; the attempt that finishes adds
+    its own and clears the file. Without the folder to resume, earlier seconds are not
+    counted."""
+    from torchrl_stitch.stages import elapsed_file
+
+    stages = make_stages(tmp_path, trainer)
+    data = next(s for s in stages if s.name == "data")
+    elapsed_file(data).parent.mkdir(parents=True)
+    elapsed_file(data).write_text("1000.0")  # an attempt killed before its folder existed
+    first = {o.name: o.seconds for o in run_stages(stages, tmp_path / "logs")}
+    assert first["data"] < 1000.0 and not elapsed_file(data).exists()
+
+    (tmp_path / "out" / "eval" / RECORD).unlink()  # killed after 1,000 s, its folder kept
+    elapsed_file(next(s for s in stages if s.name == "eval")).write_text("1000.0")
+    again = {o.name: o for o in run_stages(stages, tmp_path / "logs")}
+    assert again["eval"].status == "ran" and 1000.0 < again["eval"].seconds < 1000.0 + 60
+    record = json.loads((tmp_path / "out" / "eval" / RECORD).read_text())
+    assert record["seconds"] == again["eval"].seconds
+    assert not (tmp_path / "out" / ".eval.elapsed").exists()
+
+
+def test_a_running_stage_writes_its_seconds_as_it_goes(tmp_path):
+    """While an attempt runs its clock is written every few seconds (here every 10 ms), so a
+    kill loses at most that much."""
+    import threading
+
+    from torchrl_stitch.stages import attempt_clock, elapsed_file
+
+    stage = Stage("s", "trainer.py", {}, tmp_path / "out" / "s")
+    tick = threading.Event()  # never set: its wait bounds each look at the file to 1 ms
+    with attempt_clock(stage, every_s=0.01) as elapsed:
+        for _ in range(2000):
+            if elapsed_file(stage).exists():
+                break
+            tick.wait(0.001)
+        assert elapsed_file(stage).exists(), "no write within 2 s of a 10 ms clock"
+        assert 0.0 < float(elapsed_file(stage).read_text()) <= elapsed()

@@ -17,8 +17,10 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -301,18 +303,65 @@ def restore(stage: Stage, entries: Sequence[Path]) -> Outcome:
     )
 
 
+ELAPSED_EVERY_S = 30.0
+"""How often a running stage writes the seconds it has run so far beside its folder."""
+
+
+def elapsed_file(stage: Stage) -> Path:
+    """Where a stage's attempts keep the seconds they ran (beside its folder, hidden), so that
+    a stage resumed after a kill records the time of every attempt, not its last one's."""
+    output = Path(stage.output)
+    return output.with_name(f".{output.name}.elapsed")
+
+
+@contextmanager
+def attempt_clock(stage: Stage, every_s: float = ELAPSED_EVERY_S) -> Iterator[Callable[[], float]]:
+    """Yield a function giving the seconds the stage has run over its attempts: those written
+    by an interrupted attempt whose folder is still there to resume, plus this attempt's,
+    written to :func:`elapsed_file` every ``every_s`` seconds and when it ends."""
+    path = elapsed_file(stage)
+    resumes = path.exists() and Path(stage.output).exists()
+    earlier = float(path.read_text()) if resumes else 0.0
+    start = time.perf_counter()
+
+    def total() -> float:
+        return earlier + time.perf_counter() - start
+
+    def write() -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(repr(total()))
+        os.replace(tmp, path)
+
+    done = threading.Event()
+
+    def keep() -> None:
+        while not done.wait(every_s):
+            write()
+
+    writer = threading.Thread(target=keep, daemon=True)
+    writer.start()
+    try:
+        yield total
+    finally:
+        done.set()
+        writer.join()
+        write()
+
+
 def run_stage(stage: Stage, key: str, log_dir: str | Path) -> Outcome:
     """Run one stage's command (in this process's environment, started warm), its output
-    into ``log_dir/<stage>.log``, and write its record (:data:`RECORD`); raises
-    :class:`StageFailed` naming the stage and its log's last lines."""
+    into ``log_dir/<stage>.log``, and write its record (:data:`RECORD`; its ``seconds`` count
+    every attempt, :func:`attempt_clock`); raises :class:`StageFailed` naming the stage and
+    its log's last lines."""
     log = Path(log_dir) / (stage.name.replace("/", "__") + ".log")
     log.parent.mkdir(parents=True, exist_ok=True)
     commit = code_commit(stage.script)
-    start = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"$ {' '.join(stage.command())}\n")
-    rc = run_script(stage.command(), log)
-    seconds = time.perf_counter() - start
+    with attempt_clock(stage) as elapsed:
+        rc = run_script(stage.command(), log)
+        seconds = elapsed()
     if rc != 0:
         tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
         raise StageFailed(f"stage {stage.name} failed (exit code {rc}); its log: {log}\n{tail}")
@@ -325,6 +374,7 @@ def run_stage(stage: Stage, key: str, log_dir: str | Path) -> Outcome:
         "commit": commit,
     }
     write_json(Path(stage.output) / RECORD, record)
+    elapsed_file(stage).unlink()
     return Outcome(stage.name, key, "ran", seconds, str(stage.output), str(log), commit)
 
 
