@@ -193,3 +193,18 @@ def test_every_stage_the_committed_ledger_holds_restores_in_the_full_presets_gra
     assert {"native/m1", "perception/m1", "stitch/case1/linear"} <= held & set(actions)
     moved = {n: a for n, a in actions.items() if n in held and a not in ("restore", "rebuild")}
     assert not moved, f"ledger stages whose key the full preset's graph no longer computes: {moved}"
+
+
+def test_the_sweeps_runner_restores_what_the_stores_hold_unless_told_not_to(
+    tmp_path, trainer, exported, monkeypatch
+):
+    """pairs.py, chain.py and ladder.py run their graphs through `run_graph`: by default it
+    restores from the stages' preset's stores, as the experiment does; `restore=false` runs
+    every stage here."""
+    from torchrl_stitch import prerequisites
+
+    monkeypatch.setattr(prerequisites, "default_stores", lambda p: default_stores(p, exported))
+    restored = prerequisites.run_graph(make_stages(tmp_path / "a", trainer), tmp_path, "sweep")
+    assert {o.status for o in restored} == {"restored"} and runs(tmp_path / "a") == []
+    ran = prerequisites.run_graph(make_stages(tmp_path / "b", trainer), tmp_path, "sweep", False)
+    assert {o.status for o in ran} == {"ran"} and len(runs(tmp_path / "b")) == 5

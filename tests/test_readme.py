@@ -82,9 +82,9 @@ def test_the_model_zoo_lists_each_shipped_stage_with_its_score_and_size(tmp_path
     ]
 
 
-def test_the_frames_table_pivots_every_cases_sweep_and_leaves_a_missing_m_empty(tmp_path):
-    """One row per case and stitcher across the sweeps' files; a case swept without some m
-    shows '-' there; the every-frame column names its count; lambda points are not frames."""
+def test_the_frames_table_pivots_the_sweep_and_leaves_a_missing_m_empty(tmp_path):
+    """One row per case and stitcher; a case swept without some m shows '-' there; the
+    every-frame column names its count; lambda points are not frames."""
     import json
 
     from torchrl_stitch import doc_tables
@@ -93,18 +93,16 @@ def test_the_frames_table_pivots_every_cases_sweep_and_leaves_a_missing_m_empty(
         return {"case": case, "stitcher": "moments", "pairs": m, "all_pairs": every,
                 "align_weight": align_weight, "ds": ds, "miou": miou}  # fmt: skip
 
-    sweeps = {
-        "case1": [point("case1", 256, False, 20.04, 0.31), point("case1", 2048, True, 23.0, 0.5)],
-        "case2": [
-            point("case2", 512, False, 30.0, 0.4),
-            point("case2", 2048, True, 31.0, 0.6),
-            point("case2", 2048, True, 99.0, 0.9, align_weight=0.0),
-        ],
-    }
-    for case, points in sweeps.items():
-        folder = tmp_path / "docs" / "results" / "beyond" / f"unpaired_frames_{case}"
-        folder.mkdir(parents=True)
-        (folder / "results.json").write_text(json.dumps({"points": points}))
+    points = [
+        point("case1", 256, False, 20.04, 0.31),
+        point("case1", 2048, True, 23.0, 0.5),
+        point("case2", 512, False, 30.0, 0.4),
+        point("case2", 2048, True, 31.0, 0.6),
+        point("case2", 2048, True, 99.0, 0.9, align_weight=0.0),
+    ]
+    path = tmp_path / doc_tables.UNPAIRED_FRAMES
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"points": points}))
     lines = doc_tables.unpaired_frames(tmp_path).splitlines()
     assert lines[0] == "| case | stitcher | m = 256 | m = 512 | every frame (m) |"
     assert lines[2:] == [

@@ -128,20 +128,15 @@ def beside_paper(root: Path) -> str:
     return f"{driving_beside_paper(results)}\n\n{alignment_beside_paper(results)}"
 
 
-UNPAIRED_FRAMES = "docs/results/beyond/unpaired_frames_case*/results.json"
-"""The pairs sweeps of the unpaired stitchers, one per case (``trainers/pairs.py``'s
+UNPAIRED_FRAMES = "docs/results/beyond/unpaired_frames/results.json"
+"""The pairs sweep of the unpaired stitchers on cases 1-6 (``trainers/pairs.py``'s
 ``results.json``, copied)."""
 
 
 def unpaired_frames(root: Path) -> str:
     """Each unpaired stitcher's DS / target mIoU against its new-side frames m: a row per
-    case and stitcher, a column per m of the sweeps, the last every frame (its count given)."""
-    points = [
-        p
-        for path in sorted(root.glob(UNPAIRED_FRAMES))
-        for p in json.loads(path.read_text())["points"]
-        if p["align_weight"] is None
-    ]
+    case and stitcher, a column per m of the sweep, the last every frame (its count given)."""
+    points = [p for p in _read(root, UNPAIRED_FRAMES)["points"] if p["align_weight"] is None]
     frames = sorted({p["pairs"] for p in points if not p["all_pairs"]})
     rows = []
     for case, kind in dict.fromkeys((p["case"], p["stitcher"]) for p in points):

@@ -159,26 +159,46 @@ def seed_curves(
     )
 
 
+def grid_styles(colour_by: Sequence[str], style_by: Sequence[str]) -> dict[str, dict]:
+    """Plot options of the lines named ``"<a> <b>"``: a colour per ``a`` of ``colour_by``, a
+    line style per ``b`` of ``style_by``, so twelve lines stay told apart."""
+    colours, dashes = plt.get_cmap("tab10").colors, ("-", "--", ":", "-.")
+    return {
+        f"{a} {b}": {"color": colours[i % len(colours)], "linestyle": dashes[j % len(dashes)]}
+        for i, a in enumerate(colour_by)
+        for j, b in enumerate(style_by)
+    }
+
+
 def metric_panels(
     path: str | Path,
     lines: Mapping[str, Sequence[tuple[float, Mapping]]],
     panels: Sequence[tuple[str, str]],
     xlabel: str,
     title: str = "",
+    styles: Mapping[str, Mapping] | None = None,
 ) -> Path:
     """One panel per ``(key, label)`` of ``panels``, one line per entry of ``lines`` (label ->
-    points ``(x, {key: value})``; a point without ``key`` is left out), x on a log2 scale."""
+    points ``(x, {key: value})``; a point without ``key`` is left out), x on a log2 scale;
+    ``styles`` gives a line's plot options (its colour, its line style) by label. With more
+    than six lines the legend stands beside the panels, not over the first."""
     fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 3.4), squeeze=False)
     for ax, (key, label) in zip(axes[0], panels, strict=True):
         for name, points in lines.items():
             kept = [(x, values[key]) for x, values in points if key in values]
-            ax.plot([x for x, _ in kept], [y for _, y in kept], "o-", ms=3, label=name)
+            style = {"marker": "o", "ms": 3, **(styles or {}).get(name, {})}
+            ax.plot([x for x, _ in kept], [y for _, y in kept], label=name, **style)
         ax.set_xscale("log", base=2)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label)
-    axes[0][0].legend(fontsize=8)
+    rect = (0, 0, 1, 1)
+    if len(lines) > 6:
+        fig.legend(*axes[0][0].get_legend_handles_labels(), loc="center right", fontsize=7)
+        rect = (0, 0, 0.86, 1)
+    else:
+        axes[0][0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
-    return save_figure(fig, path, dpi=100)
+    return save_figure(fig, path, dpi=100, rect=rect)
 
 
 def fit_curves(

@@ -386,8 +386,20 @@ def with_prerequisites(
     return [*(s for s in base if s.name not in have), *stages]
 
 
-def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
-    """Run a runner's stages (cached, resumable) under one progress bar; return the outcomes."""
+def stores_of(stages: Sequence[Stage]) -> list[Path]:
+    """The stores the stages of a run restore from: the shipped weights and the results ledger
+    of their presets (:func:`torchrl_stitch.ledger.default_stores`)."""
+    presets = {s.config.get("preset") for s in stages} - {None}
+    return [store for p in sorted(presets) for store in default_stores(p)]
+
+
+def run_graph(
+    stages: Sequence[Stage], log_dir: str | Path, desc: str, restore: bool = True
+) -> list:
+    """Run a runner's stages (cached, resumable; with ``restore``, what the shipped weights or
+    the ledger hold is restored, :func:`stores_of`) under one progress bar; return the
+    outcomes."""
+    stores = stores_of(stages) if restore else []
     bar = tqdm(total=len(stages), desc=desc, unit="stage")
 
     def progress(stage: Stage, status: str) -> None:
@@ -396,7 +408,7 @@ def run_graph(stages: Sequence[Stage], log_dir: str | Path, desc: str) -> list:
             bar.update(1)
 
     try:
-        return run_stages(stages, log_dir, progress)
+        return run_stages(stages, log_dir, progress, stores=stores)
     finally:
         bar.close()
 
@@ -487,8 +499,6 @@ def build(
         elif status == "ran":
             printer(f"built {stage.name} in {time.perf_counter() - started[stage.name]:.0f} s")
 
-    if stores is None:
-        presets = {s.config.get("preset") for s in stages} - {None}
-        stores = [store for p in sorted(presets) for store in default_stores(p)]
+    stores = stores_of(stages) if stores is None else stores
     outcomes = run_stages(stages, log_dir, progress, stores=stores)
     return {o.name: Path(o.output) for o in outcomes}

@@ -130,7 +130,7 @@ def main(cfg: DictConfig) -> None:
     stages, plans = make_stages(cfg)
     unique = {s.name: s for s in stages.values()}  # the one-step direct map is the last link
     everything = prerequisites.with_prerequisites(cfg, unique.values())
-    outcomes = prerequisites.run_graph(everything, out / "logs", "chain")
+    outcomes = prerequisites.run_graph(everything, out / "logs", "chain", cfg.restore)
     native_ds = read_metrics(stages["native"])["driving"]["ds"]["mean"]
     rows = []
     for k, plan in plans.items():

@@ -195,7 +195,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values(), cfg.action)
-    outcomes = prerequisites.run_graph(everything, out / "logs", "ladder")
+    outcomes = prerequisites.run_graph(everything, out / "logs", "ladder", cfg.restore)
     runs = {
         rung: {
             seed: json.loads((Path(stages[rung, seed].output) / "metrics.json").read_text())

@@ -26,7 +26,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_stitch import prerequisites
-from torchrl_stitch.figures import metric_panels
+from torchrl_stitch.figures import grid_styles, metric_panels
 from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import markdown_table
 from torchrl_stitch.resolvers import register_resolvers
@@ -202,7 +202,8 @@ def figure(path: Path, cfg: DictConfig, rows: list[dict]) -> Path:
         for kind in cfg.stitchers
     }
     title = f"stitchers against the number of pairs (preset {cfg.preset.name})"
-    return metric_panels(path, lines, panels, "training pairs m", title)
+    styles = grid_styles(cfg.cases, cfg.stitchers)  # a colour per case, a style per stitcher
+    return metric_panels(path, lines, panels, "training pairs m", title, styles)
 
 
 @hydra.main(config_path="config", config_name="pairs", version_base="1.3")
@@ -213,7 +214,7 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values())
-    outcomes = prerequisites.run_graph(everything, out / "logs", "pairs")
+    outcomes = prerequisites.run_graph(everything, out / "logs", "pairs", cfg.restore)
     rows = point_rows(cfg, stages)
     text, smallest = tables(cfg, rows)
     command = shlex.join(["python", "trainers/pairs.py", *HydraConfig.get().overrides.task])

@@ -12,6 +12,9 @@ ridge: 10.0          # ridge of linear / spatial_linear stitchers
 seed: 0              # env seed of the native stack, and the pairs every fit samples
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/chain/${preset.name}_${stitcher}_${chain_name:${chain}}  # chain.md, results.json, logs
+restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
+                     # the results ledger (docs/results/<preset>/) hold instead of running it
+                     # (false: run every stage here)
 device: cpu          # where every stage's networks run (not hashed)
 collector:
   backend: process   # the collector of the native stack's training run, if it is built here

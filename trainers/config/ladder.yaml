@@ -11,6 +11,9 @@ blind: true          # also drive each native stack on a constant latent (the pe
 action: discrete     # discrete (meta-actions: DiscreteSACLoss) | continuous (SACLoss)
 root: runs           # stages write <root>/{data,perception,sac}, shared with the trainers
 out_dir: ${root}/ladder/${preset.name}_${action}  # ladder.md, results.json and stage logs
+restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
+                     # the results ledger (docs/results/<preset>/) hold instead of running it
+                     # (false: run every stage here)
 device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)
 collector:
   backend: process   # direct | process | ray: the collector of every downstream training run

@@ -15,6 +15,9 @@ seed: 0              # env seed of the native stack, and the pairs every fit sam
 drive: true          # drive every point in closed loop (DS, d_A); false: the decoder's mIoU only
 root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/pairs/${preset.name}  # pairs.md, pairs.png, results.json, points and logs
+restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
+                     # the results ledger (docs/results/<preset>/) hold instead of running it
+                     # (false: run every stage here)
 device: cpu          # where every stage's networks run: cpu | cuda | cuda:N (not hashed)
 collector:
   backend: process   # the collector of the native stack's training run, if it is built here
