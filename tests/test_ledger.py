@@ -179,20 +179,31 @@ def test_shipped_weights_that_differ_from_the_manifest_are_refused(exported):
         default_stores("p", exported)
 
 
-def test_every_stage_the_committed_ledger_holds_restores_in_the_full_presets_graph(tmp_path):
+def test_every_stage_the_committed_ledger_holds_restores_in_the_graph_that_made_it(tmp_path):
     """The long run's stages stay valid across commits: a change to a stage's config or
-    definitions that moved its key would make the full report rerun it from scratch."""
+    definitions that moved its key would make the full report (or the committed unpaired
+    frames sweep, `docs/results.md`) rerun it from scratch."""
     import experiment as runner  # trainers/experiment.py
+    import pairs as sweep  # trainers/pairs.py
     from hydra import compose, initialize_config_dir
 
+    from torchrl_stitch.prerequisites import with_prerequisites
+
+    frames = ["cases=[case1,case2,case3,case4,case5,case6]", "pairs=[256,512,1024,null]"]
+    frames += ["stitchers=[decoder_pseudo,moments]", "align_weights=[]"]
     with initialize_config_dir(str(REPO / "trainers" / "config"), version_base="1.3"):
         cfg = compose("experiment", overrides=["preset=full", f"root={tmp_path}"])
+        frames_cfg = compose("pairs", overrides=["preset=full", f"root={tmp_path}", *frames])
     stages = runner.make_stages(cfg, list(cfg.cases), list(cfg.alignment_cases or cfg.cases))
+    points = with_prerequisites(frames_cfg, sweep.make_stages(frames_cfg).values())
+    stages += [s for s in points if s.name.startswith("pairs")]
     held = {p.name.replace("__", "/") for p in ledger_dir("full").iterdir() if p.is_dir()}
     actions = {s.name: action for s, _, _, action, _ in decide(stages, default_stores("full"))}
-    assert {"native/m1", "perception/m1", "stitch/case1/linear"} <= held & set(actions)
+    assert {"native/m1", "stitch/case1/linear", "pairs_eval/case6/moments/mall"} <= held & set(
+        actions
+    )
     moved = {n: a for n, a in actions.items() if n in held and a not in ("restore", "rebuild")}
-    assert not moved, f"ledger stages whose key the full preset's graph no longer computes: {moved}"
+    assert not moved, f"ledger stages whose key their graph no longer computes: {moved}"
 
 
 def test_the_sweeps_runner_restores_what_the_stores_hold_unless_told_not_to(
