@@ -15,7 +15,7 @@ stitchers: [linear, conv]
 extra_stitchers: []
 unpaired_stitchers: []
 baselines: [retrain, finetune]
-baselines_from: ledger  # 29-41 min of training each here: read from the results ledger, never run here
+baselines_from: ledger  # a full-preset training each: read from the results ledger, never run here
 pairs_steps: 1000    # the stitchers' paired dataset: 1,000 rows (the full preset's: 6,000)
 record_routes: []    # no videos
 collector:
