@@ -350,6 +350,16 @@ def test_bad_baselines_from_is_named(tmp_path):
         runner.check_cfg(cfg)
 
 
+def test_restore_only_without_restore_is_refused():
+    import experiment as runner  # trainers/experiment.py
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=["preset=tiny", "restore_only=true", "restore=false"])
+    with pytest.raises(ValueError, match=r"restore_only=true .* needs restore=true"):
+        runner.check_cfg(cfg)
+
+
 def test_two_runs_of_one_seed_in_a_row_are_refused_naming_both():
     metrics = {}
     for seed in (0, 1):

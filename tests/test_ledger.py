@@ -15,7 +15,7 @@ from torchrl_stitch.ledger import (
     pretrained_dir,
 )
 from torchrl_stitch.prerequisites import without_unheld
-from torchrl_stitch.stages import RECORD, Stage, decide, plan, run_stages
+from torchrl_stitch.stages import RECORD, Stage, decide, plan, restore_held, run_stages
 
 # a stand-in trainer: writes its arguments, a checkpoint, and with weights=<name> the weights
 # a hub stage ships; counts its runs
@@ -129,6 +129,24 @@ def test_a_fresh_root_restores_every_stage_and_runs_none(tmp_path, trainer, expo
     assert (fresh / "sim_p" / "metrics.json").exists()  # the dataset's record, by its folder
     again = run_stages(make_stages(fresh, trainer), tmp_path / "logs", stores=stores)
     assert {o.status for o in again} == {"cached"}
+
+
+def test_restore_held_readies_a_root_for_a_run_without_stores(tmp_path, trainer, exported):
+    """A new machine's root, restored from the stores and run nothing; a later run that
+    cannot read those stores (a pinned checkout's older ledger) finds every stage there, and
+    rebuilds only what a stage that must run reads and the stores did not ship."""
+    fresh = tmp_path / "fresh"
+    restored = restore_held(make_stages(fresh, trainer), default_stores("p", exported))
+    assert {o.status for o in restored} == {"restored"} and len(restored) == 5
+    assert runs(fresh) == [] and restore_held(make_stages(fresh, trainer), [exported]) == []
+    later = run_stages(make_stages(fresh, trainer, routes=9), tmp_path / "logs")  # no stores
+    assert {o.name: o.status for o in later} == {
+        "collect/sim": "ran",  # a dataset, not shipped, that the changed evaluation reads
+        "native/m1": "cached",
+        "stitch/case1/linear": "ran",  # its fitted stitcher, not shipped: the same
+        "eval/case1/linear": "ran",
+        "blind/m1": "cached",
+    }
 
 
 def test_a_run_that_only_reads_some_stages_keeps_those_held_and_names_the_others(

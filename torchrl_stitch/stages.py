@@ -303,6 +303,17 @@ def restore(stage: Stage, entries: Sequence[Path]) -> Outcome:
     )
 
 
+def restore_held(stages: Sequence[Stage], stores: Sequence[str | Path]) -> list[Outcome]:
+    """Restore into its folder every stage of ``stages`` that ``stores`` hold and its folder
+    does not, running none: a root made ready on a new machine for the runs that continue
+    from it (a pinned checkout's, whose own ledger is older)."""
+    return [
+        restore(stage, entries)
+        for stage, _, _, action, entries in decide(stages, stores)
+        if action == "restore"
+    ]
+
+
 ELAPSED_EVERY_S = 30.0
 """How often a running stage writes the seconds it has run so far beside its folder."""
 

@@ -57,7 +57,14 @@ from torchrl_stitch.stage_names import (
     record_name,
     stitch_name,
 )
-from torchrl_stitch.stages import Stage, StageFailed, commits, run_stages, select
+from torchrl_stitch.stages import (
+    Stage,
+    StageFailed,
+    commits,
+    restore_held,
+    run_stages,
+    select,
+)
 from torchrl_stitch.stitching import not_applicable, stitcher_class
 
 register_resolvers()
@@ -221,6 +228,8 @@ def check_cfg(cfg: DictConfig) -> None:
             f"baseline_cases {sorted(undriven)} are not driven: every baseline case must be in "
             f"cases {list(cfg.cases)}"
         )
+    if cfg.restore_only and not cfg.restore:
+        raise ValueError("restore_only=true copies what the stores hold: it needs restore=true")
 
 
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
@@ -322,6 +331,10 @@ def main(cfg: DictConfig) -> None:
     if cfg.only is not None:
         stages = select(stages, list(cfg.only))
     stores = default_stores(cfg.preset.name) if cfg.restore else []
+    if cfg.restore_only:
+        restored = restore_held(stages, stores)
+        print(f"{len(restored)} of {len(stages)} stages restored into {cfg.root}; none ran")
+        return
     baselines = {c: case_baselines(cfg, c) for c in driven}
     unheld = []
     if cfg.baselines_from == "ledger":  # read where held, never trained here

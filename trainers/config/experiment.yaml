@@ -50,6 +50,8 @@ workers: null        # with plan=true: also the critical path and the makespan o
 restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
                      # the results ledger (docs/results/<preset>/) hold instead of running it
                      # (false: run every stage here)
+restore_only: false  # true: copy every stage those hold into root, run none, then stop (a long
+                     # run's root on a new machine, before its pinned checkout continues it)
 only: null           # stage-name patterns (e.g. [native/*,retrain/*]): run only the stages they
                      # match and the stages those need, then stop without a report (null: all)
 allow_mixed: false   # true: report stages that ran at different commits of the code together
