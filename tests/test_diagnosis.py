@@ -46,3 +46,41 @@ def test_calibration_picks_the_signal_that_ranks_best_and_predicts_on_its_line()
     assert "no stitcher kept clearly more" in verdict(0.5, result["by_stitcher"])  # 2 rows
     close = {"linear": {"ds_kept": 0.73, "rows": 9}, "conv_ls": {"ds_kept": 0.74, "rows": 9}}
     assert "linear is the cheapest repair measured" in verdict(0.5, close)  # within the margin
+
+
+def test_driven_rows_pair_a_stitched_run_with_its_fit_and_native_and_skip_stale_folders(
+    tmp_path,
+):
+    """A row: the evaluation's DS over its native stack's on the same routes, its stitcher's
+    offline signals; the same evaluation moved aside as stale is not read again."""
+    import json
+
+    import diagnose  # trainers/diagnose.py
+
+    from torchrl_stitch.layout import native_downstream_dir
+
+    def write(folder, metrics):
+        folder.mkdir(parents=True)
+        (folder / "metrics.json").write_text(json.dumps(metrics))
+
+    routes = [{"route_seed": 7}, {"route_seed": 8}]
+    sac = tmp_path / "sac"
+    native = native_downstream_dir(sac, "m1", "full", "discrete", 0)
+    write(native, {"driving": {"ds": {"mean": 90.0}, "routes": routes}})
+    fit = tmp_path / "stitch" / "case1_linear"
+    write(fit, {"case": "case1", "stitcher": "linear", "n_pairs": 64,
+                "alignment": {"cka_stitched": 0.9, "relative_residual": 0.2},
+                "alignment_table": {"stitched": 0.8}})  # fmt: skip
+    evaluation = {
+        "transform": "stitched", "mode": "eval", "d_A": {"total_variation": 0.1},
+        "perception": {"stitcher": str(fit / "stitcher.safetensors")},
+        "config": {"sac_root": str(sac), "native": "m1", "preset": {"name": "full"},
+                   "env": {"action": "discrete", "seed": 0}},
+        "driving": {"ds": {"mean": 45.0}, "routes": routes},
+    }  # fmt: skip
+    write(sac / "eval_linear", evaluation)
+    write(sac / "eval_linear.stale-0123456789abcdef", evaluation)
+    rows = diagnose.driven_rows(tmp_path)
+    assert [(r["run"], r["ds_kept"], r["miou"]) for r in rows] == [
+        (str(sac / "eval_linear"), 0.5, 0.8)
+    ]

@@ -277,10 +277,14 @@ def plan(
     return planned
 
 
+STALE = ".stale-"
+"""What names a folder moved aside: ``<folder>.stale-<its record's key>``."""
+
+
 def _move_aside(stage: Stage, record: dict) -> None:
     """A stage's folder made by another config or other inputs: kept, aside."""
     output = Path(stage.output)
-    stale = output.with_name(f"{output.name}.stale-{record['key']}")
+    stale = output.with_name(f"{output.name}{STALE}{record['key']}")
     while stale.exists():
         stale = stale.with_name(stale.name + "+")
     output.rename(stale)

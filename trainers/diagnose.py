@@ -16,9 +16,11 @@ beside its stitcher's metrics and its native stack) and writes it with a Markdow
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from torchrl_stitch import prerequisites
@@ -28,6 +30,7 @@ from torchrl_stitch.layout import native_downstream_dir
 from torchrl_stitch.registry import get_case
 from torchrl_stitch.reporting import markdown_table, write_json
 from torchrl_stitch.resolvers import register_resolvers
+from torchrl_stitch.stages import STALE
 from torchrl_stitch.training.stitch import stitch_case
 from torchrl_stitch.updates import resolve_update
 
@@ -37,9 +40,12 @@ register_resolvers()
 def driven_rows(root: Path) -> list[dict]:
     """Every stitched evaluation under ``root`` whose stitcher's metrics and native stack are
     there too: its offline signals and the share of the native DS it kept (same seed and
-    routes)."""
+    routes). A folder moved aside as stale (``<folder>.stale-<key>``: made by another config,
+    its stitcher's folder since rewritten) is not read."""
     rows = []
     for path in sorted(root.rglob("metrics.json")):
+        if any(STALE in part for part in path.relative_to(root).parts):
+            continue
         m = json.loads(path.read_text())
         if m.get("transform") != "stitched" or m.get("mode") != "eval" or not m.get("d_A"):
             continue
@@ -84,9 +90,8 @@ def write_calibration(cfg: DictConfig) -> None:
     rows = driven_rows(Path(cfg.root))
     result = calibrate(rows)
     path = Path(cfg.calibration)
-    write_json(
-        path, {**result, "table": rows, "command": "python trainers/diagnose.py calibrate=true"}
-    )
+    command = shlex.join(["python", "trainers/diagnose.py", *HydraConfig.get().overrides.task])
+    write_json(path, {**result, "table": rows, "command": command})
     table = markdown_table(
         ["signal", "Spearman rho with DS kept", "rows"],
         [[s, f"{v['spearman']:+.2f}", str(v["rows"])] for s, v in result["correlations"].items()],
@@ -104,7 +109,7 @@ def write_calibration(cfg: DictConfig) -> None:
         f"stitcher rows under `{cfg.root}` (DS kept = stitched DS / native DS on the same "
         f"seed and routes).\n\n{table}\n\nBest: `{result['best']}`; DS kept ≈ "
         f"{line['slope']:.3f} x {result['best']} + {line['intercept']:.3f}.\n\n{kinds}\n\n"
-        "Made by `python trainers/diagnose.py calibrate=true`.\n"
+        f"Made by `{command}`.\n"
     )
     path.with_suffix(".md").write_text(text)
     print(text)
