@@ -4,6 +4,7 @@ defaults:
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
   - executor: serial # serial | ray: how the stages run (trainers/config/executor/)
+  - runner           # root, restore, device, collector, logger (trainers/config/runner.yaml)
   - _self_
 
 cases: ${preset.experiment.cases}  # the perception updates driven in closed loop
@@ -47,27 +48,11 @@ plan: false          # true: list every stage and what a run would do with it (c
                      # stale, new), then stop without running any
 workers: null        # with plan=true: also the critical path and the makespan on this many
                      # workers (or a list, e.g. [1,2,8,32]), from the stages' recorded times
-restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
-                     # the results ledger (docs/results/<preset>/) hold instead of running it
-                     # (false: run every stage here)
-restore_only: false  # true: copy every stage those hold into root, run none, then stop (a long
-                     # run's root on a new machine, before its pinned checkout continues it)
+restore_only: false  # true: copy every stage the shipped weights and the ledger hold into root,
+                     # run none, then stop (a long run's root on a new machine, before its
+                     # pinned checkout continues it)
 only: null           # stage-name patterns (e.g. [native/*,retrain/*]): run only the stages they
                      # match and the stages those need, then stop without a report (null: all)
 allow_mixed: false   # true: report stages that ran at different commits of the code together
                      # (REPORT.md lists them); false: refuse, naming the commits
-root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
-device: cpu          # where every stage's networks train: cpu | cuda | cuda:N (not hashed)
-collector:
-  backend: process   # direct | process | ray: the collector of every downstream training run
-  workers: 1         # worker processes for process / ray
-  sync: false        # false: the worker collects while the trainer updates
-logger:
-  backend: csv       # csv | wandb (offline unless you are logged in) | none: every stage's logger
-  project: torchrl-stitch  # wandb project / csv experiment group
-
-hydra:
-  run:
-    dir: ${out_dir}/hydra
-  output_subdir: null

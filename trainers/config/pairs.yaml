@@ -3,6 +3,7 @@ defaults:
   - preset: quick
   - conv: default    # the conv stitchers' options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - runner           # root, restore, device, collector, logger (trainers/config/runner.yaml)
   - _self_
 
 cases: [case1, case5]  # the updates swept (each driven in closed loop at every point)
@@ -13,21 +14,4 @@ align_weights: [0.0, 1.0, 10.0]  # lambda of the conv stitcher (plain start) on 
 ridge: 10.0          # ridge of linear / spatial_linear at every m (m = 64 < 513 unknowns needs it)
 seed: 0              # env seed of the native stack, and the pairs every fit samples
 drive: true          # drive every point in closed loop (DS, d_A); false: the decoder's mIoU only
-root: runs           # stages write <root>/{data,perception,stitch,sac}, shared with the trainers
 out_dir: ${root}/pairs/${preset.name}  # pairs.md, pairs.png, results.json, points and logs
-restore: true        # restore a stage whose key the shipped weights (pretrained/<preset>/) or
-                     # the results ledger (docs/results/<preset>/) hold instead of running it
-                     # (false: run every stage here)
-device: cpu          # where every stage's networks run: cpu | cuda | cuda:N (not hashed)
-collector:
-  backend: process   # the collector of the native stack's training run, if it is built here
-  workers: 1
-  sync: false
-logger:
-  backend: csv       # csv | wandb (offline unless you are logged in) | none
-  project: torchrl-stitch
-
-hydra:
-  run:
-    dir: ${out_dir}/hydra
-  output_subdir: null
