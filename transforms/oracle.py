@@ -29,7 +29,25 @@ from torchrl_stitch.envs.privileged import (
 )
 
 
-class PrivilegedLatent(Transform):
+class _OracleLatent(Transform):
+    """What both oracles share: a stateless map of each step's (and reset's) observation to
+    ``"z"``, whose spec is checked when the transform is attached to an env."""
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict)
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        if self.parent is not None:  # fail at construction, not at the first reset
+            self.transform_observation_spec(self.parent.observation_spec.clone())
+
+
+class PrivilegedLatent(_OracleLatent):
     """``("privileged", "ego" | "vehicles")`` -> ``out_key``: one normalised vector of
     ``len(EGO_FEATURES) + NEIGHBOURS * len(VEHICLE_FEATURES)`` numbers. The privileged entries
     stay (an expert may read them)."""
@@ -50,13 +68,6 @@ class PrivilegedLatent(Transform):
         cars = next_tensordict.get(self.in_keys[1]) / self.vehicle_scale
         return next_tensordict.set(self.out_keys[0], torch.cat([ego, cars.flatten(-2)], -1))
 
-    forward = _call
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         if self.in_keys[0] not in observation_spec.keys(True, True):
             raise ValueError(
@@ -68,13 +79,8 @@ class PrivilegedLatent(Transform):
         )
         return observation_spec
 
-    def set_container(self, container) -> None:
-        super().set_container(container)
-        if self.parent is not None:  # fail at construction, not at the first reset
-            self.transform_observation_spec(self.parent.observation_spec.clone())
 
-
-class BEVLabelLatent(Transform):
+class BEVLabelLatent(_OracleLatent):
     """``("labels", "bev")`` (S, S) class ids -> ``out_key``: the fraction of each class in
     every cell of a ``grid`` x ``grid`` pooling, shape ``(len(BEV_CLASSES), grid, grid)``.
     The labels are removed (nothing downstream may read them)."""
@@ -95,13 +101,6 @@ class BEVLabelLatent(Transform):
         next_tensordict.set(self.out_keys[0], pooled.reshape(*batch, *self.latent_shape))
         return next_tensordict.exclude("labels", inplace=True)
 
-    forward = _call
-
-    def _reset(
-        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-    ) -> TensorDictBase:
-        return self._call(tensordict_reset)
-
     def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
         if self.in_keys[0] not in observation_spec.keys(True, True):
             raise ValueError(
@@ -118,8 +117,3 @@ class BEVLabelLatent(Transform):
             shape=(*bev.shape[:-2], *self.latent_shape), dtype=torch.float32, device=bev.device
         )
         return observation_spec
-
-    def set_container(self, container) -> None:
-        super().set_container(container)
-        if self.parent is not None:  # fail at construction, not at the first reset
-            self.transform_observation_spec(self.parent.observation_spec.clone())
