@@ -12,6 +12,7 @@ from torchrl_stitch.stages import (
     StageFailed,
     code_commit,
     commits,
+    finishing_order,
     order,
     plan,
     run_stages,
@@ -160,6 +161,49 @@ def test_order_rejects_cycles_and_unknown_stages(trainer, tmp_path):
         order([a])
     with pytest.raises(ValueError, match="unique"):
         order([b, b])
+
+
+def fits_and_drives(tmp_path, trainer):
+    """Two fits on one dataset and a drive of each, listed fits first (as the experiment's
+    graph lists them)."""
+    counter = tmp_path / "runs.txt"
+
+    def stage(name, needs=()):
+        out = tmp_path / "out" / name
+        return Stage(name, trainer, {"name": name}, out, {"out": out, "counter": counter}, needs)
+
+    return [
+        stage("data"),
+        stage("fit_a", ["data"]),
+        stage("fit_b", ["data"]),
+        stage("drive_a", ["fit_a"]),
+        stage("drive_b", ["fit_b", "data"]),
+    ]
+
+
+FINISHING = ["data", "fit_a", "drive_a", "fit_b", "drive_b"]
+"""Each drive right after its fit: a run stopped after three stages has one chain whole."""
+
+
+def test_a_run_finishes_each_chain_before_it_begins_the_next(tmp_path, trainer):
+    stages = fits_and_drives(tmp_path, trainer)
+    assert [s.name for s in order(stages)] == ["data", "fit_a", "fit_b", "drive_a", "drive_b"]
+    assert [s.name for s in finishing_order(stages)] == FINISHING
+    assert [stage.name for stage, *_ in plan(stages)] == FINISHING
+    run_stages(stages, tmp_path / "logs")
+    assert runs(tmp_path) == FINISHING
+
+
+def test_on_ray_a_ready_drive_goes_before_a_fit_not_begun(tmp_path, trainer):
+    """On one CPU, Ray tasks run in the finishing order too (handed to Ray as they become
+    ready, not all at once, which would run every fit first)."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        run_stages(fits_and_drives(tmp_path, trainer), tmp_path / "logs", executor="ray")
+    finally:
+        ray.shutdown()
+    assert runs(tmp_path) == FINISHING
 
 
 def test_select_runs_the_matching_stages_and_what_they_need(tmp_path, trainer):

@@ -171,6 +171,18 @@ def order(stages: Sequence[Stage]) -> list[Stage]:
     return ordered
 
 
+def finishing_order(stages: Sequence[Stage]) -> list[Stage]:
+    """:func:`order` with each stage that no other needs (a drive, a table's last input) right
+    after the stages it needs, in ``stages``' order: a run stopped part-way leaves whole chains
+    done (a fit and its drive), not every fit begun and no drive. A fitted stitcher or a
+    dataset is not shipped, so on another machine a fit whose drive never ran is made again."""
+    ordered = order(stages)
+    needed = {name for stage in ordered for name in stage.needs}
+    return order(
+        [s for s in ordered if s.name not in needed] + [s for s in ordered if s.name in needed]
+    )
+
+
 def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
     """The stages whose name matches one of ``patterns`` (``fnmatch``: ``native/*``,
     ``retrain/case1*``) and every stage they need, in ``stages``' order. A pattern that
@@ -215,10 +227,10 @@ class Outcome:
 
 
 def _keyed(stages: Sequence[Stage]):
-    """Each stage in dependency order with its key and its record (read as it is reached, so
-    after the stages before it ran)."""
+    """Each stage in :func:`finishing_order` with its key and its record (read as it is
+    reached, so after the stages before it ran)."""
     keys: dict[str, str] = {}
-    for stage in order(stages):
+    for stage in finishing_order(stages):
         key = keys[stage.name] = stage_key(stage, keys)
         yield stage, key, read_record(stage)
 
@@ -232,7 +244,7 @@ def commits(outcomes: Sequence[Outcome]) -> dict[str | None, list[str]]:
 
 
 def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
-    """What a run does with each stage, in dependency order: ``(stage, key, record, action,
+    """What a run does with each stage, in :func:`finishing_order`: ``(stage, key, record, action,
     entries)``, the action ``cached`` (its folder's record holds its key), ``partial`` (the
     same, but the folder lacks outputs: a restored record), ``restore`` (a store's entries
     hold its key: copied from them), ``resume`` (a folder without a record: handed to its
@@ -421,7 +433,7 @@ def run_stages(
     address: str | None = None,
     stores: Sequence[str | Path] = (),
 ) -> list[Outcome]:
-    """Run ``stages`` in dependency order, skipping those whose record holds their key and
+    """Run ``stages`` in :func:`finishing_order`, skipping those whose record holds their key and
     restoring those a store holds (:func:`decide`); each command's output goes to
     ``log_dir/<stage>.log``.
 
@@ -452,48 +464,57 @@ def run_stages(
 
 
 def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
-    """Run :func:`decide`'s stages as Ray tasks: each needs its stage's
-    CPUs and GPUs and starts once the tasks of the stages it needs are done; a stage cached or
-    restored is settled here, in the driver. ``ray.init(address)``: this machine by default,
-    a cluster's address otherwise."""
+    """Run :func:`decide`'s stages as Ray tasks, each needing its stage's CPUs and GPUs; a
+    stage cached or restored is settled here, in the driver. A stage is handed to Ray once the
+    stages it needs are done, the first ready one in :func:`finishing_order` first, while the
+    running ones leave CPUs of the cluster free for it (Ray itself would start the ready tasks
+    in the order they were given: every fit before any drive). ``ray.init(address)``: this
+    machine by default, a cluster's address otherwise."""
     import ray  # the optional extra: pip install torchrl-stitch[ray]
 
     if not ray.is_initialized():
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    cpus = ray.cluster_resources().get("CPU", 1.0)
 
     threads = os.environ.get("OMP_NUM_THREADS")  # Ray sets a task's: a stage keeps the driver's
 
     @ray.remote
-    def task(stage: Stage, key: str, log_dir: str, *needed: Outcome) -> Outcome:
+    def task(stage: Stage, key: str, log_dir: str) -> Outcome:
         if threads is None:
             os.environ.pop("OMP_NUM_THREADS", None)
         else:
             os.environ["OMP_NUM_THREADS"] = threads
-        # started warm, from this Ray worker's own launcher server (a worker runs many tasks);
-        # ``needed``: the task starts once they are done
+        # started warm, from this Ray worker's own launcher server (a worker runs many tasks)
         return run_stage(stage, key, log_dir)
 
-    outcomes, refs = {}, {}
+    outcomes, waiting = {}, []
     for stage, key, record, action, entries in decided:
         outcome = settle(stage, key, record, action, entries, progress)
-        if outcome is not None:
+        if outcome is None:
+            waiting.append((stage, key))
+        else:
             outcomes[stage.name] = outcome
-            continue
-        needed = [refs[n] for n in stage.needs if n in refs]
-        resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
-        refs[stage.name] = task.options(**resources).remote(stage, key, str(log_dir), *needed)
-        if progress:
-            progress(stage, "running")
-    by_ref = {ref: name for name, ref in refs.items()}
-    by_name = {row[0].name: row[0] for row in decided}
-    pending = list(refs.values())
-    while pending:
-        (done,), pending = ray.wait(pending, num_returns=1)
+    running, busy = {}, 0.0
+    while waiting or running:
+        for stage, key in list(waiting):
+            if any(need not in outcomes for need in stage.needs):
+                continue
+            if running and busy + stage.cpus > cpus:
+                break  # the first ready stage waits for CPUs; none after it goes first
+            resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
+            running[task.options(**resources).remote(stage, key, str(log_dir))] = stage
+            waiting.remove((stage, key))
+            busy += stage.cpus
+            if progress:
+                progress(stage, "running")
+        (done,), _ = ray.wait(list(running), num_returns=1)
+        stage = running.pop(done)
+        busy -= stage.cpus
         try:
-            outcomes[by_ref[done]] = ray.get(done)
+            outcomes[stage.name] = ray.get(done)
         except ray.exceptions.RayTaskError as error:
-            ray.wait(pending, num_returns=len(pending))  # let the running ones end
+            ray.wait(list(running), num_returns=len(running))  # let the running ones end
             raise StageFailed(str(error.cause)) from None
         if progress:
-            progress(by_name[by_ref[done]], "ran")
+            progress(stage, "ran")
     return [outcomes[row[0].name] for row in decided]
