@@ -27,8 +27,9 @@ def mean(s: dict) -> float:
 
 
 def paired(tested: dict, reference: dict) -> str:
-    units = lambda s: {(0, route): ds for route, ds in s.items()}  # noqa: E731
-    return paired_interval(paired_difference(units(tested), units(reference)))
+    """``tested - reference`` on the same routes (one seed: the units are its routes)."""
+    tested, reference = ({(0, r): ds for r, ds in s.items()} for s in (tested, reference))
+    return paired_interval(paired_difference(tested, reference))
 
 
 rows = []
