@@ -150,9 +150,28 @@ class LatentObjective:
         return (mapped[:, -1] - self.z_tgt[rows]).pow(2).mean()
 
 
+class NextLatentObjective:
+    """A stand-in for the world model's objective: contexts of one step, each next stitched
+    latent against the one before it."""
+
+    device = torch.device("cpu")
+
+    def __init__(self, n):
+        self.contexts, self.rows_with_next = torch.arange(n)[:, None], torch.arange(n - 1)
+
+    def __call__(self, mapped_contexts, mapped_next, rows):
+        return (mapped_next - mapped_contexts[:, -1]).pow(2).mean()
+
+
 @pytest.mark.parametrize("kind", list(STITCHERS))
 def test_save_load_round_trip(kind, tmp_path):
     z_src, z_tgt = latents(64), latents(64, seed=1)
+    if kind == "world_model":  # through a stand-in world model, the decoder term off
+        stitcher = make_stitcher(kind, SHAPE, SHAPE, steps=3, batch_size=8, decoder_weight=0.0)
+        stitcher.fit(z_src, z_tgt, objective=NextLatentObjective(64), progress=False)
+        save_stitcher(tmp_path / "s", stitcher)
+        torch.testing.assert_close(load_stitcher(tmp_path / "s")[0](z_src), stitcher(z_src))
+        return
     options = {"epochs": 1} if STITCHERS[kind].through_decoder else {}
     if STITCHERS[kind].through_policy:
         options = {"objective": LatentObjective(z_tgt)}

@@ -7,15 +7,22 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_stitch_training import TINY, checkpoint, module_root
+from test_stitch_training import TINY, checkpoint, module_root, tiny_downstream
 
 from torchrl_stitch.data import collect_dataset, collect_paired, load_manifest
+from torchrl_stitch.downstream import context_rows, policy_heads
 from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.models.perception import load_perception
 from torchrl_stitch.registry import CASES, MODELS
 from torchrl_stitch.stitching import accepted_options, make_stitcher, not_applicable
 from torchrl_stitch.stitching import functional as F
-from torchrl_stitch.training.stitch import pseudo_labels, stitch_case, unpaired_rows
+from torchrl_stitch.training.stitch import (
+    pseudo_labels,
+    stitch_case,
+    unpaired_episodes,
+    unpaired_rows,
+)
+from torchrl_stitch.training.world_model_objective import WorldModelObjective
 
 ROOT = Path(__file__).resolve().parents[1]
 UNPAIRED_KINDS = [
@@ -107,6 +114,138 @@ def test_the_new_and_old_sides_share_no_state(root):
     few, _, again = unpaired_rows(dataset, 10, seed=0)
     assert len(few) == 10 and set(few.tolist()) <= set(new.tolist()) and again == routes
     assert any(unpaired_rows(dataset, None, seed=s)[2] != routes for s in range(1, 6))
+
+
+def test_the_sequence_side_takes_the_new_routes_episodes_whole(root):
+    dataset = collect_dataset(CASES["case1"].dataset, root / "data", "tiny", TINY["steps"])
+    new, starts, old, routes = unpaired_episodes(dataset, None, seed=0)
+    rows_new, rows_old, same_routes = unpaired_rows(dataset, None, seed=0)
+    assert routes == same_routes  # the sides of every unpaired kind at this seed
+    assert sorted(new.tolist()) == sorted(rows_new.tolist()) and torch.equal(old, rows_old)
+    episodes = [e for e in load_manifest(dataset)["episodes"] if e["split"] == "train"]
+    route_of_row = [e["route_seed"] for e in episodes for _ in range(e["length"])]
+    # each taken episode is consecutive rows of one new-side route, beginning where it starts
+    for a, b in zip(starts, [*starts[1:], len(new)], strict=True):
+        assert new[a:b].tolist() == list(range(int(new[a]), int(new[a]) + b - a))
+        assert {route_of_row[i] for i in new[a:b].tolist()} <= set(routes["new"])
+    few, few_starts, _, _ = unpaired_episodes(dataset, 7, seed=0)
+    assert torch.equal(few, new[:7]) and few_starts == [s for s in starts if s < 7]
+
+
+def rollout(downstream, n=90, starts=(0, 30, 60), seed=0):
+    """A recorded sequence the world model of ``downstream`` explains exactly: episodes from a
+    random first latent, each next latent and each reward its prediction from the step's
+    context and a random action; and the new sensors' latents of it, a channel mix of the old
+    ones (the old sensors' axes lost)."""
+    g = torch.Generator().manual_seed(seed)
+    shape, cfg = downstream.config.latent_shape, downstream.config
+    actions = torch.nn.functional.one_hot(torch.randint(5, (n,), generator=g), 5).float()
+    contexts, parts = context_rows(actions, starts, cfg.context, cfg.clock_steps)
+    z_old, rewards = torch.randn(n, *shape, generator=g), torch.zeros(n)
+    with torch.no_grad():
+        for t in range(n):
+            heads = policy_heads(downstream, z_old[contexts[t : t + 1]], parts[contexts[t : t + 1]])
+            hidden, predicted = downstream.world_model.dynamics.module(
+                heads["wm_state"], actions[t : t + 1]
+            )
+            rewards[t] = downstream.world_model.reward_head.module(hidden).reshape(-1)[0]
+            if t + 1 < n and t + 1 not in starts:
+                z_old[t + 1] = predicted[0]
+    mix = torch.randn(shape[0], shape[0], generator=g)
+    z_new = torch.einsum("oc,nchw->nohw", mix, z_old)
+    return z_old, z_new, actions, rewards, list(starts)
+
+
+def test_the_world_model_objective_reads_each_step_with_a_next_one_in_its_episode():
+    downstream = tiny_downstream((4, 2, 2))
+    z_old, z_new, actions, rewards, starts = rollout(downstream)
+    objective = WorldModelObjective(downstream, actions, rewards, starts)
+    assert set(objective.rows_with_next.tolist()) == set(range(90)) - {29, 59, 89}
+    assert objective.contexts[31].tolist() == [30, 30, 30, 31]  # an episode starts at 30
+    identity = make_stitcher("linear", (4, 2, 2), (4, 2, 2)).fit(z_old, z_old)
+    native = objective.evaluate(identity, z_old)  # the old latents: explained exactly
+    assert native["surprise"] < 1e-6 and native["reward_mse"] < 1e-6
+    new = objective.evaluate(identity, z_new)  # the new latents as they come: not
+    assert new["surprise"] > 0.5 and new["reward_mse"] > 0
+    with pytest.raises(ValueError, match="89 recorded rewards for 90 recorded actions"):
+        WorldModelObjective(downstream, actions, rewards[:-1], starts)
+    with pytest.raises(ValueError, match="reward_weight must be >= 0"):
+        WorldModelObjective(downstream, actions, rewards, starts, reward_weight=-1.0)
+
+
+def test_the_world_model_stitcher_lowers_its_objective_and_leaves_the_downstream():
+    from torchrl_stitch.downstream import parameter_hash
+
+    downstream = tiny_downstream((4, 2, 2))
+    z_old, z_new, actions, rewards, starts = rollout(downstream)
+    before = parameter_hash(downstream)
+    objective = WorldModelObjective(downstream, actions, rewards, starts, reward_weight=1.0)
+    stitcher = make_stitcher(
+        "world_model", (4, 2, 2), (4, 2, 2), steps=200, batch_size=32, lr=3e-2, decoder_weight=0
+    )
+    other_states = rollout(downstream, seed=1)[0]  # old latents of other routes: the start
+    start = objective.evaluate(stitcher.closed_form_start(z_new, other_states), z_new)
+    stitcher.fit(z_new, other_states, objective=objective, progress=False)
+    end = objective.evaluate(stitcher, z_new)
+    assert end["surprise"] < 0.85 * start["surprise"]
+    assert parameter_hash(downstream) == before  # the downstream stays frozen
+    assert len(stitcher.loss_curve) == 200 and stitcher(z_new).shape == z_new.shape
+
+
+def test_the_world_model_stitcher_refuses_what_it_cannot_fit():
+    downstream = tiny_downstream((4, 2, 2))
+    z_old, z_new, actions, rewards, starts = rollout(downstream)
+    objective = WorldModelObjective(downstream, actions, rewards, starts)
+    stitcher = make_stitcher("world_model", (4, 2, 2), (4, 2, 2), steps=2, batch_size=4)
+    with pytest.raises(ValueError, match="through the frozen downstream's world model: pass obj"):
+        stitcher.fit(z_new, z_old)
+    with pytest.raises(ValueError, match="starts at the moments map: give old latents"):
+        stitcher.fit(z_new, None, objective=objective)
+    with pytest.raises(ValueError, match="decoder_weight=1.0 needs decoder, labels and task_los"):
+        stitcher.fit(z_new, z_old, objective=objective)
+    with pytest.raises(ValueError, match="contexts for 90 steps, the sequence has 89"):
+        stitcher.fit(z_new[:-1], z_old, objective=objective, decoder_weight=0.0)
+    with pytest.raises(ValueError, match="equal size and at most 4096 values, got 16 and 8"):
+        make_stitcher("world_model", (4, 2, 2), (2, 2, 2))
+    with pytest.raises(ValueError, match="batch_size must be 2 or more"):
+        make_stitcher("world_model", (4, 2, 2), (4, 2, 2), batch_size=1)
+
+
+def test_stitch_case_fits_world_model_on_the_new_sides_episodes(root):
+    from torchrl_stitch.downstream import save_downstream
+
+    spec = CASES["case1"]
+    src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
+    dataset = collect_dataset(spec.dataset, root / "data", "tiny", TINY["steps"])
+    path = save_downstream(
+        root / "native" / "downstream", tiny_downstream(MODELS["m1"].config.latent_shape), {}
+    )
+    options = {"steps": 4, "batch_size": 8}
+    metrics = stitch_case(
+        spec,
+        "world_model",
+        options,
+        src,
+        tgt,
+        dataset,
+        root / "wm",
+        n_pairs=None,
+        downstream_checkpoint=path,
+        figures=False,
+    )
+    new, _, old, routes = unpaired_episodes(dataset, None, seed=0)
+    sides = metrics["unpaired"]
+    assert {k: sides[k] for k in ("new", "old")} == routes and not set(routes["new"]) & set(
+        routes["old"]
+    )
+    assert metrics["n_pairs"] == sides["new_frames"] == len(new) and sides["old_frames"] == len(old)
+    for split in ("train", "test"):
+        terms = metrics["world_model_objective"][split]
+        assert set(terms) == {"start", "end"} and set(terms["end"]) == {"surprise", "reward_mse"}
+    assert metrics["policy_objective"] is None and metrics["fit_steps"] == 4
+    assert [p["step"] for p in metrics["fit_curve"]] == [0, 1, 2, 4]  # the decoder metric's curve
+    with pytest.raises(ValueError, match="give the native stack of m1"):
+        stitch_case(spec, "world_model", options, src, tgt, dataset, root / "nope")
 
 
 def test_pseudo_labels_are_the_source_models_own_decoded_bev(root):

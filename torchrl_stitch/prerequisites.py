@@ -139,9 +139,11 @@ def perception_stage(cfg: DictConfig, model: str) -> Stage:
 
 
 def stitcher_options(cfg: DictConfig, kind: str) -> dict:
-    """The overrides that define a ``kind`` stitcher: the conv or policy group's options (one
-    place each: ``trainers/config/conv/``, ``trainers/config/policy/``) or the closed forms'
-    ridge."""
+    """The overrides that define a ``kind`` stitcher: the conv, policy or world_model group's
+    options (one place each: ``trainers/config/conv/``, ``trainers/config/policy/``,
+    ``trainers/config/world_model/``) or the closed forms' ridge."""
+    if kind == "world_model":
+        return {f"world_model.{k}": v for k, v in OmegaConf.to_container(cfg.world_model).items()}
     if stitcher_class(kind).through_decoder:  # conv, conv_ls, conv_long, decoder_*
         options = accepted_options(kind, OmegaConf.to_container(cfg.conv))
         return {f"conv.{k}": v for k, v in options.items()}
@@ -214,8 +216,8 @@ def stitch_stage(
     (registry ids or perception checkpoints: :func:`~torchrl_stitch.updates.resolve_update`),
     on ``n_pairs`` pairs (``None``: the trainer's default) with ``overrides`` of its options;
     ``name`` and ``output`` replace its stage name and folder (a sweep's points). It reads the
-    update's encode stage (:func:`encode_stage`); a policy stitcher also the target's native
-    stack of ``seed``."""
+    update's encode stage (:func:`encode_stage`); a stitcher fitted through the downstream
+    (policy, world_model) also the target's native stack of ``seed``."""
     roots = roots_of(cfg)
     update, config = _update_of(case, source, target)
     out = output or stitch_dir(roots["stitch_root"], update.name, kind, cfg.preset.name, seed)
@@ -234,7 +236,7 @@ def stitch_stage(
         "run_dir": out,
         **_logger(cfg),
     }
-    if stitcher_class(kind).through_policy:  # fitted through the target's native stack
+    if stitcher_class(kind).reads_downstream:  # fitted through the target's native stack
         if update.target_ref.model is None:
             raise ValueError(
                 f"a {kind} stitcher onto the checkpoint {update.target} needs its downstream: "

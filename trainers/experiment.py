@@ -86,7 +86,7 @@ def case_stitchers(cfg: DictConfig, case: str) -> tuple[list[str], dict[str, str
     supervision = MODELS[spec.target].config.supervision
     for kind in configured_kinds(cfg):
         reason = not_applicable(kind, *shapes, supervision)
-        if reason is None and stitcher_class(kind).through_policy and spec.target not in stacks:
+        if reason is None and stitcher_class(kind).reads_downstream and spec.target not in stacks:
             reason = f"{kind} is fitted through a native stack, and none is driven on {spec.target}"
         if reason is None:
             kinds.append(kind)

@@ -4,14 +4,15 @@
     python trainers/stitch.py source=m3 target=m2 stitcher=linear       # any two registry models
     python trainers/stitch.py source=runs/perception/mine/model target=m1   # a user's checkpoint
     python trainers/stitch.py case=case5 stitcher=policy                # through the downstream
+    python trainers/stitch.py case=case1 stitcher=world_model           # through it, no pairs
     python trainers/stitch.py source=m6 target=m1 stitcher=decoder_pseudo new_data=runs/data/mine
 
 ``source`` / ``target`` are registry ids or perception checkpoints (default: the case's); the
 pairs come from the paired dataset whose sides show both suites, encoded once per update by
 ``trainers/encode.py``; with ``new_data``, a dataset of the new sensors only (the old ones
 gone) is read instead, by the source model alone. Builds the dataset, the registry
-perception models, the encoded pairs and (for a policy stitcher) the target's native stack
-first, when missing or stale, through the stage graph of :mod:`prerequisites`. Writes
+perception models, the encoded pairs and (for a policy or world_model stitcher) the target's
+native stack first, when missing or stale, through the stage graph of :mod:`prerequisites`. Writes
 ``stitcher.safetensors`` + ``stitcher.json``, ``metrics.json`` and the figures; a folder that
 holds a fit with other settings is moved aside first.
 """
@@ -40,6 +41,8 @@ def make_options(cfg: DictConfig) -> dict:
     """The chosen stitcher's constructor options."""
     if cfg.stitcher in ("linear", "spatial_linear"):
         return {"ridge": cfg.ridge}
+    if cfg.stitcher == "world_model":
+        return {**OmegaConf.to_container(cfg.world_model), "seed": cfg.seed}
     if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls, conv_long, decoder_*
         return {
             **accepted_options(cfg.stitcher, OmegaConf.to_container(cfg.conv)),
@@ -67,14 +70,14 @@ def main(cfg: DictConfig) -> None:
         check_new_sensors_only(cfg.stitcher)
     claim_run_dir(cfg.run_dir, run_settings(cfg), rebuild=True)  # a fit is made whole each time
     p = cfg.preset
-    policy = stitcher_class(cfg.stitcher).through_policy
+    through_downstream = stitcher_class(cfg.stitcher).reads_downstream
     downstream = cfg.downstream
     if cfg.new_data is not None:  # the new sensors only: the two models, nothing paired
         refs = (update.source_ref.model, update.target_ref.model)
         stages = [prerequisites.perception_stage(cfg, m) for m in refs if m is not None]
     else:
         stages = [prerequisites.encode_stage(cfg, cfg.case, cfg.source, cfg.target)]
-    if policy and downstream is None:  # the target's native stack, this seed's
+    if through_downstream and downstream is None:  # the target's native stack, this seed's
         if update.target_ref.model is None:
             raise ValueError(
                 f"stitcher={cfg.stitcher} onto the checkpoint {update.target} needs its "
@@ -95,8 +98,8 @@ def main(cfg: DictConfig) -> None:
     )
     kind = stitcher_class(cfg.stitcher)
     n_pairs = cfg.n_pairs or (
-        None if kind.through_decoder or kind.through_policy else CLOSED_FORM_PAIRS
-    )  # conv: an epoch over every pair (the paper); policy: every recorded episode
+        None if kind.through_decoder or kind.reads_downstream else CLOSED_FORM_PAIRS
+    )  # conv: an epoch over every pair (the paper); policy, world_model: every recorded episode
     metrics = stitch_case(
         update,
         cfg.stitcher,

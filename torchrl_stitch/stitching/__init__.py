@@ -26,6 +26,7 @@ from .unpaired import (
     DecoderPseudoStitcher,
     MomentsPseudoStitcher,
     MomentsStitcher,
+    WorldModelStitcher,
 )
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "ProcrustesStitcher",
     "SpatialLinearStitcher",
     "Stitcher",
+    "WorldModelStitcher",
     "load_stitcher",
     "make_stitcher",
     "not_applicable",

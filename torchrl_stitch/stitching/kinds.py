@@ -69,13 +69,21 @@ def not_applicable(
     does."""
     stitcher_class(kind)
     n, k = _numel(source_shape), _numel(target_shape)
-    dense = ("linear", "procrustes", "policy", "moments", "decoder_pseudo_dense", "moments_pseudo")
+    dense = (
+        "linear",
+        "procrustes",
+        "policy",
+        "moments",
+        "decoder_pseudo_dense",
+        "moments_pseudo",
+        "world_model",
+    )
     if kind in dense and max(n, k) > DENSE_MAX_VALUES:
         return (
             f"{kind} is a dense map: {n} -> {k} latent values exceed the "
             f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)"
         )
-    if kind in ("procrustes", "moments", "moments_pseudo") and n != k:
+    if kind in ("procrustes", "moments", "moments_pseudo", "world_model") and n != k:
         return f"{kind} needs latents of equal size, got {n} and {k} values"
     if stitcher_class(kind).pseudo_labels and supervision not in (None, "bev"):
         return f"{kind} is trained on decoded BEV pseudo-labels; these models decode {supervision}"
@@ -87,7 +95,7 @@ def make_stitcher(kind: str, source_shape, target_shape, **options) -> Stitcher:
     ``spatial_linear``, ``conv`` (the paper's), ``conv_ls`` (warm-started), ``conv_long``
     (trained to convergence), ``policy`` and ``policy_conv`` (fitted through the frozen
     downstream), and the unpaired ``moments``, ``decoder_label``, ``decoder_pseudo``,
-    ``decoder_pseudo_dense`` and ``moments_pseudo`` (:mod:`.unpaired`)."""
+    ``decoder_pseudo_dense``, ``moments_pseudo`` and ``world_model`` (:mod:`.unpaired`)."""
     return stitcher_class(kind)(source_shape, target_shape, **options)
 
 

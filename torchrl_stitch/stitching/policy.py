@@ -28,7 +28,7 @@ class PolicyStitcher(Stitcher):
 
     kind = "policy"
     through_policy = True
-    """Fitted through the frozen downstream (``fit`` takes a ``PolicyObjective``)."""
+    reads_downstream = True
     conv_map = False
     """The 1x1 conv + BatchNorm map (``policy_conv``) instead of the dense affine one."""
     default_epochs, default_lr = 8, 1e-5

@@ -30,8 +30,11 @@ class Stitcher(nn.Module):
     """Trained through the frozen target decoder (``fit`` takes ``decoder``, ``labels`` and
     ``task_loss``), rather than fitted on the latent pairs alone."""
     through_policy: bool = False
-    """Fitted through the frozen downstream (``fit`` takes ``objective``), on recorded
-    sequences of pairs."""
+    """Fitted through the frozen downstream on the policy's objective (``fit`` takes a
+    ``PolicyObjective``), on recorded sequences of pairs."""
+    reads_downstream: bool = False
+    """Fitted through the target's frozen native stack (``fit`` takes ``objective``): the
+    policy kinds and ``world_model``."""
     unpaired: bool = False
     """Fitted without pairs: ``z_src`` from the new sensors only and, where it reads any,
     ``z_tgt`` of other states (old data from other routes), so their counts may differ."""

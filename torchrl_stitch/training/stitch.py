@@ -44,6 +44,7 @@ from torchrl_stitch.training.perception import (
     task_loss,
 )
 from torchrl_stitch.training.policy_objective import PolicyObjective
+from torchrl_stitch.training.world_model_objective import WorldModelObjective
 from torchrl_stitch.updates import Update, case_update
 
 CLOSED_FORM_PAIRS = 2048
@@ -70,26 +71,32 @@ def episode_pick(
     among them."""
     offsets = torch.tensor([0, *lengths]).cumsum(0)
     order = torch.randperm(len(lengths), generator=torch.Generator().manual_seed(seed))
+    return _take_episodes(offsets, order.tolist(), n_pairs)
+
+
+def _take_episodes(
+    offsets: torch.Tensor, order: list[int], n_rows: int | None
+) -> tuple[torch.Tensor, list[int]]:
+    """The rows of episodes ``order`` (episode ``e`` holds rows ``offsets[e]`` to
+    ``offsets[e + 1]``), whole and in that order, until ``n_rows`` rows (``None``: all; the
+    last one cut short), and where each taken episode starts among them."""
+    lengths = [int(offsets[e + 1] - offsets[e]) for e in order]
+    wanted = sum(lengths) if n_rows is None else min(n_rows, sum(lengths))
     rows, starts, total = [], [], 0
-    wanted = sum(lengths) if n_pairs is None else min(n_pairs, sum(lengths))
-    for e in order.tolist():
+    for e, length in zip(order, lengths, strict=True):
         if total >= wanted:
             break
-        take = min(lengths[e], wanted - total)
+        take = min(length, wanted - total)
         starts.append(total)
         rows.append(torch.arange(offsets[e], offsets[e] + take))
         total += take
     return torch.cat(rows), starts
 
 
-def unpaired_rows(
-    dataset_path: str | Path, new_frames: int | None, seed: int
-) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """Train rows for a stitcher fitted without pairs: the train split's episodes, shuffled by
-    ``seed``, split in two halves of disjoint route seeds, the first seen through the new
-    sensors only (``new_frames`` of its rows drawn by ``seed``; ``None``: all), the second
-    through the old ones only. Returns the new-side rows, the old-side rows and the route
-    seeds of each side."""
+def _route_halves(dataset_path: str | Path, seed: int):
+    """The train split's episodes, shuffled by ``seed`` and split in two halves of disjoint
+    route seeds (new side first): the episodes, their row offsets, the two halves and the
+    generator, for the draws that follow."""
     episodes = [e for e in load_manifest(dataset_path)["episodes"] if e["split"] == "train"]
     if len(episodes) < 2:
         raise ValueError(
@@ -100,14 +107,42 @@ def unpaired_rows(
     generator = torch.Generator().manual_seed(seed)
     order = torch.randperm(len(episodes), generator=generator).tolist()
     halves = order[: len(order) // 2], order[len(order) // 2 :]
-    new, old = (torch.cat([torch.arange(offsets[e], offsets[e + 1]) for e in h]) for h in halves)
-    new = new[torch.randperm(len(new), generator=generator)]
-    new = new[:new_frames] if new_frames is not None else new
-    routes = {
+    return episodes, offsets, halves, generator
+
+
+def _sides(episodes, halves) -> dict:
+    return {
         side: sorted(episodes[e]["route_seed"] for e in half)
         for side, half in zip(("new", "old"), halves, strict=True)
     }
-    return new, old, routes
+
+
+def unpaired_rows(
+    dataset_path: str | Path, new_frames: int | None, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Train rows for a stitcher fitted without pairs: the train split's episodes, shuffled by
+    ``seed``, split in two halves of disjoint route seeds, the first seen through the new
+    sensors only (``new_frames`` of its rows drawn by ``seed``; ``None``: all), the second
+    through the old ones only. Returns the new-side rows, the old-side rows and the route
+    seeds of each side."""
+    episodes, offsets, halves, generator = _route_halves(dataset_path, seed)
+    new, old = (torch.cat([torch.arange(offsets[e], offsets[e + 1]) for e in h]) for h in halves)
+    new = new[torch.randperm(len(new), generator=generator)]
+    new = new[:new_frames] if new_frames is not None else new
+    return new, old, _sides(episodes, halves)
+
+
+def unpaired_episodes(
+    dataset_path: str | Path, new_frames: int | None, seed: int
+) -> tuple[torch.Tensor, list[int], torch.Tensor, dict]:
+    """:func:`unpaired_rows`' two sides for a stitcher fitted on sequences: the new side's
+    episodes whole, in order, until ``new_frames`` rows (``None``: all; the last one cut
+    short, a context only looks back). Returns the new-side rows, where each of their
+    episodes starts among them, the old-side rows and the route seeds of each side."""
+    episodes, offsets, halves, _ = _route_halves(dataset_path, seed)
+    new, starts = _take_episodes(offsets, halves[0], new_frames)
+    old = torch.cat([torch.arange(offsets[e], offsets[e + 1]) for e in halves[1]])
+    return new, starts, old, _sides(episodes, halves)
 
 
 def new_sensors_rows(
@@ -183,7 +218,8 @@ def stitch_case(
     update's encode stage (:func:`~torchrl_stitch.training.encoded.encode_update`: both
     splits encoded, the native decoders scored); without it both are computed here. A
     stitcher fitted through the policy (``policy``, ``policy_conv``) reads the frozen
-    downstream at ``downstream_checkpoint`` and the pairs' recorded actions. With
+    downstream at ``downstream_checkpoint`` and the pairs' recorded actions; ``world_model``
+    reads it and the new side's recorded actions and rewards. With
     ``new_sensors_only``, ``dataset_path`` is a dataset of the new sensors only
     (:func:`check_new_sensors_only` says which kinds fit on it): its side that shows the
     source model's sensors is read, nothing else."""
@@ -216,6 +252,9 @@ def stitch_case(
     unpaired = None
     if stitcher.through_policy:  # fitted on sequences: whole episodes
         pick, starts = episode_pick(split_episodes(dataset_path, "train"), n_pairs, seed)
+    elif stitcher.reads_downstream:  # unpaired on sequences: the new side's episodes whole
+        pick, starts, old_rows, routes = unpaired_episodes(dataset_path, n_pairs, seed)
+        unpaired = {**routes, "new_frames": len(pick), "old_frames": len(old_rows)}
     elif stitcher.unpaired:  # the new side and the old side on disjoint routes
         rows = new_sensors_rows if new_sensors_only else unpaired_rows
         pick, old_rows, routes = rows(dataset_path, n_pairs, seed)
@@ -234,33 +273,36 @@ def stitch_case(
     supervision, extent = target.config.supervision, target.config.bev_extent_m
     decoder_metric = target.config.metric
     fit_kwargs, weights, objectives = {}, None, {}
-    if stitcher.through_policy:
+    if stitcher.reads_downstream:
         if downstream_checkpoint is None:
             raise ValueError(
                 f"{kind} is fitted through the frozen downstream: give the native stack of "
                 f"{case.target} (downstream_checkpoint)"
             )
         downstream, _ = load_downstream(downstream_checkpoint, device=device)
-        actions = load_dataset(dataset_path, "train")["action"].float()
-        test_actions = load_dataset(dataset_path, "test")["action"].float()
+        recorded = {split: load_dataset(dataset_path, split) for split in ("train", "test")}
         test_lengths = split_episodes(dataset_path, "test")
         test_starts = torch.tensor([0, *test_lengths[:-1]]).cumsum(0).tolist()
-        objectives = {
-            "train": (
-                PolicyObjective(downstream, z_tgt, actions[pick], starts, stitcher.summary_weight),
-                z_src,
-            ),
-            "test": (
-                PolicyObjective(
-                    downstream, test["z_tgt"], test_actions, test_starts, stitcher.summary_weight
-                ),
-                test["z_src"],
-            ),
-        }
+        starts_of = {"train": starts, "test": test_starts}
+        rows_of = {"train": pick, "test": slice(None)}
+        z_of = {"train": z_src, "test": test["z_src"]}
+        for split in ("train", "test"):
+            actions = recorded[split]["action"].float()[rows_of[split]]
+            if stitcher.through_policy:  # against the native latents of the same states
+                native = z_tgt if split == "train" else test["z_tgt"]
+                objective = PolicyObjective(
+                    downstream, native, actions, starts_of[split], stitcher.summary_weight
+                )
+            else:  # the new sensors' own recordings: actions and rewards
+                rewards = recorded[split]["next", "reward"][rows_of[split]]
+                objective = WorldModelObjective(
+                    downstream, actions, rewards, starts_of[split], stitcher.reward_weight
+                )
+            objectives[split] = (objective, z_of[split])
         fit_kwargs["objective"] = objectives["train"][0]
     if stitcher.through_decoder:  # the decoder's loss as it was trained: its class weights
         weights = tgt_meta.get("class_weights")
-        fit_kwargs = {
+        fit_kwargs |= {
             "decoder": target.decoder,
             "labels": labels,
             "task_loss": partial(
@@ -291,10 +333,10 @@ def stitch_case(
                 curve_s += time.perf_counter() - tic
 
         fit_kwargs["on_step"] = observe
-    policy_objective = {}
+    downstream_objective = {}
     if objectives:  # the objective at the closed-form start the fit refines
         start_map = stitcher.closed_form_start(z_src, z_tgt)
-        policy_objective = {
+        downstream_objective = {
             split: {"start": objective.evaluate(start_map, z)}
             for split, (objective, z) in objectives.items()
         }
@@ -304,7 +346,7 @@ def stitch_case(
     fit_time = time.perf_counter() - start - curve_s  # the curve's evaluations are not the fit
     stitcher.eval()
     for split, (objective, z) in objectives.items():
-        policy_objective[split]["end"] = objective.evaluate(stitcher, z)
+        downstream_objective[split]["end"] = objective.evaluate(stitcher, z)
 
     with torch.no_grad():
         stitched = stitcher(test["z_src"])
@@ -361,7 +403,10 @@ def stitch_case(
         "fit_steps": fit_steps,
         # policy stitchers: action divergence and summary MSE to the native pipeline, at the
         # closed-form start and fitted, on the fitted pairs and the held-out test states
-        "policy_objective": policy_objective or None,
+        "policy_objective": downstream_objective if stitcher.through_policy else None,
+        # world_model: the surprise and the reward error on the new side's recordings, at the
+        # moments start and fitted, on the fitted episodes and the test split's
+        "world_model_objective": None if stitcher.through_policy else downstream_objective or None,
     }
     save_stitcher(
         run_dir / "stitcher",

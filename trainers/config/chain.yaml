@@ -3,6 +3,7 @@ defaults:
   - preset: quick
   - conv: default    # the conv stitchers' options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - world_model: default  # the world_model stitcher's options (trainers/config/world_model/default.yaml)
   - runner           # root, restore, device, collector, logger (trainers/config/runner.yaml)
   - _self_
 

@@ -3,6 +3,7 @@ defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - world_model: default  # the world_model stitcher's options (trainers/config/world_model/default.yaml)
   - executor: serial # serial | ray: how the stages run (trainers/config/executor/)
   - runner           # root, restore, device, collector, logger (trainers/config/runner.yaml)
   - _self_

@@ -4,6 +4,7 @@ defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options, for env.transform=stitched stitcher=conv
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - world_model: default  # the world_model stitcher's options (trainers/config/world_model/default.yaml)
   - _self_
 
 mode: null           # null: env.transform's own (native, privileged, bev_label: train; direct,

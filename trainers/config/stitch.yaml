@@ -5,6 +5,7 @@ defaults:
   - preset: quick
   - conv: default    # the conv stitcher's options (trainers/config/conv/default.yaml)
   - policy: default  # the policy stitchers' options (trainers/config/policy/default.yaml)
+  - world_model: default  # the world_model stitcher's options (trainers/config/world_model/default.yaml)
   - _self_
 
 case: case1          # case1 ... case7 (the paper's Table 4): which update to repair
@@ -14,10 +15,11 @@ target: null         # the model whose decoder and downstream stay frozen, an id
                      # (null: the case's target)
 stitcher: linear     # direct | linear | procrustes | spatial_linear | conv | conv_ls | conv_long | policy |
                      # policy_conv | moments | decoder_label | decoder_pseudo | decoder_pseudo_dense |
-                     # moments_pseudo (policy*: fitted through the frozen downstream; the last
-                     # five without pairs: docs/beyond_the_paper.md)
-downstream: null     # the native stack a policy stitcher is fitted through (null: the target's
-                     # native run at this preset and seed, trained when missing)
+                     # moments_pseudo | world_model (policy* and world_model: fitted through the
+                     # frozen downstream; the last six without pairs: docs/beyond_the_paper.md)
+downstream: null     # the native stack a policy or world_model stitcher is fitted through
+                     # (null: the target's native run at this preset and seed, trained when
+                     # missing)
 pairs_steps: null    # rows of the paired dataset of the downstream's world the stitcher fits on
                      # (null: the preset's, preset.data.steps; N: a dataset of N rows of its
                      # own, collected into data_root/sim_<preset>_<N>steps)
@@ -32,7 +34,7 @@ device: cpu          # where the encoders run and conv trains: cpu | cuda | cuda
 data_root: runs/data # paired datasets (collected when missing)
 perception_root: runs/perception  # perception checkpoints (trained when missing)
 stitch_root: runs/stitch  # stitchers: <case or source_to_target>_<stitcher>_<preset>_s<seed>
-sac_root: runs/sac   # downstream runs (a policy stitcher's native stack)
+sac_root: runs/sac   # downstream runs (a policy or world_model stitcher's native stack)
 figures: true        # also write comparison.png (decoded BEV / detections; cka.png and tsne.png:
                      # the update's encode stage)
 build_logs: ${data_root}/../logs  # logs of the prerequisites this run builds (one per stage)

@@ -54,4 +54,4 @@ experiment:          # what `python trainers/experiment.py preset=<name>` runs (
   alignment_cases: [case1, case2, case3, case4, case5, case6, case7]  # Table 3's rows
   seeds: [0, 1, 2]   # env seeds: per seed every downstream run and a stitcher fitted on its pairs
   unpaired_stitchers:  # the stitchers fitted without pairs, beside the paired ones
-    [moments, decoder_label, decoder_pseudo, decoder_pseudo_dense, moments_pseudo]
+    [moments, decoder_label, decoder_pseudo, decoder_pseudo_dense, moments_pseudo, world_model]
