@@ -301,10 +301,11 @@ def render_report(
         lines += [
             "## Beyond the paper: stitching without pairs",
             "",
-            "Fitted on the new sensors' data only (and, for `moments*`, old latents of other "
-            "routes: the two sides share no route); each row paired route by route to no shift "
-            "and to paired `linear` (95 % bootstrap intervals). Old-side frames: `-` where the "
-            "fit reads no old latent.",
+            "Fitted on the new sensors' data only (and, for `moments*` and `world_model`'s "
+            "start, old latents of other routes: the two sides share no route; `world_model` "
+            "through the frozen native stack it drives); each row paired route by route to no "
+            "shift and to paired `linear` (95 % bootstrap intervals). Old-side frames: `-` where "
+            "the fit reads no old latent.",
             "",
             unpaired,
             "",
