@@ -111,8 +111,8 @@ def demo(root: Path) -> str:
     return driving_table(_read(root, DEMO))
 
 
-UNPAIRED = "docs/results/beyond/unpaired_s0/results.json"
-"""The unpaired stitchers beside paired ``linear`` at the full preset, env seed 0 (an
+UNPAIRED = "docs/results/beyond/unpaired/results.json"
+"""The unpaired stitchers beside paired ``linear`` at the full preset, env seeds 0-2 (an
 experiment's ``results.json``, copied)."""
 
 
@@ -121,10 +121,16 @@ def unpaired(root: Path) -> str:
     return unpaired_table(_read(root, UNPAIRED))
 
 
+BESIDE_PAPER = "docs/results/beyond/unpaired_s0/results.json"
+"""The env seed 0 report of the unpaired stitchers, whose no shift, no action and paired
+``linear`` rows sit beside retrain and finetune of cases 1 and 5 read from the ledger."""
+
+
 def beside_paper(root: Path) -> str:
-    """Tables 1 and 3 of the full preset's runs so far beside the paper's (the unpaired
-    report's: no shift, no action and paired ``linear`` on cases 1-6, env seed 0)."""
-    results = _read(root, UNPAIRED)
+    """Tables 1 and 3 of the full preset's runs so far beside the paper's (env seed 0: no
+    shift, no action and paired ``linear`` on cases 1-6, retrain and finetune of cases 1 and
+    5)."""
+    results = _read(root, BESIDE_PAPER)
     return f"{driving_beside_paper(results)}\n\n{alignment_beside_paper(results)}"
 
 
