@@ -23,7 +23,8 @@ extra_stitchers: [conv_ls, conv_long, spatial_linear, procrustes, policy, policy
                      # procrustes: a scaled rotation; policy*: fitted through the frozen
                      # downstream)
 unpaired_stitchers: ${preset.experiment.unpaired_stitchers}  # beyond the paper, fitted with
-                     # no pairs (new sensors' data only; old latents of other routes for moments*)
+                     # no pairs (new sensors' data only; old latents of other routes for moments*
+                     # and world_model's start; world_model reads the native stack)
 pairs_steps: null    # rows of the paired dataset of the downstream's world that the stitchers
                      # fit on, the frozen evaluations measure d_A on and the blind control
                      # averages (null: the preset's, preset.data.steps; N: a dataset of N rows
