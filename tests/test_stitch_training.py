@@ -212,15 +212,19 @@ def test_policy_stitcher_needs_the_objective():
         make_stitcher("policy", (8,), (8,)).fit(z, z)
 
 
-def test_stitch_case_fits_a_policy_stitcher_on_whole_episodes(root):
+def tiny_native(root):
+    """A tiny stand-in for m1's native stack, saved under ``root``: its checkpoint."""
     from torchrl_stitch.downstream import save_downstream
 
+    downstream = tiny_downstream(MODELS["m1"].config.latent_shape)
+    return save_downstream(root / "native" / "downstream", downstream, {})
+
+
+def test_stitch_case_fits_a_policy_stitcher_on_whole_episodes(root):
     spec = CASES["case1"]
     src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
     dataset = collect_dataset(spec.dataset, root / "data", "tiny", TINY["steps"])
-    path = save_downstream(
-        root / "native" / "downstream", tiny_downstream(MODELS["m1"].config.latent_shape), {}
-    )
+    path = tiny_native(root)
     options = {"epochs": 1, "batch_size": 8, "lr": 1e-3, "ridge": 1.0}
     metrics = stitch_case(
         spec,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_stitch_training import TINY, checkpoint, module_root, tiny_downstream
+from test_stitch_training import TINY, checkpoint, module_root, tiny_downstream, tiny_native
 
 from torchrl_stitch.data import collect_dataset, collect_paired, load_manifest
 from torchrl_stitch.downstream import context_rows, policy_heads
@@ -212,14 +212,10 @@ def test_the_world_model_stitcher_refuses_what_it_cannot_fit():
 
 
 def test_stitch_case_fits_world_model_on_the_new_sides_episodes(root):
-    from torchrl_stitch.downstream import save_downstream
-
     spec = CASES["case1"]
     src, tgt = checkpoint(root, spec.source), checkpoint(root, spec.target)
     dataset = collect_dataset(spec.dataset, root / "data", "tiny", TINY["steps"])
-    path = save_downstream(
-        root / "native" / "downstream", tiny_downstream(MODELS["m1"].config.latent_shape), {}
-    )
+    path = tiny_native(root)
     options = {"steps": 4, "batch_size": 8}
     metrics = stitch_case(
         spec,
