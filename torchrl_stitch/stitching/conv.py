@@ -167,16 +167,6 @@ class ConvStitcher(Stitcher):
     def _map(self, z):
         return self.net(z)
 
-    def _observe(self, on_step: Callable | None, step: int) -> None:
-        if on_step is None:
-            return
-        self.eval()
-        self.fitted = True  # callable as a map while it trains
-        with torch.no_grad():
-            on_step(step, self)
-        self.fitted = False
-        self.train()
-
 
 class ConvLSStitcher(ConvStitcher):
     """Beyond the paper: the conv stitcher (depth 1) started from the spatial-linear least

@@ -7,7 +7,7 @@ The closed forms live in :mod:`torchrl_stitch.stitching.functional`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -97,6 +97,18 @@ class Stitcher(nn.Module):
         batch = z.shape[: z.dim() - len(self.source_shape)]
         out = self._map(z.reshape(-1, *self.source_shape))
         return out.reshape(*batch, *self.target_shape)
+
+    def _observe(self, on_step: Callable | None, step: int) -> None:
+        """``on_step(step, self)`` with the map callable and in eval mode (a trained kind's
+        curve against its optimiser steps), then back to training."""
+        if on_step is None:
+            return
+        self.eval()
+        self.fitted = True  # callable as a map while it trains
+        with torch.no_grad():
+            on_step(step, self)
+        self.fitted = False
+        self.train()
 
     def num_parameters(self) -> int:
         """Numbers a stitcher fits (trained, or solved in closed form); BatchNorm's running

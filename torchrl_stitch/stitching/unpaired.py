@@ -294,14 +294,6 @@ class WorldModelStitcher(Stitcher):
     def _map(self, z: torch.Tensor) -> torch.Tensor:
         return self.net(z.flatten(1)).view(-1, *self.target_shape)
 
-    def _observe(self, on_step: Callable | None, step: int) -> None:
-        if on_step is None:
-            return
-        self.fitted = True  # callable as a map while it trains
-        with torch.no_grad():
-            on_step(step, self)
-        self.fitted = False
-
 
 UNPAIRED = (
     MomentsStitcher,
