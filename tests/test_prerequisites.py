@@ -4,6 +4,7 @@ import dataclasses
 from pathlib import Path
 
 import sac as script  # trainers/sac.py (pytest's pythonpath)
+import stitch as stitch_script  # trainers/stitch.py
 from hydra import compose, initialize_config_dir
 
 from torchrl_stitch import prerequisites
@@ -15,6 +16,30 @@ ROOT = Path(__file__).resolve().parents[1]
 def sac_config(*overrides):
     with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
         return compose("sac", overrides=list(overrides))
+
+
+def test_a_stitcher_is_built_from_the_options_its_stage_key_names():
+    """The stitch trainer's constructor options and the stage's overrides come from one
+    place: the kind's ``options_group`` (or the top-level ``ridge``), nulls left to the kind."""
+    from torchrl_stitch.stitching import STITCHERS, make_stitcher
+
+    overrides = {}
+    for kind in set(STITCHERS) - {"chain"}:
+        with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+            cfg = compose("stitch", overrides=[f"stitcher={kind}", "seed=3", "world_model.lr=0.01"])
+        options = stitch_script.make_options(cfg)
+        overrides[kind] = prerequisites.stitcher_options(cfg, kind)
+        named = {k.rsplit(".", 1)[-1]: v for k, v in overrides[kind].items()}
+        assert {k: v for k, v in named.items() if v is not None} == {
+            k: v for k, v in options.items() if k != "seed"
+        }, kind
+        make_stitcher(kind, (8, 2, 2), (8, 2, 2), **options)  # every option is the kind's
+        assert options.get("seed", 3) == 3, kind
+    assert overrides["world_model"]["world_model.lr"] == 0.01
+    assert set(overrides["linear"]) == {"ridge"} and overrides["procrustes"] == {}
+    assert "conv.align_weight" in overrides["conv"]
+    assert "conv.align_weight" not in overrides["decoder_pseudo"]
+    assert overrides["policy"]["policy.lr"] is None  # null in the key: the kind's own default
 
 
 def test_another_scenario_is_another_native_stack_and_another_folder():

@@ -259,6 +259,36 @@ def test_dense_stitchers_do_not_apply_to_detection_maps():
         not_applicable("affine", bev, bev)
 
 
+def test_a_kind_refuses_at_construction_the_shapes_it_is_reported_not_to_apply_to():
+    """``not_applicable`` and the constructors read one rule (``Stitcher.shape_refusal``)."""
+    shapes = {
+        "bev": ((32, 4, 4), (32, 4, 4)),
+        "detection": ((32, 16, 16), (32, 16, 16)),
+        "fewer channels": ((32, 4, 4), (16, 4, 4)),
+        "another grid": ((8, 4, 4), (32, 2, 2)),  # 128 values each
+    }
+    refused = {name: set() for name in shapes}
+    for kind in STITCHERS:
+        for name, (source, target) in shapes.items():
+            reason = not_applicable(kind, source, target)
+            if reason is None:
+                make_stitcher(kind, source, target)
+                continue
+            refused[name].add(kind)
+            with pytest.raises(ValueError) as refusal:
+                make_stitcher(kind, source, target)
+            assert str(refusal.value) == reason, kind
+    dense = {"linear", "procrustes", "policy", "moments", "decoder_pseudo_dense", "world_model"}
+    one_grid = {"spatial_linear", "conv", "conv_ls", "policy_conv", "decoder_pseudo"}
+    assert refused["bev"] == set()
+    assert refused["detection"] == dense | {"moments_pseudo"}
+    assert refused["fewer channels"] == {"direct", "procrustes", "moments", "moments_pseudo"} | {
+        "world_model"
+    }
+    assert one_grid | {"direct"} <= refused["another grid"]
+    assert not refused["another grid"] & dense
+
+
 def test_the_divergences_match_torch_distributions():
     from torch.distributions import Categorical, Normal, kl_divergence
 

@@ -205,7 +205,9 @@ def test_the_world_model_stitcher_refuses_what_it_cannot_fit():
         stitcher.fit(z_new, z_old, objective=objective)
     with pytest.raises(ValueError, match="contexts for 90 steps, the sequence has 89"):
         stitcher.fit(z_new[:-1], z_old, objective=objective, decoder_weight=0.0)
-    with pytest.raises(ValueError, match="equal size and at most 4096 values, got 16 and 8"):
+    with pytest.raises(
+        ValueError, match="world_model needs latents of equal size, got 16 and 8 values"
+    ):
         make_stitcher("world_model", (4, 2, 2), (2, 2, 2))
     with pytest.raises(ValueError, match="batch_size must be 2 or more"):
         make_stitcher("world_model", (4, 2, 2), (4, 2, 2), batch_size=1)

@@ -138,20 +138,20 @@ def perception_stage(cfg: DictConfig, model: str) -> Stage:
     )
 
 
+def configured_options(cfg: DictConfig, kind: str) -> tuple[str | None, dict]:
+    """A ``kind`` stitcher's options as ``cfg`` holds them, and the group that holds them: the
+    entries of its ``options_group`` it takes (``trainers/config/conv/``, ``policy/``,
+    ``world_model/``), or, with no group, the top-level ones (the closed forms' ``ridge``)."""
+    group = stitcher_class(kind).options_group
+    options = {"ridge": cfg.ridge} if group is None else OmegaConf.to_container(cfg[group])
+    return group, accepted_options(kind, options)
+
+
 def stitcher_options(cfg: DictConfig, kind: str) -> dict:
-    """The overrides that define a ``kind`` stitcher: the conv, policy or world_model group's
-    options (one place each: ``trainers/config/conv/``, ``trainers/config/policy/``,
-    ``trainers/config/world_model/``) or the closed forms' ridge."""
-    if kind == "world_model":
-        return {f"world_model.{k}": v for k, v in OmegaConf.to_container(cfg.world_model).items()}
-    if stitcher_class(kind).through_decoder:  # conv, conv_ls, conv_long, decoder_*
-        options = accepted_options(kind, OmegaConf.to_container(cfg.conv))
-        return {f"conv.{k}": v for k, v in options.items()}
-    if stitcher_class(kind).through_policy:  # policy, policy_conv
-        return {f"policy.{k}": v for k, v in OmegaConf.to_container(cfg.policy).items()}
-    if kind in ("linear", "spatial_linear"):
-        return {"ridge": cfg.ridge}
-    return {}
+    """The overrides that define a ``kind`` stitcher: its configured options, each named as a
+    trainer's Hydra override (``conv.lr``, ``ridge``)."""
+    group, options = configured_options(cfg, kind)
+    return {(k if group is None else f"{group}.{k}"): v for k, v in options.items()}
 
 
 def _update_of(case: str | None, source: str | None, target: str | None):

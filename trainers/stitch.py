@@ -20,7 +20,7 @@ holds a fit with other settings is moved aside first.
 from __future__ import annotations
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from torchrl_stitch import prerequisites
 from torchrl_stitch.devices import resolve_device
@@ -38,20 +38,11 @@ from torchrl_stitch.updates import update_of
 
 
 def make_options(cfg: DictConfig) -> dict:
-    """The chosen stitcher's constructor options."""
-    if cfg.stitcher in ("linear", "spatial_linear"):
-        return {"ridge": cfg.ridge}
-    if cfg.stitcher == "world_model":
-        return {**OmegaConf.to_container(cfg.world_model), "seed": cfg.seed}
-    if stitcher_class(cfg.stitcher).through_decoder:  # conv, conv_ls, conv_long, decoder_*
-        return {
-            **accepted_options(cfg.stitcher, OmegaConf.to_container(cfg.conv)),
-            "seed": cfg.seed,
-        }
-    if stitcher_class(cfg.stitcher).through_policy:  # policy, policy_conv (null: its default)
-        options = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if v is not None}
-        return {**options, "seed": cfg.seed}
-    return {}
+    """The chosen stitcher's constructor options: its configured ones (a null: the kind's own
+    default) and the seed where it takes one."""
+    _, options = prerequisites.configured_options(cfg, cfg.stitcher)
+    options = {k: v for k, v in options.items() if v is not None}
+    return {**options, **accepted_options(cfg.stitcher, {"seed": cfg.seed})}
 
 
 def make_update(cfg: DictConfig):

@@ -28,6 +28,8 @@ class ConvStitcher(Stitcher):
 
     kind = "conv"
     through_decoder = True
+    options_group = "conv"
+    one_grid = True
     warm_start = False
     """Start from the spatial-linear least-squares solution (:class:`ConvLSStitcher`)."""
     default_steps: int | None = None
@@ -68,7 +70,6 @@ class ConvStitcher(Stitcher):
     def _make_net(self) -> nn.Module:
         """``depth`` blocks of 1x1 conv + BN (ReLU between them), starting at the identity
         where the channels match."""
-        self._check_one_grid()
         c_in, c_out = self.source_shape[0], self.target_shape[0]
         layers = []
         for i in range(self.depth):

@@ -12,7 +12,6 @@ from torchrl_stitch.checkpoints import load_checkpoint, save_checkpoint
 from .conv import ConvLongStitcher, ConvLSStitcher, ConvStitcher
 from .policy import PolicyConvStitcher, PolicyStitcher
 from .stitchers import (
-    DENSE_MAX_VALUES,
     ChainStitcher,
     ConstantStitcher,
     DirectStitcher,
@@ -20,7 +19,6 @@ from .stitchers import (
     ProcrustesStitcher,
     SpatialLinearStitcher,
     Stitcher,
-    _numel,
 )
 from .unpaired import UNPAIRED
 
@@ -67,25 +65,10 @@ def not_applicable(
     """Why a ``kind`` stitcher does not apply between these latent shapes and to models of
     this ``supervision`` (``bev`` or ``detection``; ``None``: not known); ``None`` if it
     does."""
-    stitcher_class(kind)
-    n, k = _numel(source_shape), _numel(target_shape)
-    dense = (
-        "linear",
-        "procrustes",
-        "policy",
-        "moments",
-        "decoder_pseudo_dense",
-        "moments_pseudo",
-        "world_model",
-    )
-    if kind in dense and max(n, k) > DENSE_MAX_VALUES:
-        return (
-            f"{kind} is a dense map: {n} -> {k} latent values exceed the "
-            f"{DENSE_MAX_VALUES} it is fitted on (spatial_linear and conv apply)"
-        )
-    if kind in ("procrustes", "moments", "moments_pseudo", "world_model") and n != k:
-        return f"{kind} needs latents of equal size, got {n} and {k} values"
-    if stitcher_class(kind).pseudo_labels and supervision not in (None, "bev"):
+    cls = stitcher_class(kind)
+    if (refusal := cls.shape_refusal(source_shape, target_shape)) is not None:
+        return refusal
+    if cls.pseudo_labels and supervision not in (None, "bev"):
         return f"{kind} is trained on decoded BEV pseudo-labels; these models decode {supervision}"
     return None
 

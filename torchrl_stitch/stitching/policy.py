@@ -29,6 +29,8 @@ class PolicyStitcher(Stitcher):
     kind = "policy"
     through_policy = True
     reads_downstream = True
+    options_group = "policy"
+    dense = True
     conv_map = False
     """The 1x1 conv + BatchNorm map (``policy_conv``) instead of the dense affine one."""
     default_epochs, default_lr = 8, 1e-5
@@ -61,7 +63,6 @@ class PolicyStitcher(Stitcher):
         self.summary_weight, self.latent_weight = float(summary_weight), float(latent_weight)
         self.ridge, self.seed = float(ridge), int(seed)
         if self.conv_map:
-            self._check_one_grid()
             c_in, c_out = self.source_shape[0], self.target_shape[0]
             self.net = nn.Sequential(nn.Conv2d(c_in, c_out, 1), nn.BatchNorm2d(c_out))
         else:
@@ -156,5 +157,7 @@ class PolicyConvStitcher(PolicyStitcher):
 
     kind = "policy_conv"
     conv_map = True
+    dense = False
+    one_grid = True
     default_epochs, default_lr = 4, 1e-4
     """The conv map's defaults (the choice: ``docs/recipe.md``)."""

@@ -15,7 +15,7 @@ from torch import nn
 from . import functional as F
 
 DENSE_MAX_VALUES = 4096
-"""Largest latent (values per sample) a dense map (``linear``, ``procrustes``) is fitted on: the
+"""Largest latent (values per sample) a dense map (``Stitcher.dense``) is fitted on: the
 paper's linear stitcher does not apply to the 32x16x16 detection maps (a 67M-entry matrix
 from 2,048 pairs), where the position-shared maps do."""
 BATCHNORM_STATISTICS = ("running_mean", "running_var")
@@ -44,12 +44,45 @@ class Stitcher(nn.Module):
     pseudo_labels: bool = False
     """Trained through the target decoder against what the *source* model's own decoder reads
     from ``z_src`` (no ground truth, no pairs), rather than against labels."""
+    dense: bool = False
+    """A map on the flattened latent: it applies to latents of at most ``DENSE_MAX_VALUES``
+    values."""
+    equal_sizes: bool = False
+    """It needs source and target latents of equal size (a rotation, or a start at the moments
+    map)."""
+    one_grid: bool = False
+    """A map shared by every position: it needs (C, H, W) latents of one spatial size."""
+    options_group: str | None = None
+    """The config group (``trainers/config/<group>/``) that holds its training options;
+    ``None``: the top-level options its constructor takes (the closed forms' ``ridge``)."""
 
     def __init__(self, source_shape, target_shape):
         super().__init__()
         self.source_shape = tuple(int(d) for d in source_shape)
         self.target_shape = tuple(int(d) for d in target_shape)
+        refusal = self.shape_refusal(self.source_shape, self.target_shape)
+        if refusal is not None:
+            raise ValueError(refusal)
         self.fitted = False
+
+    @classmethod
+    def shape_refusal(cls, source_shape, target_shape) -> str | None:
+        """Why this kind does not apply between latents of these shapes; ``None`` if it does."""
+        n, k = _numel(source_shape), _numel(target_shape)
+        if cls.dense and max(n, k) > DENSE_MAX_VALUES:
+            return (
+                f"{cls.kind} is a dense map: {n} -> {k} latent values exceed the "
+                f"{DENSE_MAX_VALUES} it is fitted on (the 1x1 conv kinds apply: spatial_linear, "
+                "conv, decoder_pseudo)"
+            )
+        if cls.equal_sizes and n != k:
+            return f"{cls.kind} needs latents of equal size, got {n} and {k} values"
+        if cls.one_grid and (len(source_shape) != 3 or source_shape[1:] != target_shape[1:]):
+            return (
+                f"{cls.kind} needs (C, H, W) latents of one spatial size, got "
+                f"{tuple(source_shape)} and {tuple(target_shape)}"
+            )
+        return None
 
     @property
     def options(self) -> dict:
@@ -61,15 +94,6 @@ class Stitcher(nn.Module):
             raise ValueError(
                 f"{type(self).__name__}: {name} latents of shape "
                 f"{tuple(z.shape)} do not end in {shape}"
-            )
-
-    def _check_one_grid(self) -> None:
-        """Refuse latents that are not (C, H, W) maps of one spatial size (the position-shared
-        maps need them)."""
-        if len(self.source_shape) != 3 or self.source_shape[1:] != self.target_shape[1:]:
-            raise ValueError(
-                f"{self.kind} needs (C, H, W) latents of one spatial size, got "
-                f"{self.source_shape} and {self.target_shape}"
             )
 
     def _check_fit_inputs(self, z_src: torch.Tensor, z_tgt: torch.Tensor | None) -> None:
@@ -130,12 +154,16 @@ class DirectStitcher(Stitcher):
 
     def __init__(self, source_shape, target_shape):
         super().__init__(source_shape, target_shape)
-        if self.source_shape != self.target_shape:
-            raise ValueError(
-                f"direct connecting needs equal latent shapes, got "
-                f"{self.source_shape} and {self.target_shape}"
-            )
         self.fitted = True
+
+    @classmethod
+    def shape_refusal(cls, source_shape, target_shape) -> str | None:
+        if tuple(source_shape) != tuple(target_shape):
+            return (
+                f"direct connecting needs equal latent shapes, got "
+                f"{tuple(source_shape)} and {tuple(target_shape)}"
+            )
+        return None
 
     def fit(self, z_src, z_tgt, **kwargs) -> DirectStitcher:
         self._check_fit_inputs(z_src, z_tgt)
@@ -192,6 +220,7 @@ class LinearStitcher(AffineStitcher):
     """Affine ``z A^T + b`` on flattened latents, by closed-form least squares (Eq. 9)."""
 
     kind = "linear"
+    dense = True
 
     def __init__(self, source_shape, target_shape, ridge: float = 0.0):
         super().__init__(source_shape, target_shape)
@@ -209,15 +238,12 @@ class ProcrustesStitcher(Stitcher):
     """Orthogonal map after centring and scaling (keeps the latent geometry rigid)."""
 
     kind = "procrustes"
+    dense = True
+    equal_sizes = True
 
     def __init__(self, source_shape, target_shape):
         super().__init__(source_shape, target_shape)
         n = _numel(self.source_shape)
-        if n != _numel(self.target_shape):
-            raise ValueError(
-                f"procrustes needs latents of equal size, got {self.source_shape} "
-                f"and {self.target_shape}"
-            )
         self.register_buffer("mu_src", torch.zeros(n))
         self.register_buffer("mu_tgt", torch.zeros(n))
         self.register_buffer("rotation", torch.eye(n))
@@ -238,10 +264,10 @@ class SpatialLinearStitcher(Stitcher):
     """A 1x1 convolution solved in closed form: one channel map shared by every position."""
 
     kind = "spatial_linear"
+    one_grid = True
 
     def __init__(self, source_shape, target_shape, ridge: float = 0.0):
         super().__init__(source_shape, target_shape)
-        self._check_one_grid()
         self.ridge = float(ridge)
         self.register_buffer("weight", torch.zeros(self.target_shape[0], self.source_shape[0]))
         self.register_buffer("bias", torch.zeros(self.target_shape[0]))

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from . import functional as F
 from .conv import ConvStitcher
-from .stitchers import DENSE_MAX_VALUES, AffineStitcher, Stitcher, _check_options, _numel
+from .stitchers import AffineStitcher, Stitcher, _check_options, _numel
 
 
 class MomentsStitcher(AffineStitcher):
@@ -39,14 +39,11 @@ class MomentsStitcher(AffineStitcher):
 
     kind = "moments"
     unpaired = True
+    dense = True
+    equal_sizes = True
 
     def __init__(self, source_shape, target_shape, eps: float = 1e-6):
         super().__init__(source_shape, target_shape)
-        if _numel(self.source_shape) != _numel(self.target_shape):
-            raise ValueError(
-                f"moments needs latents of equal size, got {self.source_shape} and "
-                f"{self.target_shape}"
-            )
         self.eps = float(eps)
 
     @property
@@ -113,16 +110,13 @@ class DecoderPseudoDenseStitcher(_DecoderOnly):
 
     kind = "decoder_pseudo_dense"
     pseudo_labels = True
+    dense = True
+    one_grid = False
 
     def _make_net(self) -> nn.Module:
         if self.depth != 1:
             raise ValueError(f"{self.kind} is one affine map: depth must be 1, got {self.depth}")
         n, k = _numel(self.source_shape), _numel(self.target_shape)
-        if max(n, k) > DENSE_MAX_VALUES:
-            raise ValueError(
-                f"{self.kind} is a dense map: {n} -> {k} latent values exceed the "
-                f"{DENSE_MAX_VALUES} it is fitted on (decoder_pseudo applies)"
-            )
         linear = nn.Linear(n, k)
         if n == k:
             with torch.no_grad():
@@ -136,6 +130,7 @@ class MomentsPseudoStitcher(DecoderPseudoDenseStitcher):
     new latents onto old ones from other routes."""
 
     kind = "moments_pseudo"
+    equal_sizes = True
     warm_start = True
     reads_target_latents = True
 
@@ -166,6 +161,9 @@ class WorldModelStitcher(Stitcher):
     pseudo_labels = True
     through_decoder = True
     reads_downstream = True
+    dense = True
+    equal_sizes = True
+    options_group = "world_model"
 
     def __init__(
         self,
@@ -181,11 +179,6 @@ class WorldModelStitcher(Stitcher):
     ):
         super().__init__(source_shape, target_shape)
         n, k = _numel(self.source_shape), _numel(self.target_shape)
-        if n != k or max(n, k) > DENSE_MAX_VALUES:
-            raise ValueError(
-                f"{self.kind} is a dense map started at moments: it needs latents of equal "
-                f"size and at most {DENSE_MAX_VALUES} values, got {n} and {k}"
-            )
         _check_options(
             positive={"steps": steps, "batch_size": batch_size, "lr": lr},
             non_negative={"reward_weight": reward_weight, "decoder_weight": decoder_weight},
