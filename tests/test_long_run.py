@@ -1,0 +1,55 @@
+"""The full preset's long run (`trainers/long_run.sh`): each command it would run composes
+with this checkout's configs and passes the runner's checks."""
+
+import os
+import shlex
+import subprocess
+from pathlib import Path
+
+import experiment as runner  # trainers/experiment.py
+from hydra import compose, initialize_config_dir
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "trainers" / "long_run.sh"
+CONFIGS = {"trainers/experiment.py": "experiment", "trainers/pairs.py": "pairs"}
+CONFIGS["trainers/ladder.py"] = "ladder"
+
+
+def dry_run(tmp_path, **env) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DRY_RUN": "1", "ROOT": str(tmp_path), **env}
+    return subprocess.run(["bash", str(SCRIPT)], env=env, capture_output=True, text=True)
+
+
+def commands(out: str) -> list[tuple[str, str, list[str]]]:
+    """(worktree, script, overrides) of each ``=== <time> [<worktree>] python ...`` line."""
+    found = []
+    for line in out.splitlines():
+        if "] python " in line:
+            tree = line.split("[", 1)[1].split("]", 1)[0]
+            script, *overrides = shlex.split(line.split("] python ", 1)[1])
+            found.append((tree, script, overrides))
+    return found
+
+
+def test_every_step_composes_and_passes_the_runner_checks(tmp_path):
+    done = dry_run(tmp_path)
+    assert done.returncode == 0, done.stderr
+    steps = commands(done.stdout)
+    assert len(steps) > 20 and {tree for tree, _, _ in steps} == {"run-full", "run-p4", "run-wm"}
+    with initialize_config_dir(str(REPO / "trainers" / "config"), version_base="1.3"):
+        for _, script, overrides in steps:
+            assert f"root={tmp_path}" in overrides
+            cfg = compose(CONFIGS[script], overrides=overrides)
+            if script == "trainers/experiment.py":
+                runner.check_cfg(cfg)
+    tree, script, overrides = steps[-1]
+    assert (tree, script) == ("run-wm", "trainers/ladder.py")  # after every stack it reads
+
+
+def test_from_starts_at_a_named_step_and_an_unknown_one_is_refused(tmp_path):
+    everything = commands(dry_run(tmp_path).stdout)
+    later = commands(dry_run(tmp_path, FROM="baselines").stdout)
+    assert later == everything[-len(later) :] and len(later) == 3
+    refused = dry_run(tmp_path, FROM="tables")
+    assert refused.returncode == 2
+    assert "unknown FROM=tables; valid steps: hub frames seeds" in refused.stderr
