@@ -4,8 +4,15 @@ import json
 
 import pytest
 
-from torchrl_stitch.schedule import critical_path, describe_schedule, makespan, stage_seconds
-from torchrl_stitch.stages import Stage
+from torchrl_stitch.schedule import (
+    critical_path,
+    describe_schedule,
+    ends_by,
+    makespan,
+    parse_stop_by,
+    stage_seconds,
+)
+from torchrl_stitch.stages import Stage, elapsed_file
 from torchrl_stitch.stores import RECORD, entry_folder
 
 
@@ -65,3 +72,43 @@ def test_unrecorded_stages_take_their_kinds_median_and_the_ledger_has_times(tmp_
     (entry_folder(ledger, "data") / RECORD).write_text(json.dumps({"key": "x", "seconds": 7.0}))
     seconds, known = stage_seconds(stages, [ledger])
     assert known == 4 and seconds["data"] == 7.0 and seconds["fit/a"] == 30.0
+
+
+def record(tmp_path, name, seconds):
+    (tmp_path / name).mkdir(parents=True)
+    (tmp_path / name / RECORD).write_text(json.dumps({"key": "k", "seconds": seconds}))
+
+
+def test_a_fit_s_time_is_estimated_by_its_stitcher_s_recorded_fits(tmp_path):
+    names = ["stitch/case1/linear", "stitch/case1/world_model", "stitch/case2/linear"]
+    names += ["stitch/case2/world_model", "eval/case2/world_model", "native/m1"]
+    stages = [Stage(n, tmp_path / "trainer.py", {}, tmp_path / n) for n in names]
+    record(tmp_path, "stitch/case1/linear", 20.0)
+    record(tmp_path, "stitch/case1/world_model", 800.0)
+    seconds, known = stage_seconds(stages)
+    assert known == 2 and seconds["stitch/case2/linear"] == 20.0
+    assert seconds["stitch/case2/world_model"] == 800.0  # not the median of every fit
+    assert seconds["eval/case2/world_model"] == 0.0  # no drive recorded
+
+
+def test_a_stage_ends_by_a_deadline_from_its_estimate_less_what_earlier_attempts_ran(tmp_path):
+    stages = graph(tmp_path)
+    record(tmp_path, "fit/a", 30.0)  # fit/b: the median of the fits, 30 s
+    now = 1000.0
+    ends = ends_by(stages, now + 25, clock=lambda: now)
+    fit_b = stages[2]
+    assert not ends(fit_b) and ends(stages[0])  # data: no data stage recorded, 0 s
+    fit_b.output.mkdir(parents=True)
+    elapsed_file(fit_b).write_text("10.0")  # an attempt that ran 10 s, its folder to resume
+    assert ends(fit_b)
+    assert not ends_by(stages, now + 19, clock=lambda: now)(fit_b)
+
+
+def test_stop_by_is_a_duration_or_a_time_and_anything_else_is_refused():
+    assert parse_stop_by("2h30m", now=100.0) == 100.0 + 9000
+    assert parse_stop_by("45m", now=0.0) == 2700 and parse_stop_by("90s", now=0.0) == 90
+    utc = parse_stop_by("2030-01-01T06:00")
+    assert parse_stop_by("2030-01-01T07:00+01:00") == utc == parse_stop_by("2030-01-01T06:00Z")
+    for bad in ("soon", "", "2h30", "-5m"):
+        with pytest.raises(ValueError, match=r"neither a duration \(e.g. 2h30m, 45m, 90s\)"):
+            parse_stop_by(bad)

@@ -206,6 +206,40 @@ def test_on_ray_a_ready_drive_goes_before_a_fit_not_begun(tmp_path, trainer):
     assert runs(tmp_path) == FINISHING
 
 
+@pytest.mark.parametrize("executor", ["serial", "ray"])
+def test_a_stage_may_start_refuses_is_left_with_what_needs_it_and_a_rerun_runs_them(
+    tmp_path, trainer, executor
+):
+    """``may_start`` (a deadline) leaves a stage and those that need it for a later run; the
+    others run; the next run continues with exactly what was left."""
+    if executor == "ray":
+        ray = pytest.importorskip("ray")
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        asked = []
+
+        def may_start(stage):
+            asked.append(stage.name)
+            return stage.name != "fit"
+
+        stages = make_stages(tmp_path, trainer)
+        first = run_stages(stages, tmp_path / "logs", executor=executor, may_start=may_start)
+        status = {o.name: o.status for o in first}
+        assert status == {"data": "ran", "fit": "left", "eval": "left", "other": "ran"}
+        assert sorted(runs(tmp_path)) == ["data", "other"] and "eval" not in asked
+        assert not (tmp_path / "out" / "fit").exists()
+        again = run_stages(stages, tmp_path / "logs", executor=executor)
+        assert {o.name: o.status for o in again} == {
+            "data": "cached",
+            "fit": "ran",
+            "eval": "ran",
+            "other": "cached",
+        }
+    finally:
+        if executor == "ray":
+            ray.shutdown()
+
+
 def test_select_runs_the_matching_stages_and_what_they_need(tmp_path, trainer):
     stages = make_stages(tmp_path, trainer)
     assert [s.name for s in select(stages, ["ev*"])] == ["fit", "data", "eval"]

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import heapq
 import json
+import re
 import statistics
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
+from datetime import datetime, timezone
 from pathlib import Path
 
-from torchrl_stitch.stages import Stage, order, read_record
+from torchrl_stitch.stages import Stage, elapsed_file, order, read_record
 from torchrl_stitch.stores import RECORD, entry_folder
 
 
@@ -101,7 +104,57 @@ def stage_seconds(
 
 
 def _kind(name: str) -> str:
-    return name.split("/")[0]
+    """What a stage's time is estimated by: its name's first part (``native``, ``retrain``),
+    and for a fit or a drive its stitcher too (``stitch/conv``, ``eval/world_model``: a
+    trained fit takes minutes where a closed form takes seconds)."""
+    parts = name.split("/")
+    if parts[0] in ("stitch", "eval") and len(parts) > 2:
+        return f"{parts[0]}/{parts[2]}"
+    return parts[0]
+
+
+def ends_by(
+    stages: Sequence[Stage],
+    deadline: float,
+    stores: Sequence[str | Path] = (),
+    clock: Callable[[], float] = time.time,
+) -> Callable[[Stage], bool]:
+    """Whether a stage started now ends by ``deadline`` (a ``time.time()``), by its
+    :func:`stage_seconds` estimate less the seconds its earlier attempts ran (a stage resumed
+    from its folder): :func:`~torchrl_stitch.stages.run_stages`' ``may_start``."""
+    seconds, _ = stage_seconds(stages, stores)
+
+    def ends(stage: Stage) -> bool:
+        clock_file = elapsed_file(stage)
+        resumes = clock_file.exists() and Path(stage.output).exists()
+        spent = float(clock_file.read_text()) if resumes else 0.0
+        return clock() + max(seconds[stage.name] - spent, 0.0) <= deadline
+
+    return ends
+
+
+_DURATION = re.compile(r"(?:(\d+)h)?(?:(\d+)m)?(?:(\d+)s)?")
+
+
+def parse_stop_by(text: str, now: float | None = None) -> float:
+    """A deadline as a ``time.time()``: a duration from ``now`` (``2h30m``, ``45m``, ``90s``)
+    or a time (ISO 8601, ``YYYY-MM-DDTHH:MM``; UTC unless it names a zone)."""
+    now = time.time() if now is None else now
+    text = str(text).strip()
+    duration = _DURATION.fullmatch(text)
+    if text and duration:
+        h, m, s = (int(g or 0) for g in duration.groups())
+        return now + 3600 * h + 60 * m + s
+    try:
+        when = datetime.fromisoformat(text)
+    except ValueError:
+        raise ValueError(
+            f"stop_by={text!r} is neither a duration (e.g. 2h30m, 45m, 90s) nor a time "
+            "(ISO 8601: YYYY-MM-DDTHH:MM, UTC, or YYYY-MM-DDTHH:MM+01:00)"
+        ) from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return when.timestamp()
 
 
 def describe_schedule(

@@ -217,8 +217,9 @@ class Outcome:
     name: str
     key: str
     status: str
-    """``ran`` (its trainer ran now), ``cached`` (its record holds the same key) or
-    ``restored`` (copied from a store whose entry holds the same key)."""
+    """``ran`` (its trainer ran now), ``cached`` (its record holds the same key),
+    ``restored`` (copied from a store whose entry holds the same key) or ``left`` (not
+    started: :func:`run_stages`' ``may_start`` refused it or a stage it needs)."""
     seconds: float
     output: str
     log: str | None
@@ -432,6 +433,7 @@ def run_stages(
     executor: str = "serial",
     address: str | None = None,
     stores: Sequence[str | Path] = (),
+    may_start: Callable[[Stage], bool] | None = None,
 ) -> list[Outcome]:
     """Run ``stages`` in :func:`finishing_order`, skipping those whose record holds their key and
     restoring those a store holds (:func:`decide`); each command's output goes to
@@ -442,28 +444,47 @@ def run_stages(
     other; ``"ray"`` runs each as a Ray task (``ray.init(address)``: this machine by default,
     a cluster's address otherwise) that needs the CPUs and GPUs its stage asks for and starts
     once the stages it needs are done; every task shares the stages' folders (one file
-    system). ``progress(stage, status)`` is called before (``running``) and after (``ran``,
-    ``cached``, ``restored``) each stage. Raises :class:`StageFailed` on a failing stage (Ray:
-    once the tasks already started end)."""
+    system). ``may_start(stage)``, asked as a stage would start (e.g. whether it ends before a
+    deadline: :func:`torchrl_stitch.schedule.ends_by`), may leave it for a later run: it and
+    the stages that need it are ``left``, the others go on. ``progress(stage, status)`` is
+    called before (``running``) and after (``ran``, ``cached``, ``restored``, ``left``) each
+    stage. Raises :class:`StageFailed` on a failing stage (Ray: once the tasks already started
+    end)."""
     if executor not in ("serial", "ray"):
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
     decided = decide(stages, stores)
     if executor == "ray":
-        return _run_on_ray(decided, log_dir, progress, address)
-    outcomes = []
+        return _run_on_ray(decided, log_dir, progress, address, may_start)
+    outcomes: dict[str, Outcome] = {}
     for stage, key, record, action, entries in decided:
         outcome = settle(stage, key, record, action, entries, progress)
-        if outcome is None:
+        if outcome is None and _left(stage, outcomes, may_start):
+            outcome = _leave(stage, key, progress)
+        elif outcome is None:
             if progress:
                 progress(stage, "running")
             outcome = run_stage(stage, key, log_dir)
             if progress:
                 progress(stage, "ran")
-        outcomes.append(outcome)
-    return outcomes
+        outcomes[stage.name] = outcome
+    return list(outcomes.values())
 
 
-def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
+def _left(stage: Stage, outcomes: Mapping[str, Outcome], may_start) -> bool:
+    """Whether a stage due to run is left for a later run: a stage it needs was, or
+    ``may_start`` refuses it."""
+    if any(outcomes[need].status == "left" for need in stage.needs):
+        return True
+    return may_start is not None and not may_start(stage)
+
+
+def _leave(stage: Stage, key: str, progress) -> Outcome:
+    if progress:
+        progress(stage, "left")
+    return Outcome(stage.name, key, "left", 0.0, str(stage.output), None)
+
+
+def _run_on_ray(decided, log_dir, progress, address, may_start=None) -> list[Outcome]:
     """Run :func:`decide`'s stages as Ray tasks, each needing its stage's CPUs and GPUs; a
     stage cached or restored is settled here, in the driver. A stage is handed to Ray once the
     stages it needs are done, the first ready one in :func:`finishing_order` first, while the
@@ -501,12 +522,17 @@ def _run_on_ray(decided, log_dir, progress, address) -> list[Outcome]:
                 continue
             if running and busy + stage.cpus > cpus:
                 break  # the first ready stage waits for CPUs; none after it goes first
+            waiting.remove((stage, key))
+            if _left(stage, outcomes, may_start):
+                outcomes[stage.name] = _leave(stage, key, progress)
+                continue
             resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
             running[task.options(**resources).remote(stage, key, str(log_dir))] = stage
-            waiting.remove((stage, key))
             busy += stage.cpus
             if progress:
                 progress(stage, "running")
+        if not running:  # every stage still waiting was left
+            continue
         (done,), _ = ray.wait(list(running), num_returns=1)
         stage = running.pop(done)
         busy -= stage.cpus

@@ -47,7 +47,7 @@ from torchrl_stitch.report import (
 from torchrl_stitch.report.paper import driving_beside_paper
 from torchrl_stitch.reporting import write_json
 from torchrl_stitch.resolvers import register_resolvers
-from torchrl_stitch.schedule import describe_schedule
+from torchrl_stitch.schedule import describe_schedule, ends_by, parse_stop_by
 from torchrl_stitch.stage_names import (
     NO_ACTION,
     blind_name,
@@ -324,6 +324,7 @@ def run_fallback(cfg: DictConfig, untrained: list[str]) -> int:
 def main(cfg: DictConfig) -> None:
     check_cfg(cfg)
     start = time.perf_counter()
+    deadline = None if cfg.stop_by is None else parse_stop_by(cfg.stop_by)
     driven = list(cfg.cases)
     aligned = list(cfg.alignment_cases or driven)
     out = Path(cfg.out_dir)
@@ -366,14 +367,28 @@ def main(cfg: DictConfig) -> None:
         bar.update(1)
         bar.write(f"{stage.name}: {status}")
 
+    may_start = None if deadline is None else ends_by(stages, deadline, stores)
     try:
         outcomes = run_stages(
-            stages, out / "logs", progress, cfg.executor.name, cfg.executor.address, stores
+            stages,
+            out / "logs",
+            progress,
+            cfg.executor.name,
+            cfg.executor.address,
+            stores,
+            may_start,
         )
     except StageFailed as error:
         bar.close()
         raise SystemExit(str(error)) from None
     bar.close()
+    left = [o.name for o in outcomes if o.status == "left"]
+    if left:
+        print(
+            f"stop_by={cfg.stop_by}: {len(left)} stages left for a later run, which continues "
+            f"them ({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); no report"
+        )
+        return
     if cfg.only is not None:
         ran = sum(o.status == "ran" for o in outcomes)
         print(f"{ran} of the {len(outcomes)} stages matching only={list(cfg.only)} ran; no report")
