@@ -4,6 +4,7 @@ with this checkout's configs and passes the runner's checks."""
 import os
 import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 import experiment as runner  # trainers/experiment.py
@@ -16,7 +17,7 @@ CONFIGS["trainers/ladder.py"] = "ladder"
 
 
 def dry_run(tmp_path, **env) -> subprocess.CompletedProcess:
-    env = {**os.environ, "DRY_RUN": "1", "ROOT": str(tmp_path), **env}
+    env = {**os.environ, "DRY_RUN": "1", "ROOT": str(tmp_path), "PYTHON": sys.executable, **env}
     return subprocess.run(["bash", str(SCRIPT)], env=env, capture_output=True, text=True)
 
 
@@ -32,10 +33,11 @@ def commands(out: str) -> list[tuple[str, str, list[str]]]:
 
 
 def test_every_step_composes_and_passes_the_runner_checks(tmp_path):
-    done = dry_run(tmp_path)
+    done = dry_run(tmp_path, STOP_BY="2h")
     assert done.returncode == 0, done.stderr
     steps = commands(done.stdout)
-    assert len(steps) > 20 and {tree for tree, _, _ in steps} == {"run-full", "run-p4", "run-wm"}
+    trees = {tree for tree, _, _ in steps}
+    assert len(steps) > 20 and trees == {"run-full", "run-p4", "run-wm", "run-rest"}
     with initialize_config_dir(str(REPO / "trainers" / "config"), version_base="1.3"):
         for _, script, overrides in steps:
             assert f"root={tmp_path}" in overrides
@@ -43,7 +45,10 @@ def test_every_step_composes_and_passes_the_runner_checks(tmp_path):
             if script == "trainers/experiment.py":
                 runner.check_cfg(cfg)
     tree, script, overrides = steps[-1]
-    assert (tree, script) == ("run-wm", "trainers/ladder.py")  # after every stack it reads
+    assert (tree, script) == ("run-rest", "trainers/ladder.py")  # after every stack it reads
+    stopping = [o for tree, s, o in steps if tree == "run-rest" and s == "trainers/experiment.py"]
+    assert len(stopping) == 2 and all(o[-1].startswith("stop_by=20") for o in stopping)
+    assert not [o for tree, _, o in steps if tree != "run-rest" and "stop_by" in " ".join(o)]
 
 
 def test_from_starts_at_a_named_step_and_an_unknown_one_is_refused(tmp_path):

@@ -9,7 +9,11 @@
 # its restore only. Every process runs at the lowest priority, its session's group too.
 #   ROOT     the stages' shared root (default: ../runs-full beside this checkout)
 #   FROM     the first step to run (default: the first; the steps are named below)
+#   STOP_BY  a duration from now (2h50m) or a time (ISO 8601, UTC unless it names a zone):
+#            no step starts after it, and the run-rest steps start no stage that would end
+#            after it (the experiment's stop_by=), so the run ends with whole stages done
 #   DRY_RUN  1: print the commands, run nothing
+#   PYTHON   the Python that reads STOP_BY (default: this checkout's .venv)
 set -euo pipefail
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -22,6 +26,7 @@ declare -A PIN=(
   [run-full]=640d4df  # the hub stages (perception models, native stacks) and the baselines
   [run-p4]=9c6a6c2    # the stitchers' stages: the shared encode stage and its consumers
   [run-wm]=2999e47    # the world_model stitcher
+  [run-rest]=1e1e5ba  # the baselines, every other stage and the ladder (stop_by=)
 )
 CASES=(case1 case2 case3 case4 case5 case6)
 ALL="[$(IFS=,; echo "${CASES[*]}")]"
@@ -31,10 +36,23 @@ if [[ ! " ${STEPS[*]} " =~ " $FROM " ]]; then
   echo "unknown FROM=$FROM; valid steps: ${STEPS[*]}" >&2
   exit 2
 fi
+DEADLINE=""
+STOP=()
+if [[ -n ${STOP_BY:-} ]]; then
+  DEADLINE=$("${PYTHON:-$HERE/.venv/bin/python}" -c 'import sys, datetime
+from torchrl_stitch.schedule import parse_stop_by
+when = datetime.datetime.fromtimestamp(parse_stop_by(sys.argv[1]), datetime.timezone.utc)
+print(when.strftime("%Y-%m-%dT%H:%M:%SZ"))' "$STOP_BY")
+  STOP=("stop_by=$DEADLINE")
+fi
 
 run() {  # run WORKTREE ARGS...: python ARGS from the pinned worktree; one retry after 60 s
   local tree=$BESIDE/$1
   shift
+  if [[ -n $DEADLINE && $DRY_RUN != 1 ]] && (($(date -u +%s) >= $(date -u -d "$DEADLINE" +%s))); then
+    echo "=== $(date -u +%FT%TZ) past STOP_BY ($DEADLINE): the steps left start at the next run"
+    exit 0
+  fi
   echo "=== $(date -u +%FT%TZ) [$(basename "$tree")] python $*"
   [[ $DRY_RUN == 1 ]] && return 0
   (cd "$tree" && nice -n 19 .venv/bin/python "$@") && return 0
@@ -104,13 +122,14 @@ if due unpaired_report; then  # every unpaired kind beside linear, cases 1-6, 3 
     out_dir="$R/experiment/unpaired" allow_mixed=true
 fi
 if due baselines; then  # retrain and finetune of cases 1, 5 and 6 on every seed
-  experiment run-full "only=[perception/*,native/*,blind/*,record/*,eval/*/direct*,retrain/*,finetune/*]"
+  experiment run-rest "only=[perception/*,native/*,blind/*,record/*,eval/*/direct*,retrain/*,finetune/*]" \
+    "${STOP[@]}"
 fi
 if due rest; then  # every other stage, as Ray tasks, and the report
-  experiment run-wm executor=ray allow_mixed=true  # a checkout whose preset holds world_model
+  experiment run-rest executor=ray allow_mixed=true "${STOP[@]}"
 fi
 if due ladder; then
-  run run-wm trainers/ladder.py preset=full root="$R" "seeds=[0,1,2]"
+  run run-rest trainers/ladder.py preset=full root="$R" "seeds=[0,1,2]"
 fi
 echo "=== $(date -u +%FT%TZ) done; export from this checkout:" \
   "python -m torchrl_stitch.ledger $R && python -m torchrl_stitch.doc_tables"
