@@ -89,6 +89,8 @@ def test_a_fit_s_time_is_estimated_by_its_stitcher_s_recorded_fits(tmp_path):
     assert known == 2 and seconds["stitch/case2/linear"] == 20.0
     assert seconds["stitch/case2/world_model"] == 800.0  # not the median of every fit
     assert seconds["eval/case2/world_model"] == 0.0  # no drive recorded
+    stages.append(Stage("stitch/case1/conv", tmp_path / "t.py", {}, tmp_path / "conv"))
+    assert stage_seconds(stages)[0]["stitch/case1/conv"] == 410.0  # no conv fit: every fit's
 
 
 def test_a_stage_ends_by_a_deadline_from_its_estimate_less_what_earlier_attempts_ran(tmp_path):

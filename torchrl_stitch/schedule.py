@@ -83,8 +83,7 @@ def stage_seconds(
 ) -> tuple[dict[str, float], int]:
     """Each stage's seconds: what its record says it took (in its folder, else in the first
     of ``stores`` holding it: the results ledger), else the median of the recorded stages of
-    its kind (``native``, ``eval``, ...: its name's first part; 0 where none is recorded); and
-    how many are recorded."""
+    its closest kind (:func:`_kinds`; 0 where none is recorded); and how many are recorded."""
     recorded = {}
     for s in stages:
         record = read_record(s)
@@ -97,20 +96,26 @@ def stage_seconds(
             recorded[s.name] = float(record["seconds"])
     by_kind: dict[str, list[float]] = {}
     for name, seconds in recorded.items():
-        by_kind.setdefault(_kind(name), []).append(seconds)
+        for kind in _kinds(name):
+            by_kind.setdefault(kind, []).append(seconds)
     medians = {k: statistics.median(v) for k, v in by_kind.items()}
-    seconds = {s.name: recorded.get(s.name, medians.get(_kind(s.name), 0.0)) for s in stages}
+
+    def estimate(name: str) -> float:
+        return next((medians[k] for k in _kinds(name) if k in medians), 0.0)
+
+    seconds = {s.name: recorded[s.name] if s.name in recorded else estimate(s.name) for s in stages}
     return seconds, len(recorded)
 
 
-def _kind(name: str) -> str:
-    """What a stage's time is estimated by: its name's first part (``native``, ``retrain``),
-    and for a fit or a drive its stitcher too (``stitch/conv``, ``eval/world_model``: a
-    trained fit takes minutes where a closed form takes seconds)."""
+def _kinds(name: str) -> tuple[str, ...]:
+    """What a stage's time is estimated by, the closest first: for a fit or a drive its
+    stitcher's (``stitch/conv``, ``eval/world_model``: a trained fit takes minutes where a
+    closed form takes seconds), then its name's first part (``native``, ``retrain``,
+    ``stitch``)."""
     parts = name.split("/")
     if parts[0] in ("stitch", "eval") and len(parts) > 2:
-        return f"{parts[0]}/{parts[2]}"
-    return parts[0]
+        return (f"{parts[0]}/{parts[2]}", parts[0])
+    return (parts[0],)
 
 
 def ends_by(
