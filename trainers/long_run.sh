@@ -26,7 +26,7 @@ declare -A PIN=(
   [run-full]=640d4df  # the hub stages (perception models, native stacks) and the baselines
   [run-p4]=9c6a6c2    # the stitchers' stages: the shared encode stage and its consumers
   [run-wm]=2999e47    # the world_model stitcher
-  [run-rest]=1e1e5ba  # the baselines, every other stage and the ladder (stop_by=)
+  [run-rest]=e464a1e  # the baselines, every other stage and the ladder (stop_by=)
 )
 CASES=(case1 case2 case3 case4 case5 case6)
 ALL="[$(IFS=,; echo "${CASES[*]}")]"
