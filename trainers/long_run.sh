@@ -77,6 +77,10 @@ if [[ $DRY_RUN != 1 ]]; then
   echo 19 > /proc/self/autogroup 2> /dev/null || true
   for tree in "${!PIN[@]}"; do
     [[ -d $BESIDE/$tree ]] || git -C "$HERE" worktree add "$BESIDE/$tree" "${PIN[$tree]}"
+    if [[ $(git -C "$BESIDE/$tree" rev-parse HEAD) != $(git -C "$HERE" rev-parse "${PIN[$tree]}") ]]; then
+      echo "../$tree is not at its pin ${PIN[$tree]}: git -C ../$tree checkout ${PIN[$tree]}" >&2
+      exit 2
+    fi
     make -C "$BESIDE/$tree" setup
   done
   (cd "$HERE" && .venv/bin/python trainers/experiment.py preset=full root="$R" restore_only=true)
