@@ -1,6 +1,7 @@
 """Stitchers fitted without pairs: the moments map, the decoder-only maps on labels or
 pseudo-labels, and the new and old sides on disjoint routes."""
 
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -190,6 +191,32 @@ def test_the_world_model_stitcher_lowers_its_objective_and_leaves_the_downstream
     assert end["surprise"] < 0.85 * start["surprise"]
     assert parameter_hash(downstream) == before  # the downstream stays frozen
     assert len(stitcher.loss_curve) == 200 and stitcher(z_new).shape == z_new.shape
+
+
+def test_a_cosine_decay_anneals_the_world_model_stitcher_s_steps_to_nothing():
+    """``lr_decay="cosine"``: the same start and batches, the steps shrinking to none at the
+    end, where a constant rate keeps moving the map."""
+    downstream = tiny_downstream((4, 2, 2))
+    z_old, z_new, actions, rewards, starts = rollout(downstream)
+    objective = WorldModelObjective(downstream, actions, rewards, starts, reward_weight=1.0)
+
+    def moves(decay):
+        weights = []
+        stitcher = make_stitcher(
+            "world_model", (4, 2, 2), (4, 2, 2), steps=40, batch_size=16, lr=3e-2,
+            decoder_weight=0, lr_decay=decay,
+        )  # fmt: skip
+        stitcher.fit(
+            z_new, z_old, objective=objective, progress=False,
+            on_step=lambda step, s: weights.append(s.net.weight.clone()),
+        )  # fmt: skip
+        return [(b - a).norm().item() for a, b in itertools.pairwise(weights)]
+
+    moves = {decay: moves(decay) for decay in ("none", "cosine")}
+    assert moves["cosine"][0] == pytest.approx(moves["none"][0], rel=1e-4)  # lr at the start
+    assert moves["cosine"][-1] < 0.01 * moves["none"][-1]
+    with pytest.raises(ValueError, match=r"unknown lr_decay 'linear'; valid: \['none', 'cos"):
+        make_stitcher("world_model", (4, 2, 2), (4, 2, 2), lr_decay="linear")
 
 
 def test_the_world_model_stitcher_refuses_what_it_cannot_fit():

@@ -144,6 +144,14 @@ class MomentsPseudoStitcher(DecoderPseudoDenseStitcher):
             linear.bias.copy_(b.to(linear.bias.dtype))
 
 
+LR_DECAYS: dict[str, Callable] = {
+    "none": lambda optimizer, steps: None,
+    "cosine": lambda optimizer, steps: torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps),
+}
+"""The learning-rate schedules of :class:`WorldModelStitcher`: by name, a factory of the
+scheduler over its ``steps`` (``None``: ``lr`` throughout)."""
+
+
 class WorldModelStitcher(Stitcher):
     """Affine on the flattened latent, started at the :class:`MomentsStitcher` map and trained
     with no pairs through the frozen native stack: on whole recorded episodes of the new
@@ -153,7 +161,8 @@ class WorldModelStitcher(Stitcher):
     against the new model's own, on the first half of each batch).
 
     Adam runs ``steps`` optimiser steps on batches of ``batch_size`` recorded steps drawn with
-    replacement. Old latents (of other routes) are read for the start only.
+    replacement, at ``lr`` throughout (``lr_decay="none"``) or annealed to 0 along a cosine
+    (``"cosine"``). Old latents (of other routes) are read for the start only.
     """
 
     kind = "world_model"
@@ -176,9 +185,12 @@ class WorldModelStitcher(Stitcher):
         decoder_weight: float = 1.0,
         eps: float = 1e-6,
         seed: int = 0,
+        lr_decay: str = "none",
     ):
         super().__init__(source_shape, target_shape)
         n, k = _numel(self.source_shape), _numel(self.target_shape)
+        if lr_decay not in LR_DECAYS:
+            raise ValueError(f"unknown lr_decay {lr_decay!r}; valid: {list(LR_DECAYS)}")
         _check_options(
             positive={"steps": steps, "batch_size": batch_size, "lr": lr},
             non_negative={"reward_weight": reward_weight, "decoder_weight": decoder_weight},
@@ -187,7 +199,7 @@ class WorldModelStitcher(Stitcher):
             raise ValueError(f"batch_size must be 2 or more (a batch's variance), got {batch_size}")
         self.steps, self.batch_size, self.lr = int(steps), int(batch_size), float(lr)
         self.reward_weight, self.decoder_weight = float(reward_weight), float(decoder_weight)
-        self.eps, self.seed = float(eps), int(seed)
+        self.eps, self.seed, self.lr_decay = float(eps), int(seed), lr_decay
         self.net = nn.Linear(n, k)
         self.loss_curve: list[float] = []
 
@@ -201,6 +213,7 @@ class WorldModelStitcher(Stitcher):
             "decoder_weight": self.decoder_weight,
             "eps": self.eps,
             "seed": self.seed,
+            "lr_decay": self.lr_decay,
         }
 
     def closed_form_start(self, z_src: torch.Tensor, z_tgt: torch.Tensor) -> WorldModelStitcher:
@@ -261,6 +274,7 @@ class WorldModelStitcher(Stitcher):
         rows_with_next = objective.rows_with_next
         generator = torch.Generator().manual_seed(self.seed)
         optimizer = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        decay = LR_DECAYS[self.lr_decay](optimizer, self.steps)
         bar = tqdm(total=self.steps, desc=f"{self.kind} stitch", unit="batch", disable=not progress)
         self._observe(on_step, 0)
         for step in range(1, self.steps + 1):
@@ -276,6 +290,8 @@ class WorldModelStitcher(Stitcher):
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            if decay is not None:
+                decay.step()
             self.loss_curve.append(loss.item())
             bar.update(1)
             self._observe(on_step, step)
