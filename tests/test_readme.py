@@ -109,3 +109,42 @@ def test_the_frames_table_pivots_the_sweep_and_leaves_a_missing_m_empty(tmp_path
         "| case1 | moments | 20.0 / 0.310 | - | 23.0 / 0.500 (2,048) |",
         "| case2 | moments | - | 30.0 / 0.400 | 31.0 / 0.600 (2,048) |",
     ]
+
+
+def test_the_fit_table_reads_each_fit_and_drive_of_the_kind_in_the_ledger(tmp_path):
+    """A row per case and env seed with both its stages held; a snapshot step the fit did
+    not reach shows '-'; another kind's stages and a fit without its drive are not rows."""
+    import json
+
+    from torchrl_stitch import doc_tables
+    from torchrl_stitch.ledger import ledger_dir
+
+    def hold(stage, metrics):
+        folder = ledger_dir("full", tmp_path) / stage.replace("/", "__")
+        folder.mkdir(parents=True)
+        (folder / "metrics.json").write_text(json.dumps(metrics))
+
+    def fit(steps):
+        return {
+            "decoder_metric": "miou",
+            "fit_curve": [{"step": s, "miou": s / 4000} for s in steps],
+        }
+
+    def drive(steps, ds):
+        curve = [{"step": s, "total_variation": 1 - s / 4000} for s in steps]
+        return {"d_A": {"fit_curve": curve}, "driving": {"ds": {"mean": ds}}}
+
+    every = [256, 512, 1024, 2000]
+    hold("stitch/case2/world_model/s1", fit(every))
+    hold("eval/case2/world_model/s1", drive(every, 61.04))
+    hold("stitch/case1/world_model", fit(every[:3]))
+    hold("eval/case1/world_model", drive(every[:3], 40.0))
+    hold("stitch/case3/world_model", fit(every))  # its drive not held
+    hold("stitch/case1/world_model_long", fit(every))  # another kind, its name longer
+    hold("eval/case1/world_model_long", drive(every, 90.0))
+    lines = doc_tables.fit_curve(tmp_path, "world_model").splitlines()
+    assert lines[0] == "| case | env seed | step 256 | step 512 | step 1,024 | step 2,000 | DS |"
+    assert lines[2:] == [
+        "| case1 | 0 | 0.936 / 0.064 | 0.872 / 0.128 | 0.744 / 0.256 | - | 40.0 |",
+        "| case2 | 1 | 0.936 / 0.064 | 0.872 / 0.128 | 0.744 / 0.256 | 0.500 / 0.500 | 61.0 |",
+    ]

@@ -198,6 +198,36 @@ def model_zoo(root: Path) -> str:
     return markdown_table(["stage", "what it is", "test metric / DS", "MB", "commit"], rows)
 
 
+FIT_CURVE_STEPS = (256, 512, 1024, 2000)
+"""The optimiser steps of a trained stitcher's fit curve the fit tables show."""
+
+
+def fit_curve(root: Path, kind: str) -> str:
+    """A trained unpaired ``kind``'s fit in the ledger, a row per case and env seed: ``d_A``
+    (action TV to the native pipeline) and the target decoder's metric at each of
+    :data:`FIT_CURVE_STEPS` (the fit's snapshots, measured by its stitch and eval stages),
+    beside the DS it drives at with the fitted map (its last step)."""
+    rows = []
+    for folder in ledger_dir(ZOO_PRESET, root).glob(f"eval__case*__{kind}*"):
+        _, case, held_kind, *seed = folder.name.split("__")
+        if held_kind != kind:
+            continue
+        stage = folder.name.replace("__", "/")
+        drive = _stage_metrics(root, stage)
+        fit = _stage_metrics(root, stage.replace("eval/", "stitch/", 1))
+        if drive is None or fit is None:
+            continue
+        tv = {p["step"]: p["total_variation"] for p in drive["d_A"]["fit_curve"]}
+        metric = {p["step"]: p[fit["decoder_metric"]] for p in fit["fit_curve"]}
+        cells = [f"{tv[s]:.3f} / {metric[s]:.3f}" if s in tv and s in metric else "-"
+                 for s in FIT_CURVE_STEPS]  # fmt: skip
+        seed = seed[0][1:] if seed else "0"
+        rows.append([case, seed, *cells, f"{drive['driving']['ds']['mean']:.1f}"])
+    rows.sort(key=lambda r: (r[0], int(r[1])))
+    headers = ["case", "env seed", *(f"step {s:,}" for s in FIT_CURVE_STEPS), "DS"]
+    return markdown_table(headers, rows)
+
+
 TABLES: dict[str, Callable[[Path], str]] = {
     "native_full": native_full,
     "demo": demo,
@@ -205,6 +235,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "unpaired_frames": unpaired_frames,
     "model_zoo": model_zoo,
     "beside_paper": beside_paper,
+    "world_model_fit": lambda root: fit_curve(root, "world_model"),
 }
 """Every rendered table, by the name its markers give."""
 
