@@ -182,6 +182,24 @@ def test_a_changed_stage_rebuilds_only_the_unshipped_outputs_it_reads(tmp_path, 
     assert (fresh / "stitch_case1_linear" / "step.pt").exists()
 
 
+def test_what_a_trainer_reads_itself_is_rebuilt_where_only_its_record_is_held(
+    tmp_path, trainer, exported
+):
+    """A trainer's own prerequisites (``reads``: the fitted stitcher it drives with) on a
+    fresh root: the stitcher, whose files are not shipped, is rebuilt from the dataset it
+    reads; what nothing reads stays a restored record, the shipped stack is restored."""
+    fresh = tmp_path / "fresh"
+    stages = [s for s in make_stages(fresh, trainer) if not s.name.startswith(("eval", "blind"))]
+    stores = default_stores("p", exported)
+    assert {s.name: a for s, a, _ in plan(stages, stores)} == dict.fromkeys(
+        ("collect/sim", "native/m1", "stitch/case1/linear"), "restore"
+    )
+    outcomes = run_stages(stages, tmp_path / "logs", stores=stores, reads=["stitch/case1/linear"])
+    assert runs(fresh) == ["collect/sim", "stitch/case1/linear"]
+    assert {o.name: o.status for o in outcomes}["native/m1"] == "restored"
+    assert (fresh / "stitch_case1_linear" / "step.pt").exists()
+
+
 def test_the_export_says_what_changed_and_refuses_a_dirty_commit(tmp_path, trainer, exported):
     assert set(export(tmp_path / "first", "p", exported).values()) == {"same"}
     (trainer.parent / "trainer.py").write_text(TRAINER + "\n")  # a working tree with changes

@@ -101,7 +101,12 @@ def pairs_steps(cfg: DictConfig) -> int | None:
 def _pairs(cfg: DictConfig) -> tuple[str, dict]:
     """The paired dataset's stage name and the override that names it to a trainer."""
     steps = pairs_steps(cfg)
-    return dataset_name(CASE_DOMAIN, steps=steps), {} if steps is None else {"pairs_steps": steps}
+    return pairs_dataset(cfg), {} if steps is None else {"pairs_steps": steps}
+
+
+def pairs_dataset(cfg: DictConfig, action: str = "discrete") -> str:
+    """The stage of the downstream's paired dataset this run reads (:func:`pairs_steps`)."""
+    return dataset_name(CASE_DOMAIN, action, pairs_steps(cfg))
 
 
 def dataset_stage(
@@ -483,12 +488,18 @@ def write_results(path: str | Path, body: dict, start: float, outcomes, cfg: Dic
 
 
 def build(
-    stages: Sequence[Stage], log_dir: str | Path, printer=print, stores: Sequence | None = None
+    stages: Sequence[Stage],
+    log_dir: str | Path,
+    printer=print,
+    stores: Sequence | None = None,
+    reads: Sequence[str] = (),
 ) -> dict[str, Path]:
     """Build what is missing or stale among ``stages`` (skipping what is current, restoring
     what ``stores`` hold: by default the shipped weights and the results ledger of the
     stages' preset, :func:`torchrl_stitch.ledger.default_stores`), each by its trainer with its
-    log in ``log_dir``; return every stage's output folder by name."""
+    log in ``log_dir``; return every stage's output folder by name. ``reads``: the stages the
+    caller loads itself, made whole where a store holds only their record (a dataset, the
+    encoded pairs, a fitted stitcher)."""
     started: dict[str, float] = {}
 
     def progress(stage: Stage, status: str) -> None:
@@ -502,5 +513,5 @@ def build(
             printer(f"built {stage.name} in {time.perf_counter() - started[stage.name]:.0f} s")
 
     stores = stores_of(stages) if stores is None else stores
-    outcomes = run_stages(stages, log_dir, progress, stores=stores)
+    outcomes = run_stages(stages, log_dir, progress, stores=stores, reads=reads)
     return {o.name: Path(o.output) for o in outcomes}

@@ -244,14 +244,15 @@ def commits(outcomes: Sequence[Outcome]) -> dict[str | None, list[str]]:
     return by_commit
 
 
-def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
+def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = (), reads: Sequence[str] = ()):
     """What a run does with each stage, in :func:`finishing_order`: ``(stage, key, record, action,
     entries)``, the action ``cached`` (its folder's record holds its key), ``partial`` (the
     same, but the folder lacks outputs: a restored record), ``restore`` (a store's entries
     hold its key: copied from them), ``resume`` (a folder without a record: handed to its
     trainer), ``stale`` (made by another config or inputs: moved aside and rerun), ``new``, or
     ``rebuild``: a stage that holds only its record where a stage that runs reads its outputs
-    (a dataset, a fitted stitcher), run again. Only what a running stage reads is rebuilt."""
+    (a dataset, a fitted stitcher), or the caller itself does (``reads``: the stages a trainer
+    loads once its prerequisites are built), run again. Only what is read is rebuilt."""
     rows = []
     for stage, key, record in _keyed(stages):
         entries = []
@@ -265,12 +266,18 @@ def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = ()):
             action = "resume" if Path(stage.output).exists() else "new"
         rows.append([stage, key, record, action, entries])
     by_name = {row[0].name: row for row in rows}
+
+    def read(name: str) -> None:  # a stage whose outputs are read: made whole if not held
+        row = by_name[name]
+        if row[3] == "partial" or (row[3] == "restore" and not ships_all(row[4])):
+            row[3] = "rebuild"
+
+    for name in reads:
+        read(name)
     for stage, _, _, action, _ in reversed(rows):  # a stage before the stages it needs
         if action in ("resume", "stale", "new", "rebuild"):
             for need in stage.needs:
-                row = by_name[need]
-                if row[3] == "partial" or (row[3] == "restore" and not ships_all(row[4])):
-                    row[3] = "rebuild"
+                read(need)
     return [tuple(row) for row in rows]
 
 
@@ -434,6 +441,7 @@ def run_stages(
     address: str | None = None,
     stores: Sequence[str | Path] = (),
     may_start: Callable[[Stage], bool] | None = None,
+    reads: Sequence[str] = (),
 ) -> list[Outcome]:
     """Run ``stages`` in :func:`finishing_order`, skipping those whose record holds their key and
     restoring those a store holds (:func:`decide`); each command's output goes to
@@ -444,7 +452,8 @@ def run_stages(
     other; ``"ray"`` runs each as a Ray task (``ray.init(address)``: this machine by default,
     a cluster's address otherwise) that needs the CPUs and GPUs its stage asks for and starts
     once the stages it needs are done; every task shares the stages' folders (one file
-    system). ``may_start(stage)``, asked as a stage would start (e.g. whether it ends before a
+    system). ``reads`` names the stages the caller loads itself afterwards (:func:`decide`).
+    ``may_start(stage)``, asked as a stage would start (e.g. whether it ends before a
     deadline: :func:`torchrl_stitch.schedule.ends_by`), may leave it for a later run: it and
     the stages that need it are ``left``, the others go on. ``progress(stage, status)`` is
     called before (``running``) and after (``ran``, ``cached``, ``restored``, ``left``) each
@@ -452,7 +461,7 @@ def run_stages(
     end)."""
     if executor not in ("serial", "ray"):
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
-    decided = decide(stages, stores)
+    decided = decide(stages, stores, reads)
     if executor == "ray":
         return _run_on_ray(decided, log_dir, progress, address, may_start)
     outcomes: dict[str, Outcome] = {}

@@ -128,7 +128,9 @@ def signals_of(cfg: DictConfig) -> tuple[dict, object]:
         if r.model is not None
     ]
     stages.append(prerequisites.native_stage(cfg, target, cfg.seed))
-    prerequisites.build(prerequisites.with_prerequisites(cfg, stages), Path(cfg.out_dir) / "logs")
+    reads = [*(s.name for s in stages), prerequisites.pairs_dataset(cfg)]
+    graph = prerequisites.with_prerequisites(cfg, stages)
+    prerequisites.build(graph, Path(cfg.out_dir) / "logs", reads=reads)
     roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
     source_ckpt = update.source_ref.checkpoint(roots["perception_root"], preset)
     target_ckpt = update.target_ref.checkpoint(roots["perception_root"], preset)

@@ -35,7 +35,8 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     spec = get_model(cfg.model)
     claim_run_dir(cfg.run_dir, run_settings(cfg), UNREAD)
-    prerequisites.build([prerequisites.dataset_stage(cfg, spec.dataset.name)], cfg.build_logs)
+    data = prerequisites.dataset_stage(cfg, spec.dataset.name)
+    prerequisites.build([data], cfg.build_logs, reads=[data.name])
     dataset = spec.dataset.path(cfg.data_root, cfg.preset.name)
     logger = make_logger(
         cfg.logger.backend, cfg.run_dir, f"perception_{spec.name}", cfg.logger.project

@@ -130,13 +130,15 @@ def make_update(cfg: DictConfig):
     return resolve_update(cfg.updated, cfg.native)
 
 
-def prerequisite_stages(cfg: DictConfig) -> list:
-    """What this run reads, as stages of the graph: datasets, perception models, the stitcher
-    and the native stack (not when ``downstream=`` names the stack to load)."""
+def prerequisite_stages(cfg: DictConfig) -> tuple[list, list[str]]:
+    """What this run needs, as stages of the graph (datasets, perception models, the stitcher
+    and the native stack, not when ``downstream=`` names the stack to load), and the names of
+    those it reads itself: the models, the stitcher, the stack and, for a frozen evaluation,
+    the paired dataset (its ``d_A`` states, the blind control's mean latent)."""
     pipeline, action = pipeline_of(cfg), cfg.env.action
     stages = []
     if pipeline.oracle:
-        return stages
+        return stages, []
     models = [cfg.native, pipeline.encoder(cfg.native, cfg.updated)]
     models = [m for m in models if not is_checkpoint_ref(m)]  # a user's own is there already
     stages += [prerequisites.perception_stage(cfg, m) for m in dict.fromkeys(models)]
@@ -151,7 +153,10 @@ def prerequisite_stages(cfg: DictConfig) -> list:
         stages.append(stitch)
     if cfg.mode != "train" and cfg.downstream is None:
         stages.append(prerequisites.native_stage(cfg, cfg.native, cfg.env.seed, action))
-    return prerequisites.with_prerequisites(cfg, stages, action)
+    reads = [s.name for s in stages]
+    if cfg.mode == "eval":
+        reads.append(prerequisites.pairs_dataset(cfg, action))
+    return prerequisites.with_prerequisites(cfg, stages, action), reads
 
 
 def perception_checkpoint(cfg: DictConfig, name: str) -> Path:
@@ -335,7 +340,8 @@ def main(cfg: DictConfig) -> None:
         + f" preset={cfg.preset.name} -> {run_dir}"
     )
     claim(cfg)
-    prerequisites.build(prerequisite_stages(cfg), cfg.build_logs)
+    stages, reads = prerequisite_stages(cfg)
+    prerequisites.build(stages, cfg.build_logs, reads=reads)
     started = time.perf_counter()  # this run's own cost (its prerequisites are other stages')
 
     # -- the pipeline and the stack
