@@ -73,6 +73,12 @@ experiment() {  # experiment WORKTREE OVERRIDES...: the full preset on the share
   run "$1" trainers/experiment.py preset=full root="$R" "${@:2}"
 }
 
+beside_linear() {  # beside_linear WORKTREE CASES SEEDS KINDS OUT OVERRIDES...: unpaired KINDS
+  experiment "$1" "cases=$2" "alignment_cases=$2" "seeds=$3" "stitchers=[linear]" \
+    "extra_stitchers=[]" "baseline_cases=[]" "unpaired_stitchers=$4" out_dir="$5" \
+    allow_mixed=true "${@:6}"
+}
+
 if [[ $DRY_RUN != 1 ]]; then
   echo 19 > /proc/self/autogroup 2> /dev/null || true
   for tree in "${!PIN[@]}"; do
@@ -105,25 +111,19 @@ fi
 if due unpaired; then  # a case and a seed a run: a stop loses at most that run's fits
   for seeds in 0,1 0,1,2; do
     for case in "${CASES[@]}"; do
-      experiment run-p4 executor=ray "cases=[$case]" "alignment_cases=[$case]" \
-        "seeds=[$seeds]" "stitchers=[linear]" "extra_stitchers=[]" "baseline_cases=[]" \
-        "unpaired_stitchers=[$UNPAIRED]" out_dir="$R/experiment/unpaired_parts/${case}_s${seeds//,/}" \
-        allow_mixed=true
+      beside_linear run-p4 "[$case]" "[$seeds]" "[$UNPAIRED]" \
+        "$R/experiment/unpaired_parts/${case}_s${seeds//,/}" executor=ray
     done
   done
 fi
 if due world_model; then  # it reads the native stack of its seed
   for case in "${CASES[@]}"; do
-    experiment run-wm executor=ray "cases=[$case]" "alignment_cases=[$case]" \
-      "seeds=[0,1,2]" "stitchers=[linear]" "extra_stitchers=[]" "baseline_cases=[]" \
-      "unpaired_stitchers=[world_model]" out_dir="$R/experiment/world_model_parts/$case" \
-      allow_mixed=true
+    beside_linear run-wm "[$case]" "[0,1,2]" "[world_model]" \
+      "$R/experiment/world_model_parts/$case" executor=ray
   done
 fi
 if due unpaired_report; then  # every unpaired kind beside linear, cases 1-6, 3 seeds
-  experiment run-wm "cases=$ALL" "alignment_cases=$ALL" "seeds=[0,1,2]" "stitchers=[linear]" \
-    "extra_stitchers=[]" "baseline_cases=[]" "unpaired_stitchers=[$UNPAIRED,world_model]" \
-    out_dir="$R/experiment/unpaired" allow_mixed=true
+  beside_linear run-wm "$ALL" "[0,1,2]" "[$UNPAIRED,world_model]" "$R/experiment/unpaired"
 fi
 if due baselines; then  # retrain and finetune of cases 1, 5 and 6 on every seed
   experiment run-rest "only=[perception/*,native/*,blind/*,record/*,eval/*/direct*,retrain/*,finetune/*]" \
