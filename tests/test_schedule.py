@@ -65,6 +65,7 @@ def test_unrecorded_stages_take_their_kinds_median_and_the_ledger_has_times(tmp_
     assert seconds["data"] == 0.0  # no data stage recorded
     text = describe_schedule(stages, [1, 2])
     assert "3 of 6 stages recorded" in text and "on 2 workers: makespan" in text
+    assert text.splitlines()[-1].startswith("left to run: 6 stages")  # made by other keys
     with pytest.raises(ValueError, match="workers must be at least 1"):
         makespan(stages, seconds, 0)
     ledger = tmp_path / "ledger"  # a store's entry: a record of another machine's run
@@ -114,3 +115,19 @@ def test_stop_by_is_a_duration_or_a_time_and_anything_else_is_refused():
     for bad in ("soon", "", "2h30", "-5m"):
         with pytest.raises(ValueError, match=r"neither a duration \(e.g. 2h30m, 45m, 90s\)"):
             parse_stop_by(bad)
+
+
+def test_what_is_left_to_run_is_scheduled_without_the_stages_done(tmp_path):
+    """Cached stages count 0 s in the left-to-run makespan; the others keep their estimate."""
+    from torchrl_stitch.stages import decide
+
+    stages = graph(tmp_path)
+    keys = {stage.name: key for stage, key, *_ in decide(stages)}
+    for name, seconds in (("data", 3600.0), ("fit/a", 7200.0)):  # done here, at their keys
+        (tmp_path / name).mkdir(parents=True)
+        record = {"key": keys[name], "seconds": seconds}
+        (tmp_path / name / RECORD).write_text(json.dumps(record))
+    # left: fit/b (the fits' median, 2 h), eval/a, eval/b and other (none recorded: 0 s)
+    assert describe_schedule(stages, [1, 2]).splitlines()[-1] == (
+        "left to run: 4 stages, 2.00 h of stage time; makespan 2.00 h on 1, 2.00 h on 2"
+    )

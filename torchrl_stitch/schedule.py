@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-from torchrl_stitch.stages import Stage, elapsed_file, order, read_record
+from torchrl_stitch.stages import Stage, elapsed_file, order, plan, read_record
 from torchrl_stitch.stores import RECORD, entry_folder
 
 
@@ -165,7 +165,9 @@ def parse_stop_by(text: str, now: float | None = None) -> float:
 def describe_schedule(
     stages: Sequence[Stage], workers: Sequence[int], stores: Sequence[str | Path] = ()
 ) -> str:
-    """The critical path and the makespan on each of ``workers``, from :func:`stage_seconds`."""
+    """The critical path and the makespan on each of ``workers``, from :func:`stage_seconds`:
+    of the whole graph, then of what is left to run (the stages neither cached here nor held
+    by ``stores``, at 0 s for the others)."""
     seconds, known = stage_seconds(stages, stores)
     if known == 0:
         return "no stage of this graph has a recorded time yet: nothing to schedule from"
@@ -178,4 +180,11 @@ def describe_schedule(
         f"on {n} worker{'s' if n > 1 else ''}: makespan {makespan(stages, seconds, n) / 3600:.2f} h"
         for n in workers
     ]
+    done = {s.name for s, action, _ in plan(stages, stores) if action in ("cached", "restore")}
+    left = {n: 0.0 if n in done else t for n, t in seconds.items()}
+    lines.append(
+        f"left to run: {len(stages) - len(done)} stages, {sum(left.values()) / 3600:.2f} h of "
+        "stage time; makespan "
+        + ", ".join(f"{makespan(stages, left, n) / 3600:.2f} h on {n}" for n in workers)
+    )
     return "\n".join(lines)
