@@ -23,7 +23,7 @@ FROM=${FROM:-hub}
 DRY_RUN=${DRY_RUN:-0}
 STEPS=(hub frames seeds unpaired world_model unpaired_report baselines rest ladder)
 declare -A PIN=(
-  [run-full]=640d4df  # the hub stages (perception models, native stacks) and the baselines
+  [run-full]=640d4df  # the hub stages: perception models, native stacks, their blind drives
   [run-p4]=9c6a6c2    # the stitchers' stages: the shared encode stage and its consumers
   [run-wm]=2999e47    # the world_model stitcher
   [run-rest]=e464a1e  # the baselines, every other stage and the ladder (stop_by=)
