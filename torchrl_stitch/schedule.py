@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-from torchrl_stitch.stages import Stage, elapsed_file, order, plan, read_record
+from torchrl_stitch.stages import Stage, earlier_seconds, order, plan, read_record
 from torchrl_stitch.stores import RECORD, entry_folder
 
 
@@ -130,10 +130,7 @@ def ends_by(
     seconds, _ = stage_seconds(stages, stores)
 
     def ends(stage: Stage) -> bool:
-        clock_file = elapsed_file(stage)
-        resumes = clock_file.exists() and Path(stage.output).exists()
-        spent = float(clock_file.read_text()) if resumes else 0.0
-        return clock() + max(seconds[stage.name] - spent, 0.0) <= deadline
+        return clock() + max(seconds[stage.name] - earlier_seconds(stage), 0.0) <= deadline
 
     return ends
 

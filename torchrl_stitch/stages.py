@@ -349,14 +349,21 @@ def elapsed_file(stage: Stage) -> Path:
     return output.with_name(f".{output.name}.elapsed")
 
 
+def earlier_seconds(stage: Stage) -> float:
+    """The seconds a stage's interrupted attempts ran, where its folder is there to resume
+    (0 otherwise: a stage started afresh)."""
+    path = elapsed_file(stage)
+    resumes = path.exists() and Path(stage.output).exists()
+    return float(path.read_text()) if resumes else 0.0
+
+
 @contextmanager
 def attempt_clock(stage: Stage, every_s: float = ELAPSED_EVERY_S) -> Iterator[Callable[[], float]]:
     """Yield a function giving the seconds the stage has run over its attempts: those written
     by an interrupted attempt whose folder is still there to resume, plus this attempt's,
     written to :func:`elapsed_file` every ``every_s`` seconds and when it ends."""
     path = elapsed_file(stage)
-    resumes = path.exists() and Path(stage.output).exists()
-    earlier = float(path.read_text()) if resumes else 0.0
+    earlier = earlier_seconds(stage)
     start = time.perf_counter()
 
     def total() -> float:
