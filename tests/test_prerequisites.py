@@ -118,7 +118,7 @@ def test_a_paired_dataset_of_its_own_leaves_the_perception_and_the_stacks_alone(
         cfg = sac_config(
             "preset=full", "mode=eval", "env.transform=stitched", f"pairs_steps={pairs}"
         )
-        graph, _ = script.prerequisite_stages(cfg)
+        graph = prerequisites.with_prerequisites(cfg, script.prerequisite_stages(cfg))
         graph.append(
             prerequisites.downstream_stage(cfg, "retrain/case5", "retrain", "direct", "m1", "m6")
         )

@@ -420,6 +420,21 @@ def run_graph(
         bar.close()
 
 
+def build_inputs(
+    cfg: DictConfig,
+    stages: Sequence[Stage],
+    log_dir: str | Path,
+    action: str = "discrete",
+    pairs: bool = True,
+) -> dict[str, Path]:
+    """Build what a trainer loads itself: ``stages`` and every stage they need
+    (:func:`with_prerequisites`), each of ``stages`` and, with ``pairs``, the paired dataset
+    (:func:`pairs_dataset`) made whole where a store holds only their record
+    (:func:`build`'s ``reads``)."""
+    reads = [s.name for s in stages] + ([pairs_dataset(cfg, action)] if pairs else [])
+    return build(with_prerequisites(cfg, stages, action), log_dir, reads=reads)
+
+
 PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
 """What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
 

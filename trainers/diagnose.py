@@ -128,9 +128,7 @@ def signals_of(cfg: DictConfig) -> tuple[dict, object]:
         if r.model is not None
     ]
     stages.append(prerequisites.native_stage(cfg, target, cfg.seed))
-    reads = [*(s.name for s in stages), prerequisites.pairs_dataset(cfg)]
-    graph = prerequisites.with_prerequisites(cfg, stages)
-    prerequisites.build(graph, Path(cfg.out_dir) / "logs", reads=reads)
+    prerequisites.build_inputs(cfg, stages, Path(cfg.out_dir) / "logs")
     roots, preset = prerequisites.roots_of(cfg), cfg.preset.name
     source_ckpt = update.source_ref.checkpoint(roots["perception_root"], preset)
     target_ckpt = update.target_ref.checkpoint(roots["perception_root"], preset)

@@ -38,9 +38,7 @@ def main(cfg: DictConfig) -> None:
         for r in dict.fromkeys((update.source_ref, update.target_ref))
         if r.model is not None
     ]
-    reads = [*(s.name for s in stages), prerequisites.pairs_dataset(cfg)]
-    graph = prerequisites.with_prerequisites(cfg, stages)
-    prerequisites.build(graph, cfg.build_logs, reads=reads)
+    prerequisites.build_inputs(cfg, stages, cfg.build_logs)
     p = cfg.preset
     metrics = encode_update(
         update,

@@ -130,18 +130,16 @@ def make_update(cfg: DictConfig):
     return resolve_update(cfg.updated, cfg.native)
 
 
-def prerequisite_stages(cfg: DictConfig) -> tuple[list, list[str]]:
-    """What this run needs, as stages of the graph (datasets, perception models, the stitcher
-    and the native stack, not when ``downstream=`` names the stack to load), and the names of
-    those it reads itself: the models, the stitcher, the stack and, for a frozen evaluation,
-    the paired dataset (its ``d_A`` states, the blind control's mean latent)."""
+def prerequisite_stages(cfg: DictConfig) -> list | None:
+    """What this run loads itself, as stages of the graph: perception models, the stitcher and
+    the native stack (not when ``downstream=`` names the stack to load); ``None`` for an
+    oracle, which reads none of them."""
     pipeline, action = pipeline_of(cfg), cfg.env.action
-    stages = []
     if pipeline.oracle:
-        return stages, []
+        return None
     models = [cfg.native, pipeline.encoder(cfg.native, cfg.updated)]
     models = [m for m in models if not is_checkpoint_ref(m)]  # a user's own is there already
-    stages += [prerequisites.perception_stage(cfg, m) for m in dict.fromkeys(models)]
+    stages = [prerequisites.perception_stage(cfg, m) for m in dict.fromkeys(models)]
     if pipeline.stitched and cfg.stitcher_checkpoint is None:
         update = make_update(cfg)
         if update.name in CASES:  # the very stage the experiment runner builds
@@ -153,10 +151,7 @@ def prerequisite_stages(cfg: DictConfig) -> tuple[list, list[str]]:
         stages.append(stitch)
     if cfg.mode != "train" and cfg.downstream is None:
         stages.append(prerequisites.native_stage(cfg, cfg.native, cfg.env.seed, action))
-    reads = [s.name for s in stages]
-    if cfg.mode == "eval":
-        reads.append(prerequisites.pairs_dataset(cfg, action))
-    return prerequisites.with_prerequisites(cfg, stages, action), reads
+    return stages
 
 
 def perception_checkpoint(cfg: DictConfig, name: str) -> Path:
@@ -340,8 +335,10 @@ def main(cfg: DictConfig) -> None:
         + f" preset={cfg.preset.name} -> {run_dir}"
     )
     claim(cfg)
-    stages, reads = prerequisite_stages(cfg)
-    prerequisites.build(stages, cfg.build_logs, reads=reads)
+    stages = prerequisite_stages(cfg)
+    if stages is not None:  # a frozen evaluation reads the paired dataset too (d_A, blind)
+        pairs = cfg.mode == "eval"
+        prerequisites.build_inputs(cfg, stages, cfg.build_logs, cfg.env.action, pairs)
     started = time.perf_counter()  # this run's own cost (its prerequisites are other stages')
 
     # -- the pipeline and the stack

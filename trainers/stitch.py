@@ -79,10 +79,7 @@ def main(cfg: DictConfig) -> None:
             cfg, update.target_ref.model, cfg.seed, "discrete"
         )
     if stages:  # (two checkpoints on a dataset of the new sensors: nothing to build)
-        reads = [s.name for s in stages]  # and the paired dataset, unless new_data is given
-        reads += [] if cfg.new_data is not None else [prerequisites.pairs_dataset(cfg)]
-        graph = prerequisites.with_prerequisites(cfg, stages)
-        prerequisites.build(graph, cfg.build_logs, reads=reads)
+        prerequisites.build_inputs(cfg, stages, cfg.build_logs, pairs=cfg.new_data is None)
     checkpoints = {
         "source": update.source_ref.checkpoint(cfg.perception_root, p.name),
         "target": update.target_ref.checkpoint(cfg.perception_root, p.name),
