@@ -145,11 +145,11 @@ class MomentsPseudoStitcher(DecoderPseudoDenseStitcher):
 
 
 LR_DECAYS: dict[str, Callable] = {
-    "none": lambda optimizer, steps: None,
+    "none": lambda optimizer, steps: torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0),
     "cosine": lambda optimizer, steps: torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps),
 }
 """The learning-rate schedules of :class:`WorldModelStitcher`: by name, a factory of the
-scheduler over its ``steps`` (``None``: ``lr`` throughout)."""
+scheduler over its ``steps``."""
 
 
 class WorldModelStitcher(Stitcher):
@@ -290,8 +290,7 @@ class WorldModelStitcher(Stitcher):
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            if decay is not None:
-                decay.step()
+            decay.step()
             self.loss_curve.append(loss.item())
             bar.update(1)
             self._observe(on_step, step)
