@@ -1,5 +1,6 @@
 """The critical path and the makespan of a stage graph, computed by hand."""
 
+import dataclasses
 import json
 
 import pytest
@@ -41,17 +42,37 @@ def test_the_critical_path_is_the_longest_chain(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "workers, seconds",
+    "cpus, seconds",
     [
         (1, 82),  # every stage one after the other
-        # data 0-10 and other 0-12; fit/a 10-40 (the longer chain first), fit/b 12-32;
-        # eval/b 32-37, eval/a 40-45
+        # in the run order (data, fit/a, eval/a, fit/b, eval/b, other): data 0-10 and other
+        # 0-12 (the first ready); fit/a 10-40, fit/b 12-32; eval/b 32-37, eval/a 40-45
         (2, 45),
         (8, 45),  # no more than the critical path
     ],
 )
-def test_the_makespan_by_hand(tmp_path, workers, seconds):
-    assert makespan(graph(tmp_path), SECONDS, workers) == seconds
+def test_the_makespan_by_hand(tmp_path, cpus, seconds):
+    assert makespan(graph(tmp_path), SECONDS, cpus) == seconds
+
+
+@pytest.mark.parametrize(
+    "cpus, seconds",
+    [
+        (1, 82),  # the training runs alone on the one CPU
+        # data 0-10 (other, two CPUs, waits); fit/a 10-40 and fit/b 10-30; eval/b 30-35;
+        # eval/a 40-45; other 45-57, once both CPUs are free
+        (2, 57),
+        (8, 45),
+    ],
+)
+def test_a_training_holds_two_cpus_and_the_first_ready_stage_waits_for_them(
+    tmp_path, cpus, seconds
+):
+    stages = [dataclasses.replace(s, cpus=2) if s.name == "other" else s for s in graph(tmp_path)]
+    assert makespan(stages, SECONDS, cpus) == seconds
+    # done stages take no time and hold no CPU: what is left of the run is fit/b's chain
+    done = ["data", "fit/a", "eval/a", "other"]
+    assert makespan(stages, SECONDS, cpus, done) == 25
 
 
 def test_unrecorded_stages_take_their_kinds_median_and_the_ledger_has_times(tmp_path):
@@ -64,7 +85,7 @@ def test_unrecorded_stages_take_their_kinds_median_and_the_ledger_has_times(tmp_
     assert known == 3 and seconds["eval/b"] == 4.0  # the median of the eval stages recorded
     assert seconds["data"] == 0.0  # no data stage recorded
     text = describe_schedule(stages, [1, 2])
-    assert "3 of 6 stages recorded" in text and "on 2 workers: makespan" in text
+    assert "3 of 6 stages recorded" in text and "on 2 CPUs: makespan" in text
     assert text.splitlines()[-1].startswith("left to run: 6 stages")  # made by other keys
     with pytest.raises(ValueError, match="workers must be at least 1"):
         makespan(stages, seconds, 0)

@@ -1,5 +1,6 @@
 """Stage caching: a rerun does nothing, a change reruns its stage and what reads it."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -12,7 +13,9 @@ from torchrl_stitch.stages import (
     StageFailed,
     code_commit,
     commits,
+    cpu_share,
     finishing_order,
+    next_to_start,
     order,
     plan,
     run_stages,
@@ -196,14 +199,33 @@ def test_a_run_finishes_each_chain_before_it_begins_the_next(tmp_path, trainer):
 
 def test_on_ray_a_ready_drive_goes_before_a_fit_not_begun(tmp_path, trainer):
     """On one CPU, Ray tasks run in the finishing order too (handed to Ray as they become
-    ready, not all at once, which would run every fit first)."""
+    ready, not all at once, which would run every fit first); a stage asking two CPUs (a
+    training) runs on the one there is, not never."""
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    stages = fits_and_drives(tmp_path, trainer)
+    stages[1] = dataclasses.replace(stages[1], cpus=2)
     try:
-        run_stages(fits_and_drives(tmp_path, trainer), tmp_path / "logs", executor="ray")
+        run_stages(stages, tmp_path / "logs", executor="ray")
     finally:
         ray.shutdown()
     assert runs(tmp_path) == FINISHING
+
+
+def stand_in(name, needs=(), cpus=1):
+    return Stage(name, "trainer.py", {}, Path(name), needs=needs, cpus=cpus)
+
+
+def test_the_next_stage_to_start_is_the_first_ready_one_if_its_cpus_are_free():
+    data, fit, train = stand_in("data"), stand_in("fit", ["data"]), stand_in("train", cpus=2)
+    waiting = [data, fit, train]
+    assert next_to_start(waiting, set(), busy=0, cpus=4) is data
+    assert next_to_start(waiting[1:], set(), busy=1, cpus=4) is train  # fit is not ready
+    assert next_to_start(waiting[1:], set(), busy=1, cpus=2) is None  # train waits for a CPU
+    assert next_to_start([train, fit], {"data"}, busy=1, cpus=2) is None  # none passes it
+    assert next_to_start([train], set(), busy=0, cpus=1) is train  # alone, on the one CPU
+    assert cpu_share(train, 1) == 1 and cpu_share(train, 8) == 2
+    assert next_to_start([fit], set(), busy=0, cpus=2) is None  # its need is not done
 
 
 @pytest.mark.parametrize("executor", ["serial", "ray"])

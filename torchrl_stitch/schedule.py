@@ -1,24 +1,34 @@
-"""How long a stage graph takes on N workers, from its stages' times.
+"""How long a stage graph takes on N CPUs, from its stages' times.
 
-Each stage runs on one worker once the stages it needs are done. The *critical path* is the
-longest chain of stages, each needing the one before, by their summed seconds: no number of
-workers finishes sooner. The *makespan* on N workers is simulated by list scheduling: whenever a
-worker is free it starts, of the stages whose needs are done, the one heading the longest
-remaining chain (the classic highest-level-first rule).
+The *critical path* is the longest chain of stages, each needing the one before, by their
+summed seconds: no number of CPUs finishes sooner. The *makespan* on N CPUs is what the Ray
+executor takes there: it is simulated by the executor's own rule
+(:func:`~torchrl_stitch.stages.next_to_start`: stages in their run order, each once the
+stages it needs are done and its CPUs are free; a training holds two).
 """
 
 from __future__ import annotations
 
 import heapq
+import itertools
 import json
 import re
 import statistics
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-from torchrl_stitch.stages import Stage, earlier_seconds, order, plan, read_record
+from torchrl_stitch.stages import (
+    Stage,
+    cpu_share,
+    earlier_seconds,
+    finishing_order,
+    next_to_start,
+    order,
+    plan,
+    read_record,
+)
 from torchrl_stitch.stores import RECORD, entry_folder
 
 
@@ -53,28 +63,30 @@ def critical_path(stages: Sequence[Stage], seconds: Mapping[str, float]) -> tupl
     return level[path[0]], path
 
 
-def makespan(stages: Sequence[Stage], seconds: Mapping[str, float], workers: int) -> float:
-    """Seconds until every stage is done on ``workers`` workers (list scheduling)."""
-    if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
-    level = _levels(stages, seconds)
-    waiting = {s.name: set(s.needs) for s in stages}
-    needed_by = _needed_by(stages)
-    ready = [(-level[n], n) for n, needs in waiting.items() if not needs]
-    heapq.heapify(ready)
-    running: list[tuple[float, str]] = []  # (finish time, name)
-    now, free = 0.0, workers
-    while ready or running:
-        while free and ready:
-            _, name = heapq.heappop(ready)
-            heapq.heappush(running, (now + seconds[name], name))
-            free -= 1
-        now, done = heapq.heappop(running)
-        free += 1
-        for name in needed_by[done]:
-            waiting[name].discard(done)
-            if not waiting[name]:
-                heapq.heappush(ready, (-level[name], name))
+def makespan(
+    stages: Sequence[Stage],
+    seconds: Mapping[str, float],
+    cpus: int,
+    done: Collection[str] = (),
+) -> float:
+    """Seconds until every stage not ``done`` has run on ``cpus`` CPUs, each started by
+    :func:`~torchrl_stitch.stages.next_to_start` in :func:`~torchrl_stitch.stages.finishing_order`
+    (the Ray executor's rule and order)."""
+    if cpus < 1:
+        raise ValueError(f"workers must be at least 1 (CPUs to schedule on), got {cpus}")
+    finished = set(done)
+    waiting = [s for s in finishing_order(stages) if s.name not in finished]
+    running: list[tuple[float, int, Stage]] = []  # (finish time, start count, stage)
+    started = itertools.count()
+    now, busy = 0.0, 0.0
+    while waiting or running:
+        while (stage := next_to_start(waiting, finished, busy, cpus)) is not None:
+            waiting.remove(stage)
+            heapq.heappush(running, (now + seconds[stage.name], next(started), stage))
+            busy += cpu_share(stage, cpus)
+        now, _, stage = heapq.heappop(running)
+        finished.add(stage.name)
+        busy -= cpu_share(stage, cpus)
     return now
 
 
@@ -162,9 +174,9 @@ def parse_stop_by(text: str, now: float | None = None) -> float:
 def describe_schedule(
     stages: Sequence[Stage], workers: Sequence[int], stores: Sequence[str | Path] = ()
 ) -> str:
-    """The critical path and the makespan on each of ``workers``, from :func:`stage_seconds`:
-    of the whole graph, then of what is left to run (the stages neither cached here nor held
-    by ``stores``, at 0 s for the others)."""
+    """The critical path and the makespan on each of ``workers`` CPUs, from
+    :func:`stage_seconds`: of the whole graph, then of what is left to run (the stages neither
+    cached here nor held by ``stores``)."""
     seconds, known = stage_seconds(stages, stores)
     if known == 0:
         return "no stage of this graph has a recorded time yet: nothing to schedule from"
@@ -174,14 +186,14 @@ def describe_schedule(
         f"critical path {total / 3600:.2f} h: " + " -> ".join(path),
     ]
     lines += [
-        f"on {n} worker{'s' if n > 1 else ''}: makespan {makespan(stages, seconds, n) / 3600:.2f} h"
+        f"on {n} CPU{'s' if n > 1 else ''}: makespan {makespan(stages, seconds, n) / 3600:.2f} h"
         for n in workers
     ]
     done = {s.name for s, action, _ in plan(stages, stores) if action in ("cached", "restore")}
-    left = {n: 0.0 if n in done else t for n, t in seconds.items()}
+    left = sum(t for n, t in seconds.items() if n not in done)
     lines.append(
-        f"left to run: {len(stages) - len(done)} stages, {sum(left.values()) / 3600:.2f} h of "
-        "stage time; makespan "
-        + ", ".join(f"{makespan(stages, left, n) / 3600:.2f} h on {n}" for n in workers)
+        f"left to run: {len(stages) - len(done)} stages, {left / 3600:.2f} h of stage time; "
+        "makespan "
+        + ", ".join(f"{makespan(stages, seconds, n, done) / 3600:.2f} h on {n}" for n in workers)
     )
     return "\n".join(lines)

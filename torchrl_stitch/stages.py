@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Container, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,6 +181,27 @@ def finishing_order(stages: Sequence[Stage]) -> list[Stage]:
     return order(
         [s for s in ordered if s.name not in needed] + [s for s in ordered if s.name in needed]
     )
+
+
+def cpu_share(stage: Stage, cpus: float) -> float:
+    """The CPUs ``stage`` holds on a machine (or cluster) of ``cpus``: those it asks for, or
+    all of them where it asks for more (it runs alone, slower, rather than never)."""
+    return min(float(stage.cpus), cpus)
+
+
+def next_to_start(
+    waiting: Sequence[Stage], finished: Container[str], busy: float, cpus: float
+) -> Stage | None:
+    """The stage a parallel executor starts next, or ``None`` to wait for a running one to
+    end: the first of ``waiting`` (in run order) whose needs are all ``finished``, if its
+    :func:`cpu_share` fits beside the ``busy`` CPUs of ``cpus`` (or none is busy). A ready
+    stage that does not fit waits and none after it goes first, so the run order holds. The
+    Ray executor and the schedule's simulation (:func:`torchrl_stitch.schedule.makespan`)
+    both start stages by this rule."""
+    for stage in waiting:
+        if all(need in finished for need in stage.needs):
+            return stage if not busy or busy + cpu_share(stage, cpus) <= cpus else None
+    return None
 
 
 def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
@@ -502,11 +523,12 @@ def _leave(stage: Stage, key: str, progress) -> Outcome:
 
 def _run_on_ray(decided, log_dir, progress, address, may_start=None) -> list[Outcome]:
     """Run :func:`decide`'s stages as Ray tasks, each needing its stage's CPUs and GPUs; a
-    stage cached or restored is settled here, in the driver. A stage is handed to Ray once the
-    stages it needs are done, the first ready one in :func:`finishing_order` first, while the
-    running ones leave CPUs of the cluster free for it (Ray itself would start the ready tasks
-    in the order they were given: every fit before any drive). ``ray.init(address)``: this
-    machine by default, a cluster's address otherwise."""
+    stage cached or restored is settled here, in the driver. A stage is handed to Ray by
+    :func:`next_to_start`: once the stages it needs are done, the first ready one in
+    :func:`finishing_order` first, while the running ones leave CPUs of the cluster free for
+    it (Ray itself would start the ready tasks in the order they were given: every fit before
+    any drive). ``ray.init(address)``: this machine by default, a cluster's address
+    otherwise."""
     import ray  # the optional extra: pip install torchrl-stitch[ray]
 
     if not ray.is_initialized():
@@ -524,34 +546,33 @@ def _run_on_ray(decided, log_dir, progress, address, may_start=None) -> list[Out
         # started warm, from this Ray worker's own launcher server (a worker runs many tasks)
         return run_stage(stage, key, log_dir)
 
-    outcomes, waiting = {}, []
+    outcomes, waiting = {}, {}  # waiting: name -> (stage, key), in run order
     for stage, key, record, action, entries in decided:
         outcome = settle(stage, key, record, action, entries, progress)
         if outcome is None:
-            waiting.append((stage, key))
+            waiting[stage.name] = (stage, key)
         else:
             outcomes[stage.name] = outcome
     running, busy = {}, 0.0
     while waiting or running:
-        for stage, key in list(waiting):
-            if any(need not in outcomes for need in stage.needs):
-                continue
-            if running and busy + stage.cpus > cpus:
-                break  # the first ready stage waits for CPUs; none after it goes first
-            waiting.remove((stage, key))
+        ready = [stage for stage, _ in waiting.values()]
+        while (stage := next_to_start(ready, outcomes, busy, cpus)) is not None:
+            ready.remove(stage)
+            _, key = waiting.pop(stage.name)
             if _left(stage, outcomes, may_start):
                 outcomes[stage.name] = _leave(stage, key, progress)
                 continue
-            resources = {"num_cpus": stage.cpus, "num_gpus": stage.gpus}
+            share = cpu_share(stage, cpus)
+            resources = {"num_cpus": share, "num_gpus": stage.gpus}
             running[task.options(**resources).remote(stage, key, str(log_dir))] = stage
-            busy += stage.cpus
+            busy += share
             if progress:
                 progress(stage, "running")
         if not running:  # every stage still waiting was left
             continue
         (done,), _ = ray.wait(list(running), num_returns=1)
         stage = running.pop(done)
-        busy -= stage.cpus
+        busy -= cpu_share(stage, cpus)
         try:
             outcomes[stage.name] = ray.get(done)
         except ray.exceptions.RayTaskError as error:

@@ -49,7 +49,8 @@ fallback: null       # overrides to run with instead when a perception model or 
 plan: false          # true: list every stage and what a run would do with it (cached, resume,
                      # stale, new), then stop without running any
 workers: null        # with plan=true: also the critical path and the makespan on this many
-                     # workers (or a list, e.g. [1,2,8,32]), from the stages' recorded times
+                     # CPUs (or a list, e.g. [1,2,8,32]; a training holds two), from the
+                     # stages' recorded times
 restore_only: false  # true: copy every stage the shipped weights and the ledger hold into root,
                      # run none, then stop (a long run's root on a new machine, before its
                      # pinned checkout continues it)
