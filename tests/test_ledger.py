@@ -255,3 +255,22 @@ def test_the_sweeps_runner_restores_what_the_stores_hold_unless_told_not_to(
     assert {o.status for o in restored} == {"restored"} and runs(tmp_path / "a") == []
     ran = prerequisites.run_graph(make_stages(tmp_path / "b", trainer), tmp_path, "sweep", False)
     assert {o.status for o in ran} == {"ran"} and len(runs(tmp_path / "b")) == 5
+
+
+def test_a_sweep_with_stop_by_starts_no_stage_past_it_and_writes_no_report(
+    tmp_path, trainer, capsys
+):
+    """`stop_by` of the sweeps (`run_graph`) as of the experiment: a deadline already past
+    leaves every stage for a later run, which says so; one an hour away runs them all."""
+    from torchrl_stitch import prerequisites
+
+    stages = make_stages(tmp_path / "a", trainer)
+    left = prerequisites.run_graph(stages, tmp_path, "sweep", False, "2000-01-01T00:00")
+    assert {o.status for o in left} == {"left"} and runs(tmp_path / "a") == []
+    assert prerequisites.left_for_later(left, "2000-01-01T00:00")
+    assert "stop_by=2000-01-01T00:00: 5 stages left for a later run" in capsys.readouterr().out
+    ran = prerequisites.run_graph(stages, tmp_path, "sweep", False, "1h")
+    assert {o.status for o in ran} == {"ran"} and len(runs(tmp_path / "a")) == 5
+    assert not prerequisites.left_for_later(ran, "1h")
+    with pytest.raises(ValueError, match="stop_by='soon' is neither a duration"):
+        prerequisites.run_graph(stages, tmp_path, "sweep", False, "soon")

@@ -33,6 +33,7 @@ from torchrl_stitch.ledger import SHIPPED, default_stores
 from torchrl_stitch.pipelines import get_pipeline
 from torchrl_stitch.registry import CASE_DOMAIN, MODELS, get_case
 from torchrl_stitch.reporting import write_json
+from torchrl_stitch.schedule import ends_by, parse_stop_by
 from torchrl_stitch.stage_names import (
     dataset_name,
     encode_name,
@@ -401,12 +402,20 @@ def stores_of(stages: Sequence[Stage]) -> list[Path]:
 
 
 def run_graph(
-    stages: Sequence[Stage], log_dir: str | Path, desc: str, restore: bool = True
+    stages: Sequence[Stage],
+    log_dir: str | Path,
+    desc: str,
+    restore: bool = True,
+    stop_by: str | None = None,
 ) -> list:
     """Run a runner's stages (cached, resumable; with ``restore``, what the shipped weights or
     the ledger hold is restored, :func:`stores_of`) under one progress bar; return the
-    outcomes."""
+    outcomes. With ``stop_by`` (a runner's, :func:`~torchrl_stitch.schedule.parse_stop_by`),
+    no stage starts that its estimated time would carry past it
+    (:func:`~torchrl_stitch.schedule.ends_by`): it and what needs it are ``left``."""
     stores = stores_of(stages) if restore else []
+    deadline = None if stop_by is None else parse_stop_by(stop_by)
+    may_start = None if deadline is None else ends_by(stages, deadline, stores)
     bar = tqdm(total=len(stages), desc=desc, unit="stage")
 
     def progress(stage: Stage, status: str) -> None:
@@ -415,9 +424,21 @@ def run_graph(
             bar.update(1)
 
     try:
-        return run_stages(stages, log_dir, progress, stores=stores)
+        return run_stages(stages, log_dir, progress, stores=stores, may_start=may_start)
     finally:
         bar.close()
+
+
+def left_for_later(outcomes: Sequence, stop_by: str | None) -> bool:
+    """Whether ``stop_by`` left stages of a run for a later one, which continues them; where it
+    did, says which (the runner then writes no report)."""
+    left = [o.name for o in outcomes if o.status == "left"]
+    if left:
+        print(
+            f"stop_by={stop_by}: {len(left)} stages left for a later run, which continues "
+            f"them ({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); no report"
+        )
+    return bool(left)
 
 
 def build_inputs(

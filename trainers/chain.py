@@ -130,7 +130,9 @@ def main(cfg: DictConfig) -> None:
     stages, plans = make_stages(cfg)
     unique = {s.name: s for s in stages.values()}  # the one-step direct map is the last link
     everything = prerequisites.with_prerequisites(cfg, unique.values())
-    outcomes = prerequisites.run_graph(everything, out / "logs", "chain", cfg.restore)
+    outcomes = prerequisites.run_graph(everything, out / "logs", "chain", cfg.restore, cfg.stop_by)
+    if prerequisites.left_for_later(outcomes, cfg.stop_by):
+        return
     native_ds = read_metrics(stages["native"])["driving"]["ds"]["mean"]
     rows = []
     for k, plan in plans.items():

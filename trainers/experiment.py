@@ -382,12 +382,7 @@ def main(cfg: DictConfig) -> None:
         bar.close()
         raise SystemExit(str(error)) from None
     bar.close()
-    left = [o.name for o in outcomes if o.status == "left"]
-    if left:
-        print(
-            f"stop_by={cfg.stop_by}: {len(left)} stages left for a later run, which continues "
-            f"them ({', '.join(left[:3])}{', ...' if len(left) > 3 else ''}); no report"
-        )
+    if prerequisites.left_for_later(outcomes, cfg.stop_by):
         return
     if cfg.only is not None:
         ran = sum(o.status == "ran" for o in outcomes)

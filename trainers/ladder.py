@@ -195,7 +195,9 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values(), cfg.action)
-    outcomes = prerequisites.run_graph(everything, out / "logs", "ladder", cfg.restore)
+    outcomes = prerequisites.run_graph(everything, out / "logs", "ladder", cfg.restore, cfg.stop_by)
+    if prerequisites.left_for_later(outcomes, cfg.stop_by):
+        return
     runs = {
         rung: {
             seed: json.loads((Path(stages[rung, seed].output) / "metrics.json").read_text())

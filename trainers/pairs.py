@@ -214,7 +214,9 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.out_dir)
     stages = make_stages(cfg)
     everything = prerequisites.with_prerequisites(cfg, stages.values())
-    outcomes = prerequisites.run_graph(everything, out / "logs", "pairs", cfg.restore)
+    outcomes = prerequisites.run_graph(everything, out / "logs", "pairs", cfg.restore, cfg.stop_by)
+    if prerequisites.left_for_later(outcomes, cfg.stop_by):
+        return
     rows = point_rows(cfg, stages)
     text, smallest = tables(cfg, rows)
     command = shlex.join(["python", "trainers/pairs.py", *HydraConfig.get().overrides.task])

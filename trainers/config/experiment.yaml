@@ -56,11 +56,6 @@ restore_only: false  # true: copy every stage the shipped weights and the ledger
                      # pinned checkout continues it)
 only: null           # stage-name patterns (e.g. [native/*,retrain/*]): run only the stages they
                      # match and the stages those need, then stop without a report (null: all)
-stop_by: null        # a duration from the start (2h30m, 45m) or a time (ISO 8601, YYYY-MM-DDTHH:MM,
-                     # UTC unless it names a zone): no stage starts that would end after it,
-                     # by its estimated time (plan's: its record, else its kind's median); what
-                     # is left is named, no report is written, and a later run continues it
-                     # (null: no limit)
 allow_mixed: false   # true: report stages that ran at different commits of the code together
                      # (REPORT.md lists them); false: refuse, naming the commits
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
