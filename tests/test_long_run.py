@@ -37,7 +37,7 @@ def test_every_step_composes_and_passes_the_runner_checks(tmp_path):
     assert done.returncode == 0, done.stderr
     steps = commands(done.stdout)
     trees = {tree for tree, _, _ in steps}
-    assert len(steps) > 20 and trees == {"run-full", "run-p4", "run-wm", "run-rest"}
+    assert len(steps) > 20 and trees == {"run-full", "run-p4", "run-wm", "run-rest", "run-ladder"}
     with initialize_config_dir(str(REPO / "trainers" / "config"), version_base="1.3"):
         for _, script, overrides in steps:
             assert f"root={tmp_path}" in overrides
@@ -45,10 +45,10 @@ def test_every_step_composes_and_passes_the_runner_checks(tmp_path):
             if script == "trainers/experiment.py":
                 runner.check_cfg(cfg)
     tree, script, overrides = steps[-1]
-    assert (tree, script) == ("run-rest", "trainers/ladder.py")  # after every stack it reads
-    stopping = [o for tree, s, o in steps if tree == "run-rest" and s == "trainers/experiment.py"]
-    assert len(stopping) == 2 and all(o[-1].startswith("stop_by=20") for o in stopping)
-    assert not [o for tree, _, o in steps if tree != "run-rest" and "stop_by" in " ".join(o)]
+    assert (tree, script) == ("run-ladder", "trainers/ladder.py")  # after every stack it reads
+    stopping = [o for tree, _, o in steps if tree in ("run-rest", "run-ladder")]
+    assert len(stopping) == 3 and all(o[-1].startswith("stop_by=20") for o in stopping)
+    assert not [o for tree, _, o in steps if o not in stopping and "stop_by" in " ".join(o)]
 
 
 def test_from_starts_at_a_named_step_and_an_unknown_one_is_refused(tmp_path):

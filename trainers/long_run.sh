@@ -10,8 +10,9 @@
 #   ROOT     the stages' shared root (default: ../runs-full beside this checkout)
 #   FROM     the first step to run (default: the first; the steps are named below)
 #   STOP_BY  a duration from now (2h50m) or a time (ISO 8601, UTC unless it names a zone):
-#            no step starts after it, and the run-rest steps start no stage that would end
-#            after it (the experiment's stop_by=), so the run ends with whole stages done
+#            no step starts after it, and the run-rest and run-ladder steps start no stage
+#            that would end after it (their runner's stop_by=), so the run ends with whole
+#            stages done
 #   DRY_RUN  1: print the commands, run nothing
 #   PYTHON   the Python that reads STOP_BY (default: this checkout's .venv)
 set -euo pipefail
@@ -26,7 +27,8 @@ declare -A PIN=(
   [run-full]=640d4df  # the hub stages: perception models, native stacks, their blind drives
   [run-p4]=9c6a6c2    # the stitchers' stages: the shared encode stage and its consumers
   [run-wm]=2999e47    # the world_model stitcher
-  [run-rest]=e464a1e  # the baselines, every other stage and the ladder (stop_by=)
+  [run-rest]=e464a1e  # the baselines and every other stage (stop_by=)
+  [run-ladder]=e7d3028  # the perception ladder (its sweep's stop_by=)
 )
 CASES=(case1 case2 case3 case4 case5 case6)
 ALL="[$(IFS=,; echo "${CASES[*]}")]"
@@ -133,7 +135,7 @@ if due rest; then  # every other stage, as Ray tasks, and the report
   experiment run-rest executor=ray allow_mixed=true "${STOP[@]}"
 fi
 if due ladder; then
-  run run-rest trainers/ladder.py preset=full root="$R" "seeds=[0,1,2]"
+  run run-ladder trainers/ladder.py preset=full root="$R" "seeds=[0,1,2]" "${STOP[@]}"
 fi
 echo "=== $(date -u +%FT%TZ) done; export from this checkout:" \
   "python -m torchrl_stitch.ledger $R && python -m torchrl_stitch.doc_tables"
