@@ -12,6 +12,7 @@ import pytest
 from torchrl_stitch.evaluation import read_gif
 from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.report import alignment_table, build_results, driving_table, unpaired_table
+from torchrl_stitch.reporting import MEASURED
 from torchrl_stitch.stage_names import NO_ACTION, method_stages, native_name, stitch_name
 from torchrl_stitch.stages import code_commit
 
@@ -477,10 +478,6 @@ def test_baselines_run_only_for_baseline_cases_and_after_every_stitched_row(tmp_
     assert list(full.cases) == ["case1", "case2", "case3", "case4", "case5", "case6"]
     assert [c for c in full.cases if runner.case_baselines(full, c)] == ["case1", "case5", "case6"]
     assert len(full.alignment_cases) == 7 and list(full.seeds) == [0, 1, 2]
-
-
-MEASURED = ("_s", "_gb", "_pct_of_retrain")
-"""Fields that measure the machine (seconds, memory), not the experiment."""
 
 
 def figures(tree):

@@ -274,3 +274,32 @@ def test_a_sweep_with_stop_by_starts_no_stage_past_it_and_writes_no_report(
     assert not prerequisites.left_for_later(ran, "1h")
     with pytest.raises(ValueError, match="stop_by='soon' is neither a duration"):
         prerequisites.run_graph(stages, tmp_path, "sweep", False, "soon")
+
+
+def test_a_rerun_stage_runs_here_and_is_compared_with_its_ledger_entry(tmp_path, trainer, exported):
+    """`rerun=` (experiment): the named stage runs whatever holds its key, what it reads is
+    rebuilt or restored as for any run, and its figures are compared with its entry's: equal
+    where the code computes it alike, the differing figure named where it does not."""
+    from torchrl_stitch.reproduction import compare_with_stores, reproduced_markdown
+
+    stores = default_stores("p", exported)
+    stages = make_stages(tmp_path / "again", trainer)
+    outcomes = run_stages(stages, tmp_path / "logs", stores=stores, rerun=["eval/case1/linear"])
+    status = {o.name: o.status for o in outcomes}
+    assert status == {
+        "collect/sim": "ran",  # rebuilt: read by the fit the drive reads (the ledger: records)
+        "native/m1": "restored",  # the shipped weights
+        "stitch/case1/linear": "ran",
+        "eval/case1/linear": "ran",  # held by the ledger, run again
+        "blind/m1": "restored",
+    }
+    (row,) = compare_with_stores([stages[3]], outcomes, stores)
+    assert row["figures"] == 3 and row["differing"] == []  # name, preset, routes; not paths
+    assert row["recorded_at"] == row["rerun_at"] is not None
+    entry = exported / "docs" / "results" / "p" / "eval__case1__linear" / "metrics.json"
+    figures = json.loads(entry.read_text())
+    entry.write_text(json.dumps({**figures, "routes": "3"}))  # a ledger made by other code
+    (row,) = compare_with_stores([stages[3]], outcomes, stores)
+    assert row["differing"] == [{"figure": "routes", "rerun": "2", "recorded": "3"}]
+    text = reproduced_markdown([row], "python trainers/experiment.py rerun=[eval/*]")
+    assert "| `eval/case1/linear` |" in text and "| 3 | 1 | `routes`: '2' vs '3' |" in text

@@ -456,7 +456,7 @@ def build_inputs(
     return build(with_prerequisites(cfg, stages, action), log_dir, reads=reads)
 
 
-PLAN_STATUSES = ("cached", "restore", "rebuild", "resume", "stale", "new")
+PLAN_STATUSES = ("cached", "restore", "rebuild", "rerun", "resume", "stale", "new")
 """What a run does with a stage (:func:`torchrl_stitch.stages.decide`), in the plan's order."""
 
 

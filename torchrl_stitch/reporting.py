@@ -22,6 +22,35 @@ def write_json(path: str | Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+MEASURED = ("_s", "_gb", "_pct_of_retrain")
+"""Endings of the fields that measure the machine (seconds, memory), not the experiment."""
+
+
+def differing_figures(ours, theirs) -> tuple[int, list[tuple[str, object, object]]]:
+    """How many figures two results trees (``metrics.json``, ``results.json``) hold, and those
+    that differ, as ``(path, ours, theirs)``: every leaf but the machine's measurements
+    (:data:`MEASURED`) and the absolute paths (they hold the run's root). A field
+    that only one tree holds differs (``None`` on the other side)."""
+    leaves = list(_leaves(ours, theirs, ""))
+    return len(leaves), [(path, a, b) for path, a, b in leaves if a != b]
+
+
+def _leaves(ours, theirs, path: str):
+    if isinstance(ours, dict) and isinstance(theirs, dict):
+        for k in sorted(set(ours) | set(theirs), key=str):
+            if not str(k).endswith(MEASURED):
+                yield from _leaves(ours.get(k), theirs.get(k), f"{path}.{k}" if path else str(k))
+    elif isinstance(ours, list) and isinstance(theirs, list) and len(ours) == len(theirs):
+        for i, (a, b) in enumerate(zip(ours, theirs, strict=True)):
+            yield from _leaves(a, b, f"{path}[{i}]")
+    elif not (isinstance(ours, str) and isinstance(theirs, str) and _paths(ours, theirs)):
+        yield path, ours, theirs
+
+
+def _paths(*texts: str) -> bool:
+    return all(os.path.isabs(t) for t in texts)
+
+
 def end_to_end(parts: Mapping[str, float]) -> dict:
     """A method's end-to-end cost: its seconds by part and their ``total_s``."""
     return {**parts, "total_s": sum(parts.values())}

@@ -204,17 +204,24 @@ def next_to_start(
     return None
 
 
-def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
-    """The stages whose name matches one of ``patterns`` (``fnmatch``: ``native/*``,
-    ``retrain/case1*``) and every stage they need, in ``stages``' order. A pattern that
-    matches no stage is refused, naming the kinds of stage there are."""
+def matching(stages: Sequence[Stage], patterns: Sequence[str]) -> list[str]:
+    """The names of ``stages`` that match one of ``patterns`` (``fnmatch``: ``native/*``,
+    ``retrain/case1*``), in ``stages``' order. A pattern that matches no stage is refused,
+    naming the kinds of stage there are."""
     from fnmatch import fnmatchcase
 
-    by_name = {s.name: s for s in stages}
-    unmatched = [p for p in patterns if not any(fnmatchcase(n, p) for n in by_name)]
+    names = [s.name for s in stages]
+    unmatched = [p for p in patterns if not any(fnmatchcase(n, p) for n in names)]
     if unmatched:
-        kinds = sorted({n.split("/")[0] + "/*" for n in by_name})
+        kinds = sorted({n.split("/")[0] + "/*" for n in names})
         raise ValueError(f"no stage matches {unmatched}; the stages are {kinds}")
+    return [n for n in names if any(fnmatchcase(n, p) for p in patterns)]
+
+
+def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
+    """The stages :func:`matching` ``patterns`` and every stage they need, in ``stages``'
+    order."""
+    by_name = {s.name: s for s in stages}
     wanted: set[str] = set()
 
     def visit(name: str) -> None:
@@ -223,9 +230,8 @@ def select(stages: Sequence[Stage], patterns: Sequence[str]) -> list[Stage]:
             for need in by_name[name].needs:
                 visit(need)
 
-    for name in by_name:
-        if any(fnmatchcase(name, p) for p in patterns):
-            visit(name)
+    for name in matching(stages, patterns):
+        visit(name)
     return [s for s in stages if s.name in wanted]
 
 
@@ -265,7 +271,16 @@ def commits(outcomes: Sequence[Outcome]) -> dict[str | None, list[str]]:
     return by_commit
 
 
-def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = (), reads: Sequence[str] = ()):
+RUNS = ("resume", "stale", "new", "rebuild", "rerun")
+"""The actions of :func:`decide` under which a stage's trainer runs."""
+
+
+def decide(
+    stages: Sequence[Stage],
+    stores: Sequence[str | Path] = (),
+    reads: Sequence[str] = (),
+    rerun: Sequence[str] = (),
+):
     """What a run does with each stage, in :func:`finishing_order`: ``(stage, key, record, action,
     entries)``, the action ``cached`` (its folder's record holds its key), ``partial`` (the
     same, but the folder lacks outputs: a restored record), ``restore`` (a store's entries
@@ -273,11 +288,15 @@ def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = (), reads: Se
     trainer), ``stale`` (made by another config or inputs: moved aside and rerun), ``new``, or
     ``rebuild``: a stage that holds only its record where a stage that runs reads its outputs
     (a dataset, a fitted stitcher), or the caller itself does (``reads``: the stages a trainer
-    loads once its prerequisites are built), run again. Only what is read is rebuilt."""
+    loads once its prerequisites are built), run again. Only what is read is rebuilt. A stage
+    named in ``rerun`` is ``rerun``: run here whatever holds its key (a cached folder moved
+    aside), its store entries kept to compare with."""
     rows = []
     for stage, key, record in _keyed(stages):
-        entries = []
-        if record is not None and record["key"] == key:
+        entries = store_entries(stores, stage.name, key) if stage.name in rerun else []
+        if stage.name in rerun:
+            action = "rerun"
+        elif record is not None and record["key"] == key:
             action = "cached" if is_complete(record) else "partial"
         elif entries := store_entries(stores, stage.name, key):
             action = "restore"
@@ -296,7 +315,7 @@ def decide(stages: Sequence[Stage], stores: Sequence[str | Path] = (), reads: Se
     for name in reads:
         read(name)
     for stage, _, _, action, _ in reversed(rows):  # a stage before the stages it needs
-        if action in ("resume", "stale", "new", "rebuild"):
+        if action in RUNS:
             for need in stage.needs:
                 read(need)
     return [tuple(row) for row in rows]
@@ -470,6 +489,7 @@ def run_stages(
     stores: Sequence[str | Path] = (),
     may_start: Callable[[Stage], bool] | None = None,
     reads: Sequence[str] = (),
+    rerun: Sequence[str] = (),
 ) -> list[Outcome]:
     """Run ``stages`` in :func:`finishing_order`, skipping those whose record holds their key and
     restoring those a store holds (:func:`decide`); each command's output goes to
@@ -480,7 +500,8 @@ def run_stages(
     other; ``"ray"`` runs each as a Ray task (``ray.init(address)``: this machine by default,
     a cluster's address otherwise) that needs the CPUs and GPUs its stage asks for and starts
     once the stages it needs are done; every task shares the stages' folders (one file
-    system). ``reads`` names the stages the caller loads itself afterwards (:func:`decide`).
+    system). ``reads`` names the stages the caller loads itself afterwards, ``rerun`` those it
+    runs here whatever holds their key (:func:`decide`).
     ``may_start(stage)``, asked as a stage would start (e.g. whether it ends before a
     deadline: :func:`torchrl_stitch.schedule.ends_by`), may leave it for a later run: it and
     the stages that need it are ``left``, the others go on. ``progress(stage, status)`` is
@@ -489,7 +510,7 @@ def run_stages(
     end)."""
     if executor not in ("serial", "ray"):
         raise ValueError(f"unknown executor {executor!r}; valid: ['serial', 'ray']")
-    decided = decide(stages, stores, reads)
+    decided = decide(stages, stores, reads, rerun)
     if executor == "ray":
         return _run_on_ray(decided, log_dir, progress, address, may_start)
     outcomes: dict[str, Outcome] = {}

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import sys
@@ -46,6 +47,7 @@ from torchrl_stitch.report import (
 )
 from torchrl_stitch.report.paper import driving_beside_paper
 from torchrl_stitch.reporting import write_json
+from torchrl_stitch.reproduction import compare_with_stores, write_reproduced
 from torchrl_stitch.resolvers import register_resolvers
 from torchrl_stitch.schedule import describe_schedule, ends_by, parse_stop_by
 from torchrl_stitch.stage_names import (
@@ -61,6 +63,7 @@ from torchrl_stitch.stages import (
     Stage,
     StageFailed,
     commits,
+    matching,
     restore_held,
     run_stages,
     select,
@@ -230,6 +233,8 @@ def check_cfg(cfg: DictConfig) -> None:
         )
     if cfg.restore_only and not cfg.restore:
         raise ValueError("restore_only=true copies what the stores hold: it needs restore=true")
+    if cfg.rerun is not None and not cfg.restore:
+        raise ValueError("rerun= compares stages with what the stores hold: it needs restore=true")
 
 
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
@@ -331,6 +336,9 @@ def main(cfg: DictConfig) -> None:
     stages = make_stages(cfg, driven, aligned)
     if cfg.only is not None:
         stages = select(stages, list(cfg.only))
+    rerun = [] if cfg.rerun is None else matching(stages, list(cfg.rerun))
+    if rerun:
+        stages = select(stages, rerun)
     stores = default_stores(cfg.preset.name) if cfg.restore else []
     if cfg.restore_only:
         restored = restore_held(stages, stores)
@@ -377,12 +385,20 @@ def main(cfg: DictConfig) -> None:
             cfg.executor.address,
             stores,
             may_start,
+            rerun=rerun,
         )
     except StageFailed as error:
         bar.close()
         raise SystemExit(str(error)) from None
     bar.close()
     if prerequisites.left_for_later(outcomes, cfg.stop_by):
+        return
+    if rerun:
+        command = shlex.join(
+            ["python", "trainers/experiment.py", *HydraConfig.get().overrides.task]
+        )
+        rows = compare_with_stores([s for s in stages if s.name in rerun], outcomes, stores)
+        print(write_reproduced(out, rows, command), f"-> {out / 'reproduced.md'}", sep="\n")
         return
     if cfg.only is not None:
         ran = sum(o.status == "ran" for o in outcomes)

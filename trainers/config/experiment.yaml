@@ -56,6 +56,11 @@ restore_only: false  # true: copy every stage the shipped weights and the ledger
                      # pinned checkout continues it)
 only: null           # stage-name patterns (e.g. [native/*,retrain/*]): run only the stages they
                      # match and the stages those need, then stop without a report (null: all)
+rerun: null          # stage-name patterns (e.g. [eval/case1/*]): run the matching stages here
+                     # whatever holds their key (what they need restored or cached as usual),
+                     # compare each one's metrics.json with its entry in the stores, write
+                     # reproduced.md and stop: does this commit give the ledger's figures
+                     # (null: none)
 allow_mixed: false   # true: report stages that ran at different commits of the code together
                      # (REPORT.md lists them); false: refuse, naming the commits
 out_dir: ${root}/experiment/${preset.name}_${action}  # results.json, REPORT.md, figures/ and stage logs
