@@ -490,11 +490,13 @@ def hubs_to_train(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) ->
     ]
 
 
-def describe_plan(stages: Sequence[Stage], stores: Sequence[str | Path] = ()) -> str:
+def describe_plan(
+    stages: Sequence[Stage], stores: Sequence[str | Path] = (), rerun: Sequence[str] = ()
+) -> str:
     """What running ``stages`` would do (:func:`torchrl_stitch.stages.plan`), as text: each
     stage and its status, then the counts and the recorded time of the cached and restored
     ones."""
-    planned = plan(stages, stores)
+    planned = plan(stages, stores, rerun)
     lines = [
         f"{status:7s} {stage.name}" + (f"  ({seconds / 60:.1f} min)" if seconds else "")
         for stage, status, seconds in planned

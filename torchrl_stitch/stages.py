@@ -322,13 +322,13 @@ def decide(
 
 
 def plan(
-    stages: Sequence[Stage], stores: Sequence[str | Path] = ()
+    stages: Sequence[Stage], stores: Sequence[str | Path] = (), rerun: Sequence[str] = ()
 ) -> list[tuple[Stage, str, float | None]]:
     """What :func:`run_stages` would do with each stage, in its order, without running any:
     ``(stage, action, seconds)`` with :func:`decide`'s actions (``partial`` counted as
     ``cached``) and, for a stage cached or restored, the seconds its record says it took."""
     planned = []
-    for stage, _, record, action, entries in decide(stages, stores):
+    for stage, _, record, action, entries in decide(stages, stores, rerun=rerun):
         if action == "restore":
             seconds = json.loads((entries[0] / RECORD).read_text())["seconds"]
         else:

@@ -361,7 +361,7 @@ def main(cfg: DictConfig) -> None:
     if unheld:
         print(f"Not in the results ledger, left out: {', '.join(unheld)}", flush=True)
     if cfg.plan:
-        print(prerequisites.describe_plan(stages, stores))
+        print(prerequisites.describe_plan(stages, stores, rerun))
         if cfg.workers is not None:
             workers = [cfg.workers] if isinstance(cfg.workers, int) else list(cfg.workers)
             print(describe_schedule(stages, workers, stores))
