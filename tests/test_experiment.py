@@ -361,6 +361,35 @@ def test_restore_only_without_restore_is_refused():
         runner.check_cfg(cfg)
 
 
+def test_rerun_without_restore_is_refused():
+    import experiment as runner  # trainers/experiment.py
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=["preset=tiny", "rerun=[eval/*]", "restore=false"])
+    with pytest.raises(ValueError, match=r"rerun= compares .* needs restore=true"):
+        runner.check_cfg(cfg)
+
+
+def test_a_case_s_video_stacks_the_native_stack_no_action_and_the_paper_s_stitchers():
+    """Of the full preset's 14 kinds, the video stacks linear and conv under the native stack
+    and the update as it is; the other kinds' drives keep their own recordings."""
+    import experiment as runner  # trainers/experiment.py
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(ROOT / "trainers" / "config"), version_base="1.3"):
+        cfg = compose("experiment", overrides=["preset=full"])
+    kinds = runner.case_stitchers(cfg, "case1")[0]
+    assert len(kinds) > 10 and {"procrustes", "world_model"} <= set(kinds)
+    clips = runner.video_clips(cfg, "case1", "m1", kinds, 0)
+    assert clips == {
+        "native": "record/m1",
+        NO_ACTION: "eval/case1/direct",
+        "linear": "eval/case1/linear",
+        "conv": "eval/case1/conv",
+    }
+
+
 def test_two_runs_of_one_seed_in_a_row_are_refused_naming_both():
     metrics = {}
     for seed in (0, 1):

@@ -27,6 +27,7 @@ out = Path(args["out"])
 out.mkdir(parents=True, exist_ok=True)
 (out / "metrics.json").write_text(json.dumps(args))
 (out / "figure.png").write_bytes(b"png")
+(out / "drive.gif").write_bytes(b"gif")
 (out / "step.pt").write_bytes(b"checkpoint")
 if "weights" in args:
     (out / (args["weights"] + ".safetensors")).write_bytes(b"weights of " + args["name"].encode())
@@ -93,6 +94,7 @@ def test_the_ledger_keeps_records_and_figures_and_pretrained_the_hub_weights(exp
         "stitch__case1__linear",
     ]
     assert sorted(p.name for p in (ledger / "native__m1").iterdir()) == [
+        "drive.gif",
         "figure.png",
         "metrics.json",
         RECORD,

@@ -41,8 +41,9 @@ SHIPPED = {
 }
 """The files a hub stage ships, by the kind of stage (its name's first part): the weights
 every stage that reads it loads."""
-LEDGER_SUFFIXES = (".json", ".png", ".md")
-"""The files of a stage's folder the ledger keeps (top level only), besides checkpoints."""
+LEDGER_SUFFIXES = (".json", ".png", ".gif", ".md")
+"""The files of a stage's folder the ledger keeps (top level only), besides checkpoints: the
+records, the figures and a drive's recording (``drive.gif``, the report's video)."""
 LEDGER_MAX_BYTES = 1 << 20
 """A file above this size is not kept in the ledger (a recording, a large figure)."""
 

@@ -237,6 +237,15 @@ def check_cfg(cfg: DictConfig) -> None:
         raise ValueError("rerun= compares stages with what the stores hold: it needs restore=true")
 
 
+def video_clips(cfg: DictConfig, case: str, target: str, kinds: list[str], seed: int) -> dict:
+    """The recordings a case's video stacks, one above the other (label -> stage): the native
+    stack, the update fed as it is, and the paper's stitchers (``stitchers``) of ``kinds``;
+    every other kind's drive keeps its own recording."""
+    names = method_stages(case, kinds, [], seed)
+    clips = {"native": record_name(target, seed), NO_ACTION: names[NO_ACTION]}
+    return clips | {kind: names[kind] for kind in kinds if kind in cfg.stitchers}
+
+
 def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, out: Path) -> dict:
     """The run's figures, copied into ``out/figures`` (label -> relative path)."""
     figures_dir = out / "figures"
@@ -273,9 +282,7 @@ def copy_figures(cfg: DictConfig, results: dict, metrics: dict, stages: dict, ou
             )
         if "driving" in entry:
             modes = [m for m in cfg.baselines if m in entry["driving"]]  # those it holds
-            names = method_stages(case, kinds, [], seed)
-            clips = {"native": record_name(entry["target"], seed), NO_ACTION: names[NO_ACTION]}
-            clips.update({kind: names[kind] for kind in kinds})
+            clips = video_clips(cfg, case, entry["target"], kinds, seed)
             videos = [stages[s].output / "drive.gif" for s in clips.values() if s in stages]
             if cfg.record_routes and all(v.exists() for v in videos):
                 name = f"{case}_drive.gif"
