@@ -304,4 +304,18 @@ def test_a_rerun_stage_runs_here_and_is_compared_with_its_ledger_entry(tmp_path,
     (row,) = compare_with_stores([stages[3]], outcomes, stores)
     assert row["differing"] == [{"figure": "routes", "rerun": "2", "recorded": "3"}]
     text = reproduced_markdown([row], "python trainers/experiment.py rerun=[eval/*]")
-    assert "| `eval/case1/linear` |" in text and "| 3 | 1 | `routes`: '2' vs '3' |" in text
+    assert "| `eval/case1/linear` |" in text and "| 3 | 1 | 1 | `routes`: '2' vs '3' |" in text
+
+
+def test_a_float_s_rounding_is_told_from_another_figure():
+    from torchrl_stitch.reporting import differing_figures
+    from torchrl_stitch.reproduction import REL_TOL, relative_difference
+
+    def rel(a, b):
+        return relative_difference({"rerun": a, "recorded": b})
+
+    assert rel(0.157913, 0.157911) < REL_TOL < rel(90.9, 91.2)  # a thread sum; a route's score
+    assert rel("m1", "m2") == rel(1.0, None) == rel(True, False) == float("inf")
+    ours = {"ds": 90.9, "seconds_s": 3.0, "config": {"seed": 1}, "run": "/a/b", "n": [1, 2]}
+    theirs = {"ds": 90.9, "seconds_s": 4.0, "config": {"seed": 2}, "run": "/c/d", "n": [1, 3]}
+    assert differing_figures(ours, theirs) == (3, [("n[1]", 2, 3)])
