@@ -293,9 +293,9 @@ def decide(
     aside), its store entries kept to compare with."""
     rows = []
     for stage, key, record in _keyed(stages):
-        entries = store_entries(stores, stage.name, key) if stage.name in rerun else []
+        entries = []
         if stage.name in rerun:
-            action = "rerun"
+            action, entries = "rerun", store_entries(stores, stage.name, key)
         elif record is not None and record["key"] == key:
             action = "cached" if is_complete(record) else "partial"
         elif entries := store_entries(stores, stage.name, key):
