@@ -123,13 +123,13 @@ def unpaired(root: Path) -> str:
 
 BESIDE_PAPER = "docs/results/beyond/unpaired_s0/results.json"
 """The env seed 0 report of the unpaired stitchers, whose no shift, no action and paired
-``linear`` rows sit beside retrain and finetune of cases 1 and 5 read from the ledger."""
+``linear`` rows sit beside retrain and finetune of cases 1, 5 and 6 read from the ledger."""
 
 
 def beside_paper(root: Path) -> str:
     """Tables 1 and 3 of the full preset's runs so far beside the paper's (env seed 0: no
-    shift, no action and paired ``linear`` on cases 1-6, retrain and finetune of cases 1 and
-    5)."""
+    shift, no action and paired ``linear`` on cases 1-6, retrain and finetune of cases 1, 5
+    and 6)."""
     results = _read(root, BESIDE_PAPER)
     return f"{driving_beside_paper(results)}\n\n{alignment_beside_paper(results)}"
 
