@@ -118,6 +118,8 @@ def test_runner_fills_the_three_tables_from_real_runs(first_run):
         assert title in text
     assert "## Beside the paper" in text and "| case1 | linear |" in text.split("Beside")[1]
     assert "preset `tiny`" in text.lower() and "torchrl 0.15" in text
+    assert results["meta"]["overrides"][: len(TINY)] == TINY  # what a rerun of it passes
+    assert f"Made by `python trainers/experiment.py {' '.join(TINY[:1])} " in text
     for path in results["figures"].values():
         assert (report / path).stat().st_size > 0
     assert "case1: learning curves of retraining and fine-tuning" in results["figures"]

@@ -400,10 +400,9 @@ def main(cfg: DictConfig) -> None:
     bar.close()
     if prerequisites.left_for_later(outcomes, cfg.stop_by):
         return
+    overrides = list(HydraConfig.get().overrides.task)
+    command = shlex.join(["python", "trainers/experiment.py", *overrides])
     if rerun:
-        command = shlex.join(
-            ["python", "trainers/experiment.py", *HydraConfig.get().overrides.task]
-        )
         rows = compare_with_stores([s for s in stages if s.name in rerun], outcomes, stores)
         print(write_reproduced(out, rows, command), f"-> {out / 'reproduced.md'}", sep="\n")
         return
@@ -464,6 +463,8 @@ def main(cfg: DictConfig) -> None:
             ]
             for t in results["native"]
         },
+        "command": command,
+        "overrides": overrides,
         "config": OmegaConf.to_container(cfg, resolve=True),
     }
     figures = copy_figures(cfg, results, metrics, by_name, out)

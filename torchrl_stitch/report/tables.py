@@ -226,12 +226,14 @@ def render_report(
         f"{', '.join(meta['cases'])}; env seeds {', '.join(map(str, meta['seeds']))}"
         f"{_baseline_seeds_note(meta)}. "
         f"Wall time {meta['wall_time_s'] / 60:.1f} min ({meta['stages_ran']} stages ran, "
-        f"{meta['stages_cached']} cached). Finished {meta['finished']} on {meta['machine']}.",
+        f"{meta['stages_cached']} cached, {meta.get('stages_restored', 0)} restored). "
+        f"Finished {meta['finished']} on {meta['machine']}.",
         "",
         "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()) + ".",
         "Code: "
         + ", ".join(f"{c or 'unrecorded'} ({n} stages)" for c, n in meta["commits"].items())
         + ".",
+        *([f"Made by `{meta['command']}`."] if meta.get("command") else []),
         "",
         "Every number below was measured by this experiment's stages (a cached stage by an "
         "earlier run with the same config and inputs; `results.json` holds them all, "

@@ -1,0 +1,82 @@
+"""A committed report made again from a fresh clone: every stage restored, none trained.
+
+    python benchmarks/fresh_clone_report.py docs/results/beyond/unpaired_s0 [--workdir DIR]
+
+Clones this checkout's HEAD into ``DIR`` (a new temporary folder by default), runs ``make
+setup`` there, then the experiment with the overrides of the report's own run (its
+``results.json`` records them, the root and out_dir replaced by the clone's), and compares the
+clone's ``results.json`` with the committed one figure by figure
+(:func:`~torchrl_stitch.reporting.differing_figures`: the seconds, the memory, the settings and
+the absolute paths apart). Prints the set-up and report wall times, what the run did with its
+stages and every differing figure; exits 1 if any differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from torchrl_stitch.reporting import differing_figures
+
+REPO = Path(__file__).resolve().parents[1]
+PLACES = ("root", "out_dir")
+"""The report's overrides that name where it ran, replaced by the clone's."""
+
+
+def report_overrides(results: dict) -> list[str]:
+    """The overrides of the run that wrote ``results`` (its hydra task overrides), less where
+    it ran (:data:`PLACES`)."""
+    task = results["meta"]["config"].get("hydra_overrides")
+    if task is None:
+        raise SystemExit(
+            "this results.json records no overrides (meta.config.hydra_overrides): made before "
+            "the experiment recorded them; pass them after -- instead"
+        )
+    return [o for o in task if o.split("=", 1)[0].lstrip("+") not in PLACES]
+
+
+def timed(command: list[str], cwd: Path) -> float:
+    start = time.perf_counter()
+    subprocess.run(command, cwd=cwd, check=True)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("report", type=Path, help="a committed report's folder (results.json)")
+    parser.add_argument("--workdir", type=Path, default=None, help="where to clone (a new one)")
+    parser.add_argument("overrides", nargs="*", help="the report's overrides, after --")
+    args = parser.parse_args()
+    committed = json.loads((REPO / args.report / "results.json").read_text())
+    overrides = args.overrides or report_overrides(committed)
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="fresh-clone-"))
+    clone = work / "repo"
+    subprocess.run(["git", "clone", "-q", str(REPO), str(clone)], check=True)
+    setup_s = timed(["make", "setup"], clone)
+    out = work / "report"
+    run = [str(clone / ".venv" / "bin" / "python"), "trainers/experiment.py", *overrides]
+    report_s = timed([*run, f"root={work / 'runs'}", f"out_dir={out}"], clone)
+    made = json.loads((out / "results.json").read_text())
+    statuses: dict[str, int] = {}
+    for stage in made["meta"]["stages"]:
+        statuses[stage["status"]] = statuses.get(stage["status"], 0) + 1
+    made.pop("meta")
+    committed.pop("meta")
+    count, differing = differing_figures(made, committed)
+    print(f"clone of {REPO} at {work}: make setup {setup_s:.0f} s")
+    print(
+        f"python trainers/experiment.py {' '.join(overrides)}: {report_s:.0f} s, stages {statuses}"
+    )
+    print(f"{count} figures compared with {args.report}/results.json: {len(differing)} differ")
+    for figure, ours, theirs in differing:
+        print(f"  {figure}: {ours!r} (clone) vs {theirs!r} (committed)")
+    sys.exit(1 if differing else 0)
+
+
+if __name__ == "__main__":
+    main()
