@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("report", type=Path, help="a committed report's folder (results.json)")
     parser.add_argument("--workdir", type=Path, default=None, help="where to clone (a new one)")
     parser.add_argument("overrides", nargs="*", help="the report's overrides, after --")
-    args = parser.parse_args()
+    args = parser.parse_intermixed_args()
     committed = json.loads((REPO / args.report / "results.json").read_text())
     overrides = args.overrides or report_overrides(committed)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="fresh-clone-"))
