@@ -6,9 +6,9 @@ Clones this checkout's HEAD into ``DIR`` (a new temporary folder by default), ru
 setup`` there, then the experiment with the overrides of the report's own run (its
 ``results.json`` records them, the root and out_dir replaced by the clone's), and compares the
 clone's ``results.json`` with the committed one figure by figure
-(:func:`~torchrl_stitch.reporting.differing_figures`: the seconds, the memory, the settings and
-the absolute paths apart). Prints the set-up and report wall times, what the run did with its
-stages and every differing figure; exits 1 if any differs.
+(:func:`~torchrl_stitch.reporting.differing_figures`: the seconds, the memory, the settings,
+whether a row was restored and the absolute paths apart). Prints the set-up and report wall
+times, what the run did with its stages and every differing figure; exits 1 if any differs.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 from torchrl_stitch.reporting import differing_figures
@@ -62,9 +63,7 @@ def main() -> None:
     run = [str(clone / ".venv" / "bin" / "python"), "trainers/experiment.py", *overrides]
     report_s = timed([*run, f"root={work / 'runs'}", f"out_dir={out}"], clone)
     made = json.loads((out / "results.json").read_text())
-    statuses: dict[str, int] = {}
-    for stage in made["meta"]["stages"]:
-        statuses[stage["status"]] = statuses.get(stage["status"], 0) + 1
+    statuses = dict(Counter(stage["status"] for stage in made["meta"]["stages"]))
     made.pop("meta")
     committed.pop("meta")
     count, differing = differing_figures(made, committed)

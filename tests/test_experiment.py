@@ -373,6 +373,18 @@ def test_rerun_without_restore_is_refused():
         runner.check_cfg(cfg)
 
 
+def test_restored_rows_are_marked_beside_rows_run_here_and_none_in_a_wholly_restored_report():
+    import experiment as runner  # trainers/experiment.py
+
+    from torchrl_stitch.stages import Outcome
+
+    def outcomes(*statuses):
+        return [Outcome(f"s{i}", "k", s, 0.0, "out", None) for i, s in enumerate(statuses)]
+
+    assert runner.marked_restored(outcomes("restored", "ran", "cached")) == {"s0"}
+    assert runner.marked_restored(outcomes("restored", "restored")) == set()
+
+
 def test_a_case_s_video_stacks_the_native_stack_no_action_and_the_paper_s_stitchers():
     """Of the full preset's 14 kinds, the video stacks linear and conv under the native stack
     and the update as it is; the other kinds' drives keep their own recordings."""

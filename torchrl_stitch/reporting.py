@@ -24,16 +24,18 @@ def write_json(path: str | Path, payload: dict) -> None:
 
 MEASURED = ("_s", "_gb", "_pct_of_retrain")
 """Endings of the fields that measure the machine (seconds, memory), not the experiment."""
-SETTINGS = ("config",)
-"""Fields that hold a run's settings, not its figures (the resolved config: the stage key
-covers what of it decides the figures, and a later commit's config may add fields)."""
+NOT_FIGURES = ("config", "restored")
+"""Fields that say how a run was made, not what it measured: the resolved config (the stage
+key covers what of it decides the figures, and a later commit's config may add fields) and
+whether a row was restored from a store (a fresh clone restores every one)."""
 
 
 def differing_figures(ours, theirs) -> tuple[int, list[tuple[str, object, object]]]:
     """How many figures two results trees (``metrics.json``, ``results.json``) hold, and those
     that differ, as ``(path, ours, theirs)``: every leaf but the machine's measurements
-    (:data:`MEASURED`), the settings (:data:`SETTINGS`) and the absolute paths (they hold the
-    run's root). A field that only one tree holds differs (``None`` on the other side)."""
+    (:data:`MEASURED`), how the run was made (:data:`NOT_FIGURES`) and the absolute paths
+    (they hold the run's root). A field that only one tree holds differs (``None`` on the
+    other side)."""
     leaves = list(_leaves(ours, theirs, ""))
     return len(leaves), [(path, a, b) for path, a, b in leaves if a != b]
 
@@ -41,7 +43,7 @@ def differing_figures(ours, theirs) -> tuple[int, list[tuple[str, object, object
 def _leaves(ours, theirs, path: str):
     if isinstance(ours, dict) and isinstance(theirs, dict):
         for k in sorted(set(ours) | set(theirs), key=str):
-            if not str(k).endswith(MEASURED) and k not in SETTINGS:
+            if not str(k).endswith(MEASURED) and k not in NOT_FIGURES:
                 yield from _leaves(ours.get(k), theirs.get(k), f"{path}.{k}" if path else str(k))
     elif isinstance(ours, list) and isinstance(theirs, list) and len(ours) == len(theirs):
         for i, (a, b) in enumerate(zip(ours, theirs, strict=True)):

@@ -237,6 +237,14 @@ def check_cfg(cfg: DictConfig) -> None:
         raise ValueError("rerun= compares stages with what the stores hold: it needs restore=true")
 
 
+def marked_restored(outcomes: list) -> set[str]:
+    """The stages whose rows the tables mark as restored from a store: those restored where
+    others ran or were cached here; none where every stage was (a fresh clone's report, whose
+    header says so), so it reads as the report it restores."""
+    restored = {o.name for o in outcomes if o.status == "restored"}
+    return set() if len(restored) == len(outcomes) else restored
+
+
 def video_clips(cfg: DictConfig, case: str, target: str, kinds: list[str], seed: int) -> dict:
     """The recordings a case's video stacks, one above the other (label -> stage): the native
     stack, the update fed as it is, and the paper's stitchers (``stitchers``) of ``kinds``;
@@ -437,7 +445,7 @@ def main(cfg: DictConfig) -> None:
         cfg.blind,
         list(cfg.seeds),
         baseline_seeds(cfg),
-        {o.name for o in outcomes if o.status == "restored"},
+        marked_restored(outcomes),
     )
     roots = prerequisites.roots_of(cfg)
     meta = {
