@@ -30,13 +30,13 @@ PLACES = ("root", "out_dir")
 
 
 def report_overrides(results: dict) -> list[str]:
-    """The overrides of the run that wrote ``results`` (its hydra task overrides), less where
-    it ran (:data:`PLACES`)."""
-    task = results["meta"]["config"].get("hydra_overrides")
+    """The overrides of the run that wrote ``results`` (``meta.overrides``), less where it ran
+    (:data:`PLACES`)."""
+    task = results["meta"].get("overrides")
     if task is None:
         raise SystemExit(
-            "this results.json records no overrides (meta.config.hydra_overrides): made before "
-            "the experiment recorded them; pass them after -- instead"
+            "this results.json records no overrides (meta.overrides: an experiment made before "
+            "it recorded them); pass them after -- instead"
         )
     return [o for o in task if o.split("=", 1)[0].lstrip("+") not in PLACES]
 
@@ -68,9 +68,8 @@ def main() -> None:
     committed.pop("meta")
     count, differing = differing_figures(made, committed)
     print(f"clone of {REPO} at {work}: make setup {setup_s:.0f} s")
-    print(
-        f"python trainers/experiment.py {' '.join(overrides)}: {report_s:.0f} s, stages {statuses}"
-    )
+    print(f"python trainers/experiment.py {' '.join(overrides)}: {report_s:.0f} s")
+    print(f"its stages: {statuses}")
     print(f"{count} figures compared with {args.report}/results.json: {len(differing)} differ")
     for figure, ours, theirs in differing:
         print(f"  {figure}: {ours!r} (clone) vs {theirs!r} (committed)")
