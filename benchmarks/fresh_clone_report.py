@@ -8,7 +8,8 @@ setup`` there, then the experiment with the overrides of the report's own run (i
 clone's ``results.json`` with the committed one figure by figure
 (:func:`~torchrl_stitch.reporting.differing_figures`: the seconds, the memory, the settings,
 whether a row was restored and the absolute paths apart). Prints the set-up and report wall
-times, what the run did with its stages and every differing figure; exits 1 if any differs.
+times, what the run did with its stages and every differing figure (the commands' own output
+goes to ``DIR/fresh_clone.log``); exits 1 if any differs.
 """
 
 from __future__ import annotations
@@ -41,9 +42,11 @@ def report_overrides(results: dict) -> list[str]:
     return [o for o in task if o.split("=", 1)[0].lstrip("+") not in PLACES]
 
 
-def timed(command: list[str], cwd: Path) -> float:
+def timed(command: list[str], cwd: Path, log: Path) -> float:
+    """Seconds ``command`` took in ``cwd``, its output appended to ``log``."""
     start = time.perf_counter()
-    subprocess.run(command, cwd=cwd, check=True)
+    with open(log, "a") as out:
+        subprocess.run(command, cwd=cwd, check=True, stdout=out, stderr=subprocess.STDOUT)
     return time.perf_counter() - start
 
 
@@ -58,16 +61,17 @@ def main() -> None:
     work = args.workdir or Path(tempfile.mkdtemp(prefix="fresh-clone-"))
     clone = work / "repo"
     subprocess.run(["git", "clone", "-q", str(REPO), str(clone)], check=True)
-    setup_s = timed(["make", "setup"], clone)
+    log = work / "fresh_clone.log"
+    setup_s = timed(["make", "setup"], clone, log)
     out = work / "report"
     run = [str(clone / ".venv" / "bin" / "python"), "trainers/experiment.py", *overrides]
-    report_s = timed([*run, f"root={work / 'runs'}", f"out_dir={out}"], clone)
+    report_s = timed([*run, f"root={work / 'runs'}", f"out_dir={out}"], clone, log)
     made = json.loads((out / "results.json").read_text())
     statuses = dict(Counter(stage["status"] for stage in made["meta"]["stages"]))
     made.pop("meta")
     committed.pop("meta")
     count, differing = differing_figures(made, committed)
-    print(f"clone of {REPO} at {work}: make setup {setup_s:.0f} s")
+    print(f"clone of {REPO} at {work} (their output: {log}): make setup {setup_s:.0f} s")
     print(f"python trainers/experiment.py {' '.join(overrides)}: {report_s:.0f} s")
     print(f"its stages: {statuses}")
     print(f"{count} figures compared with {args.report}/results.json: {len(differing)} differ")
