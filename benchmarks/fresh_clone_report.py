@@ -8,8 +8,9 @@ setup`` there, then the experiment with the overrides of the report's own run (i
 clone's ``results.json`` with the committed one figure by figure
 (:func:`~torchrl_stitch.reporting.differing_figures`: the seconds, the memory, the settings,
 whether a row was restored and the absolute paths apart). Prints the set-up and report wall
-times, what the run did with its stages and every differing figure (the commands' own output
-goes to ``DIR/fresh_clone.log``); exits 1 if any differs.
+times, what the run did with its stages, every differing figure and how many lines of the
+REPORT.md below its provenance differ (the commands' own output goes to
+``DIR/fresh_clone.log``); exits 1 if any differs.
 """
 
 from __future__ import annotations
@@ -77,7 +78,17 @@ def main() -> None:
     print(f"{count} figures compared with {args.report}/results.json: {len(differing)} differ")
     for figure, ours, theirs in differing:
         print(f"  {figure}: {ours!r} (clone) vs {theirs!r} (committed)")
-    sys.exit(1 if differing else 0)
+    ours, theirs = body(out / "REPORT.md"), body(REPO / args.report / "REPORT.md")
+    changed = sum(a != b for a, b in zip(ours, theirs, strict=False)) + abs(len(ours) - len(theirs))
+    print(f"REPORT.md below its provenance: {changed} of {len(theirs)} lines differ")
+    sys.exit(1 if differing or changed else 0)
+
+
+def body(report: Path) -> list[str]:
+    """A REPORT.md's lines from its first section on (the lines above say when, where and
+    how it was made)."""
+    text = report.read_text()
+    return text[text.index("\n## ") :].splitlines()
 
 
 if __name__ == "__main__":
