@@ -1,13 +1,15 @@
 """The full preset's long run (`trainers/long_run.sh`): each command it would run composes
-with this checkout's configs and passes the runner's checks."""
+with this checkout's configs and passes the runner's checks, and with its pinned commit's."""
 
 import os
+import re
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 import experiment as runner  # trainers/experiment.py
+import pytest
 from hydra import compose, initialize_config_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -58,3 +60,30 @@ def test_from_starts_at_a_named_step_and_an_unknown_one_is_refused(tmp_path):
     refused = dry_run(tmp_path, FROM="tables")
     assert refused.returncode == 2
     assert "unknown FROM=tables; valid steps: hub frames seeds" in refused.stderr
+
+
+def pins() -> dict[str, str]:
+    """The script's ``PIN`` table: worktree -> commit."""
+    return dict(re.findall(r"\[(run-[\w-]+)\]=([0-9a-f]{7,40})", SCRIPT.read_text()))
+
+
+def test_every_step_composes_with_the_configs_of_the_commit_it_runs_at(tmp_path):
+    """A step runs its pinned checkout's trainer: its overrides must name fields that commit's
+    configs hold (an override the pin predates is refused there, not here)."""
+    for commit in pins().values():
+        found = subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", f"{commit}^{{commit}}"])
+        if found.returncode != 0:
+            pytest.skip(f"this clone lacks the pinned commit {commit} (a shallow clone)")
+    steps = commands(dry_run(tmp_path, STOP_BY="2h").stdout)
+    for tree, commit in pins().items():
+        configs = tmp_path / tree
+        configs.mkdir()
+        archive = subprocess.run(
+            ["git", "-C", str(REPO), "archive", commit, "trainers/config"],
+            capture_output=True,
+            check=True,
+        )
+        subprocess.run(["tar", "-x", "-C", str(configs)], input=archive.stdout, check=True)
+        with initialize_config_dir(str(configs / "trainers" / "config"), version_base="1.3"):
+            for _, script, overrides in [s for s in steps if s[0] == tree]:
+                compose(CONFIGS[script], overrides=overrides)
