@@ -12,7 +12,7 @@ import pytest
 from torchrl_stitch.evaluation import read_gif
 from torchrl_stitch.launcher import run_captured
 from torchrl_stitch.report import alignment_table, build_results, driving_table, unpaired_table
-from torchrl_stitch.reporting import MEASURED
+from torchrl_stitch.reporting import differing_figures
 from torchrl_stitch.stage_names import NO_ACTION, method_stages, native_name, stitch_name
 from torchrl_stitch.stages import code_commit
 
@@ -523,13 +523,6 @@ def test_baselines_run_only_for_baseline_cases_and_after_every_stitched_row(tmp_
     assert len(full.alignment_cases) == 7 and list(full.seeds) == [0, 1, 2]
 
 
-def figures(tree):
-    """``results.json`` without its meta, figure paths and the machine's measurements."""
-    if isinstance(tree, dict):
-        return {k: figures(v) for k, v in tree.items() if not k.endswith(MEASURED)}
-    return tree
-
-
 def within(tree, keys):
     """``tree`` cut to the keys of ``keys``, level by level."""
     if isinstance(keys, dict):
@@ -574,9 +567,9 @@ def test_a_run_on_ray_on_a_loaded_machine_gives_the_quiet_serial_runs_figures(
     case = loaded["cases"]["case1"]
     assert list(case["driving"]) == ["no shift", NO_ACTION, "linear", "conv"]
     for method, row in case["driving"].items():
-        assert figures(row) == figures(quiet["cases"]["case1"]["driving"][method]), method
+        assert differing_figures(row, quiet["cases"]["case1"]["driving"][method])[1] == [], method
     assert case["alignment"] == within(quiet["cases"]["case1"]["alignment"], case["alignment"])
-    assert figures(loaded["blind"]) == figures(quiet["blind"])
+    assert differing_figures(loaded["blind"], quiet["blind"])[1] == []
 
 
 def test_with_no_shipped_model_the_fallback_runs_instead_and_says_so_first(
