@@ -59,12 +59,12 @@ def test_a_failure_and_a_signal_are_exit_codes(tmp_path):
     assert run_captured([*script(tmp_path), "0"]).returncode == 0
 
 
-def test_a_command_that_is_not_a_script_of_this_python_runs_cold(tmp_path):
-    command = ["sh", "-c", "echo cold; exit 4"]
+def test_a_command_that_is_not_a_script_of_this_python_runs_cold(tmp_path, monkeypatch):
+    monkeypatch.setenv("LAUNCHER_PROBE", "cold")  # its environment is the caller's
+    command = ["sh", "-c", 'echo "$LAUNCHER_PROBE"; pwd; exit 4']
     assert not forks(command)
-    done = run_captured(command)
-    assert (done.returncode, done.stdout) == (4, "cold\n")
-    assert os.environ.get("LAUNCHER_PROBE") is None
+    done = run_captured(command, cwd=tmp_path)
+    assert (done.returncode, done.stdout) == (4, f"cold\n{tmp_path}\n")
 
 
 def test_the_server_lives_until_a_variable_it_reads_changes(tmp_path, monkeypatch):

@@ -74,7 +74,10 @@ def test_every_step_composes_with_the_configs_of_the_commit_it_runs_at(tmp_path)
         found = subprocess.run(["git", "-C", str(REPO), "cat-file", "-e", f"{commit}^{{commit}}"])
         if found.returncode != 0:
             pytest.skip(f"this clone lacks the pinned commit {commit} (a shallow clone)")
-    steps = commands(dry_run(tmp_path, STOP_BY="2h").stdout)
+    done = dry_run(tmp_path, STOP_BY="2h")
+    assert done.returncode == 0, done.stderr
+    steps = commands(done.stdout)
+    assert set(pins()) == {tree for tree, _, _ in steps} and len(pins()) == 5
     for tree, commit in pins().items():
         configs = tmp_path / tree
         configs.mkdir()

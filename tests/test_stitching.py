@@ -244,19 +244,16 @@ def test_bad_inputs():
         LinearStitcher(SHAPE, SHAPE).fit(latents(64), latents(64))  # no warning when determined
 
 
-def test_dense_stitchers_do_not_apply_to_detection_maps():
-    bev, detection = (32, 4, 4), (32, 16, 16)
-    for kind in STITCHERS:
-        assert not_applicable(kind, bev, bev) is None, kind
+def test_a_refusal_names_the_sizes_and_the_limit():
+    """Which kinds refuse which shapes: the next test; here, what the refusal says."""
+    detection = (32, 16, 16)
     for kind in ("linear", "procrustes"):
         assert "8192 -> 8192 latent values exceed the 4096" in not_applicable(
             kind, detection, detection
         )
-    for kind in ("spatial_linear", "conv", "direct"):
-        assert not_applicable(kind, detection, detection) is None, kind
     assert "equal size" in not_applicable("procrustes", (32, 4, 4), (16, 4, 4))
     with pytest.raises(ValueError, match="unknown stitcher 'affine'"):
-        not_applicable("affine", bev, bev)
+        not_applicable("affine", detection, detection)
 
 
 def test_a_kind_refuses_at_construction_the_shapes_it_is_reported_not_to_apply_to():
