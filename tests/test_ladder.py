@@ -1,7 +1,11 @@
 """The perception ladder's table and figure, from fixed per-route scores."""
 
-import ladder  # trainers/ladder.py (pytest's pythonpath)
+from pathlib import Path
+
+import experiment  # trainers/experiment.py (pytest's pythonpath)
+import ladder  # trainers/ladder.py
 import pytest
+from hydra import compose, initialize_config_dir
 
 
 def run(ds: list[float], rc: list[float], minutes: float = 0.0) -> dict:
@@ -85,3 +89,21 @@ def test_averaged_weights_are_paired_with_the_last_ones(runs):
     native[0]["config"]["preset"]["sac"]["train"]["ema_decay"] = None  # model selection's sentence
     native[0]["selected"] = native[1]["selected"] = {"frames": 2000, "ds": 95.0}
     assert "seed 0: 2,000 steps (validation DS 95.0)" in ladder.deployed(native)
+
+
+def test_the_native_stacks_and_their_blind_drives_are_the_experiments_stages():
+    """One name, one key, one folder: the ladder's native and blind rungs are the stages
+    the experiment builds (a second name for one folder would move each other aside)."""
+    configs = Path(__file__).resolve().parents[1] / "trainers" / "config"
+    with initialize_config_dir(str(configs), version_base="1.3"):
+        built = experiment.make_stages(
+            compose("experiment", ["preset=tiny", "seeds=[0,1]"]), ["case1"], ["case1"]
+        )
+        rungs = ladder.make_stages(compose("ladder", ["preset=tiny", "seeds=[0,1]"]))
+    by_name = {stage.name: stage for stage in built}
+    for (rung, seed), stage in rungs.items():
+        if rung in ("native", "blind"):
+            assert stage == by_name[stage.name], stage.name
+        else:
+            assert stage.name == (rung if seed == 0 else f"{rung}/s{seed}")
+    assert {rungs["blind", 1].name, rungs["native", 1].name} == {"blind/m1/s1", "native/m1/s1"}

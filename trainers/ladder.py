@@ -27,6 +27,7 @@ from torchrl_stitch.figures import seed_curves
 from torchrl_stitch.metrics import bootstrap_mean, paired_difference, seed_route_scores
 from torchrl_stitch.reporting import markdown_table, paired_interval
 from torchrl_stitch.resolvers import register_resolvers
+from torchrl_stitch.stage_names import blind_name, native_name, seeded
 from torchrl_stitch.stages import Stage
 from torchrl_stitch.transforms import ORACLES
 
@@ -43,17 +44,20 @@ LABELS = {
 
 def make_stages(cfg: DictConfig) -> dict[tuple[str, int], Stage]:
     """One stage per rung and seed (the native stacks first), with the data and perception
-    they need (:mod:`prerequisites`)."""
+    they need (:mod:`prerequisites`). The native stacks and their blind drives are the
+    experiment's stages (``native/m1``, ``blind/m1/s1``: one name, one key, one folder); the
+    oracle rungs are ``privileged``, ``bev_label/s1``, ..."""
     stages = {}
     order = [
         r for r in ("native", "blind", *ORACLES) if r in cfg.rungs or (r == "blind" and cfg.blind)
     ]
+    names = {"native": native_name, "blind": blind_name}  # the experiment's stages
     for rung in order:
         for seed in cfg.seeds:
-            needs = [f"native/s{seed}"] if rung == "blind" else []
+            needs = [native_name(cfg.native, seed)] if rung == "blind" else []
             stages[rung, seed] = prerequisites.downstream_stage(
                 cfg,
-                f"{rung}/s{seed}",
+                names[rung](cfg.native, seed) if rung in names else seeded(rung, seed),
                 "eval" if rung == "blind" else "train",
                 rung,
                 cfg.native,
