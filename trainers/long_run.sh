@@ -28,7 +28,7 @@ declare -A PIN=(
   [run-p4]=9c6a6c2    # the stitchers' stages: the shared encode stage and its consumers
   [run-wm]=2999e47    # the world_model stitcher
   [run-rest]=e464a1e  # the baselines and every other stage (stop_by=)
-  [run-ladder]=e7d3028  # the perception ladder (its sweep's stop_by=)
+  [run-ladder]=8398ad2  # the perception ladder (its sweep's stop_by=)
 )
 CASES=(case1 case2 case3 case4 case5 case6)
 ALL="[$(IFS=,; echo "${CASES[*]}")]"
